@@ -6,6 +6,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from trellis2.ovoxel.convert import check_mesh_arrays
+from trellis2.ovoxel.errors import MeshInputError
+
 __all__ = ["TriangleMesh", "as_triangle_mesh", "InvalidMeshError"]
 
 
@@ -55,9 +58,6 @@ def as_triangle_mesh(vertices, faces=None, *, name: str = "mesh") -> TriangleMes
             raise InvalidMeshError(
                 f"{name}: expected (vertices, faces) or an object with .vertices/.faces, got {type(vertices).__name__}"
             )
-    from trellis2.ovoxel.convert import check_mesh_arrays
-    from trellis2.ovoxel.errors import MeshInputError
-
     try:
         v, f = check_mesh_arrays(vertices, faces)
     except MeshInputError as exc:

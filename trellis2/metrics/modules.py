@@ -11,7 +11,6 @@ from typing import Any, Callable
 
 import torch
 from torch import Tensor
-from torchmetrics import Metric
 
 from ..registry import METRICS
 from .clip import ClipImageEncoder, clip_score
@@ -24,6 +23,10 @@ from .geometry import (
     outer_chamfer_distance,
 )
 from .image import PSNR_CAP_DB, psnr
+from .base import AssetMeanMetric, mesh_list
+from .clip import load_clip
+from .mesh_input import as_triangle_mesh
+from .render_metrics import load_lpips
 
 __all__ = [
     "AssetMeanMetric",
@@ -35,45 +38,6 @@ __all__ = [
 ]
 
 
-def _mesh_list(meshes) -> list:
-    """One mesh ``(vertices, faces)`` / object with ``.vertices``, or a sequence of them → list."""
-    if isinstance(meshes, tuple) and len(meshes) == 2 and hasattr(meshes[0], "shape") and meshes[0].ndim == 2:
-        return [meshes]
-    if hasattr(meshes, "vertices") and hasattr(meshes, "faces"):
-        return [meshes]
-    return list(meshes)
-
-
-class AssetMeanMetric(Metric):
-    """Sums of named per-asset values and a count; ``compute`` returns ``{key: sum / count}``."""
-
-    keys: tuple[str, ...] = ()
-    full_state_update = False
-    higher_is_better = None
-    is_differentiable = False
-
-    def __init__(self, **kwargs: Any):
-        super().__init__(**kwargs)
-        for key in self.keys:
-            self.add_state(f"sum_{key}", default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
-        self.add_state("count", default=torch.tensor(0, dtype=torch.int64), dist_reduce_fx="sum")
-
-    def _add(self, values: dict[str, float | Tensor]) -> None:
-        for key in self.keys:
-            state = getattr(self, f"sum_{key}")
-            setattr(self, f"sum_{key}", state + torch.as_tensor(values[key], dtype=torch.float64, device=state.device).sum())
-        n = torch.as_tensor(values[self.keys[0]]).numel()
-        self.count = self.count + n
-
-    def compute(self) -> dict[str, Tensor]:
-        if int(self.count) == 0:
-            raise RuntimeError(f"{type(self).__name__}.compute() called before any update()")
-        return {self.output_name(key): getattr(self, f"sum_{key}") / self.count for key in self.keys}
-
-    def output_name(self, key: str) -> str:
-        return key
-
-
 class _DistanceMetric(AssetMeanMetric):
     keys = ("distance", "f1", "precision", "recall")
     distance_name = "distance"
@@ -83,7 +47,7 @@ class _DistanceMetric(AssetMeanMetric):
 
     def update(self, preds, targets) -> None:  # type: ignore[override]
         """``preds``/``targets``: one mesh or a sequence of meshes (``(vertices, faces)`` or trimesh)."""
-        preds, targets = _mesh_list(preds), _mesh_list(targets)
+        preds, targets = mesh_list(preds), mesh_list(targets)
         if len(preds) != len(targets):
             raise ValueError(f"{type(self).__name__}: {len(preds)} predictions but {len(targets)} targets")
         for pred, gt in zip(preds, targets):
@@ -108,8 +72,6 @@ class MeshDistanceMetric(_DistanceMetric):
         self.n_points, self.threshold, self.seed, self.backend = n_points, threshold, seed, backend
 
     def _fn(self, pred, gt) -> DistanceF1:
-        from .mesh_input import as_triangle_mesh
-
         p, g = as_triangle_mesh(pred, name="pred"), as_triangle_mesh(gt, name="gt")
         return mesh_distance(p.vertices, p.faces, g.vertices, g.faces, n_points=self.n_points,
                              threshold=self.threshold, seed=self.seed, backend=self.backend)
@@ -132,8 +94,6 @@ class OuterChamferMetric(_DistanceMetric):
         self.threshold, self.seed, self.nn_backend = threshold, seed, nn_backend
 
     def _fn(self, pred, gt) -> DistanceF1:
-        from .mesh_input import as_triangle_mesh
-
         p, g = as_triangle_mesh(pred, name="pred"), as_triangle_mesh(gt, name="gt")
         return outer_chamfer_distance(p.vertices, p.faces, g.vertices, g.faces, n_points=self.n_points,
                                       n_views=self.n_views, resolution=self.resolution,
@@ -189,8 +149,6 @@ class ImageLPIPSMetric(AssetMeanMetric):
                  **kwargs: Any):
         super().__init__(**kwargs)
         if lpips_fn is None:
-            from .render_metrics import load_lpips
-
             lpips_fn = load_lpips()
         self.lpips_fn = lpips_fn
         self.batch_size = batch_size
@@ -221,8 +179,6 @@ class ClipScoreMetric(AssetMeanMetric):
     def __init__(self, encoder: ClipImageEncoder | str, **kwargs: Any):
         super().__init__(**kwargs)
         if not isinstance(encoder, ClipImageEncoder):
-            from .clip import load_clip
-
             encoder = load_clip(encoder)
         self.encoder = encoder
 

@@ -19,6 +19,8 @@ from typing import Callable
 import numpy as np
 import torch
 
+from trellis2.ovoxel.distance import point_mesh_distance
+
 from .mesh_input import TriangleMesh, as_triangle_mesh
 
 __all__ = [
@@ -144,8 +146,6 @@ def _brute_force_backend(points: np.ndarray, mesh: TriangleMesh) -> np.ndarray:
 
 
 def _ovoxel_grid_backend(points: np.ndarray, mesh: TriangleMesh) -> np.ndarray:
-    from trellis2.ovoxel.distance import point_mesh_distance
-
     d = point_mesh_distance(points, mesh.vertices, mesh.faces)
     return d * d
 

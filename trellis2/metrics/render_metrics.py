@@ -21,10 +21,16 @@ from typing import Callable, Mapping
 import torch
 from torch import Tensor
 
+from trellis2.render import VoxelAttributes, eval_cameras, render_mesh
+from trellis2.render import load_lpips as load_render_lpips
+from trellis2.render.shading import sample_point_lights, shade
+from trellis2.render.textured import render_textured
+
 from ..registry import METRICS
 from .image import PSNR_CAP_DB, normals_to_image, psnr
 from .mesh_input import as_triangle_mesh
-from .modules import AssetMeanMetric
+from .base import AssetMeanMetric, mesh_list
+from .point_mesh import MeshScene
 
 __all__ = [
     "EVAL_RESOLUTION",
@@ -45,31 +51,11 @@ EVAL_LIGHT_SEED = 0
 MATERIAL_CHANNELS = ("base_color", "mra", "shaded")
 
 
-def _render():
-    """The renderer's API used here, as one namespace (imported on first use)."""
-    try:
-        import types
-
-        import trellis2.render as render
-        from trellis2.render.shading import sample_point_lights, shade
-        from trellis2.render.textured import render_textured
-    except ImportError as exc:  # pragma: no cover - render is part of the project
-        raise ImportError(f"image metrics need trellis2.render: {exc}") from exc
-    return types.SimpleNamespace(
-        eval_cameras=render.eval_cameras, render_mesh=render.render_mesh, VoxelAttributes=render.VoxelAttributes,
-        shade=shade, sample_point_lights=sample_point_lights, render_textured=render_textured,
-        load_lpips=getattr(render, "load_lpips", None),
-    )
-
-
 def load_lpips(pretrained: bool = True, *, backbone_path=None, device=None) -> Callable[[Tensor, Tensor], Tensor]:
     """LPIPS (VGG) as ``fn(a, b) -> (B,)`` for images ``(B, 3, H, W)`` in [0, 1], through the project's
     loader :func:`trellis2.render.load_lpips` (weights read from disk only; ``pretrained=False`` gives a
     random trunk, for tests). Raises ``FileNotFoundError`` naming where the VGG16 weights were looked for."""
-    render = _render()
-    if render.load_lpips is None:
-        raise ImportError("trellis2.render provides no load_lpips(); LPIPS metrics are unavailable")
-    model = render.load_lpips(pretrained, backbone_path=backbone_path, device=device)
+    model = load_render_lpips(pretrained, backbone_path=backbone_path, device=device)
 
     @torch.no_grad()
     def lpips_distance(a: Tensor, b: Tensor) -> Tensor:
@@ -98,12 +84,12 @@ def resolve_lpips(lpips: str, lpips_fn=None):
 
 def eval_views(resolution: int = EVAL_RESOLUTION, device=None):
     """The paper's 4 evaluation cameras at ``resolution``² (a :class:`trellis2.render.Camera`)."""
-    return _render().eval_cameras(resolution, device=device)
+    return eval_cameras(resolution, device=device)
 
 
 def eval_lights(cameras):
     """Fixed (seeded) point lights for the shaded evaluation images, 1–3 per view."""
-    return _render().sample_point_lights(cameras, torch.Generator().manual_seed(EVAL_LIGHT_SEED))
+    return sample_point_lights(cameras, torch.Generator().manual_seed(EVAL_LIGHT_SEED))
 
 
 def _raycast_normal_maps(scene, cameras) -> tuple[Tensor, Tensor]:
@@ -130,9 +116,6 @@ def normal_images(vertices, faces=None, cameras=None, *, resolution: int = EVAL_
     rasterizer of :mod:`trellis2.render` (``"torch"``, ``"nvdiffrast"``, ``"auto"``: the GPU path).
     ``scene``: an already built :class:`~trellis2.metrics.MeshScene` of the mesh (ray casting).
     """
-    from .point_mesh import MeshScene
-
-    render = _render()
     mesh = scene.mesh if scene is not None else as_triangle_mesh(vertices, faces)
     cameras = eval_views(resolution, device=device) if cameras is None else cameras
     if backend == "raycast":
@@ -141,7 +124,7 @@ def normal_images(vertices, faces=None, cameras=None, *, resolution: int = EVAL_
         v = torch.as_tensor(mesh.vertices, dtype=torch.float32, device=cameras.device)
         f = torch.as_tensor(mesh.faces, dtype=torch.int64, device=cameras.device)
         with torch.no_grad():
-            out = render.render_mesh(v, f, cameras, normal_space="camera", normal_facing="viewer",
+            out = render_mesh(v, f, cameras, normal_space="camera", normal_facing="viewer",
                                      antialias=False, backend=backend)
         normal, mask = out["normal"], out["mask"]
     return normals_to_image(normal, mask, background=background)
@@ -163,24 +146,23 @@ def voxel_material_images(vertices, faces, coords: Tensor, attrs: Tensor, resolu
     3), metallic, roughness, alpha; sampled trilinearly at the surface (:class:`trellis2.render.VoxelAttributes`).
     Returns ``base_color``, ``mra``, ``shaded`` images ``(V, 3, H, W)``.
     """
-    render = _render()
     mesh = as_triangle_mesh(vertices, faces)
     cameras = eval_views(image_size) if cameras is None else cameras
     attrs = torch.as_tensor(attrs, dtype=torch.float32)
     if attrs.ndim != 2 or attrs.shape[1] != 6:
         raise ValueError(f"attrs must be (N, 6) (base colour 3, metallic, roughness, alpha), got {tuple(attrs.shape)}")
     dev = cameras.device
-    field = render.VoxelAttributes(torch.as_tensor(coords).to(dev), attrs.to(dev), resolution)
+    field = VoxelAttributes(torch.as_tensor(coords).to(dev), attrs.to(dev), resolution)
     v = torch.as_tensor(mesh.vertices, dtype=torch.float32, device=dev)
     f = torch.as_tensor(mesh.faces, dtype=torch.int64, device=dev)
     with torch.no_grad():
-        out = render.render_mesh(v, f, cameras, attrs={"pbr": field, "position": v}, normal_space="world",
+        out = render_mesh(v, f, cameras, attrs={"pbr": field, "position": v}, normal_space="world",
                                  normal_facing="viewer", antialias=False, backend=backend)
         mask = out["mask"].clamp_min(1e-6)
         pbr = out["pbr"] / mask  # un-premultiply the antialiased edges
         maps = {"base_color": pbr[:, :3].clamp(0, 1), "metallic": pbr[:, 3:4], "roughness": pbr[:, 4:5],
                 "alpha": pbr[:, 5:6]}
-        rgba = render.shade(maps["base_color"], maps["metallic"], maps["roughness"], out["normal"] / mask,
+        rgba = shade(maps["base_color"], maps["metallic"], maps["roughness"], out["normal"] / mask,
                             out["position"] / mask, cameras, eval_lights(cameras), mask=out["mask"], alpha=maps["alpha"])
     m = out["mask"]
     return {"base_color": maps["base_color"] * m, "mra": _mra(maps) * m, "shaded": _shaded_rgb(rgba)}
@@ -189,10 +171,9 @@ def voxel_material_images(vertices, faces, coords: Tensor, attrs: Tensor, resolu
 def textured_material_images(textured_mesh, cameras=None, *, image_size: int = EVAL_RESOLUTION,
                              backend: str = "torch") -> dict[str, Tensor]:
     """Material images of a textured mesh (a :class:`trellis2.render.TexturedMesh`, e.g. a glTF asset)."""
-    render = _render()
     cameras = eval_views(image_size) if cameras is None else cameras
     with torch.no_grad():
-        out = render.render_textured(textured_mesh.to(cameras.device), cameras, lights=eval_lights(cameras),
+        out = render_textured(textured_mesh.to(cameras.device), cameras, lights=eval_lights(cameras),
                                      antialias=False, backend=backend)
     m = out["mask"]
     safe = m.clamp_min(1e-6)
@@ -201,9 +182,7 @@ def textured_material_images(textured_mesh, cameras=None, *, image_size: int = E
 
 
 def _mesh_pairs(preds, targets) -> list:
-    from .modules import _mesh_list
-
-    preds, targets = _mesh_list(preds), _mesh_list(targets)
+    preds, targets = mesh_list(preds), mesh_list(targets)
     if len(preds) != len(targets):
         raise ValueError(f"{len(preds)} predictions but {len(targets)} targets")
     return list(zip(preds, targets))
