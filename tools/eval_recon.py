@@ -123,33 +123,12 @@ def ovoxel_roundtrip(vertices: np.ndarray, faces: np.ndarray, resolution: int) -
             "tokens": int(ov.num_voxels), "encode_s": t1 - t0, "decode_s": t2 - t1, "ovoxel": ov}
 
 
-def textured_mesh_from_asset(asset):
-    """The asset as a :class:`trellis2.render.textured.TexturedMesh` in the same (normalised) frame:
-    corners un-indexed so per-corner UVs / colours become per-vertex attributes."""
-    from trellis2.render.textured import Material, TexturedMesh
-
-    def tex(t):
-        return None if t is None else torch.from_numpy(np.ascontiguousarray(t)).float() / 255.0
-
-    corners = np.asarray(asset.vertices, np.float32)[asset.faces].reshape(-1, 3)
-    n_faces = len(asset.faces)
-    mats = [Material(base_color_factor=np.asarray(m.base_color_factor, np.float32), base_color_texture=tex(m.base_color_texture),
-                     metallic_factor=float(m.metallic_factor), roughness_factor=float(m.roughness_factor),
-                     metallic_roughness_texture=tex(m.metallic_roughness_texture), alpha_mode=m.alpha_mode,
-                     alpha_cutoff=float(m.alpha_cutoff), name=m.name) for m in asset.materials]
-    return TexturedMesh(
-        vertices=torch.from_numpy(corners), faces=torch.arange(3 * n_faces, dtype=torch.int64).reshape(-1, 3),
-        uvs=None if asset.face_uvs is None else torch.from_numpy(np.asarray(asset.face_uvs, np.float32).reshape(-1, 2)),
-        vertex_colors=None if asset.face_colors is None else torch.from_numpy(asset.face_colors.reshape(-1, 4)).float() / 255.0,
-        face_material=torch.from_numpy(np.asarray(asset.face_material, np.int64)), materials=mats,
-    )
-
-
 def material_row(asset, rec: dict, image_size: int, lpips_fn) -> dict:
     """PSNR (and LPIPS) of base colour, metallic-roughness-alpha and shaded images: the O-Voxel's voxel
     materials on its reconstructed mesh vs the textured asset."""
     from trellis2.metrics import psnr, textured_material_images, voxel_material_images
     from trellis2.ovoxel.material import ATTR_LAYOUT, voxelize_material
+    from trellis2.render import textured_mesh_from_asset
 
     ov = rec["ovoxel"]
     attrs = voxelize_material(asset, ov)

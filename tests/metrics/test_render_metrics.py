@@ -67,7 +67,8 @@ def test_normal_map_metric_separates_identical_and_different_meshes():
 
 
 def _uniform_material():
-    from trellis2.render.textured import Material, TexturedMesh
+    from trellis2.ovoxel import Material
+    from trellis2.render.textured import TexturedMesh
 
     m = sphere(0.4, 3)
     textured = TexturedMesh(

@@ -5,9 +5,10 @@ import math
 import pytest
 import torch
 
+from trellis2.ovoxel import Material
 from trellis2.render import (
     Camera,
-    Material,
+    MaterialTextures,
     PointLights,
     TexturedMesh,
     eval_cameras,
@@ -35,9 +36,12 @@ def _two_planes(front_mode: str, cutoff: float = 0.5) -> TexturedMesh:
     tex = torch.ones(4, 4, 4)
     tex[:, :2, 3] = 0.3
     tex[:, 2:, 3] = 0.9
-    front = Material(torch.tensor([1.0, 1.0, 1.0, 1.0]), tex, 0.0, 1.0, None, front_mode, cutoff)
-    back = Material(torch.tensor([0.0, 0.0, 1.0, 1.0]), None, 0.0, 1.0, None, "OPAQUE")
-    return TexturedMesh(verts, faces, uvs, None, torch.tensor([0, 0, 1, 1]), [front, back])
+    front = Material(base_color_factor=[1.0, 1.0, 1.0, 1.0], metallic_factor=0.0, roughness_factor=1.0,
+                     alpha_mode=front_mode, alpha_cutoff=cutoff)
+    back = Material(base_color_factor=[0.0, 0.0, 1.0, 1.0], metallic_factor=0.0, roughness_factor=1.0)
+    # float textures passed as they are (the path a texture that requires grad takes)
+    textures = [MaterialTextures(tex, None), MaterialTextures(None, None)]
+    return TexturedMesh(verts, faces, uvs, None, torch.tensor([0, 0, 1, 1]), [front, back], textures=textures)
 
 
 @pytest.fixture(scope="module")
@@ -130,19 +134,18 @@ def test_textured_mesh_from_asset_without_normals_is_flat_and_checked():
     import numpy as np
 
     from trellis2.ovoxel import Asset
-    from trellis2.ovoxel import Material as AssetMaterial
     from trellis2.render import textured_mesh_from_asset
 
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], dtype=np.float32)
     f = np.array([[0, 1, 2], [0, 2, 3]])
     uvs = np.zeros((2, 3, 2), np.float32)
     uvs[1] = 0.5                                 # vertices 0 and 2 carry two different UVs: a seam
-    asset = Asset(v, f, np.array([0, 0]), [AssetMaterial(wrap=("CLAMP", "MIRROR"))], face_uvs=uvs)
+    asset = Asset(v, f, np.array([0, 0]), [Material(wrap=("CLAMP", "MIRROR"))], face_uvs=uvs)
     mesh = textured_mesh_from_asset(asset)
     assert mesh.vertex_normals is None and mesh.vertices.shape[0] == 6   # 4 + the seam copies of 0 and 2
     assert np.array_equal(mesh.vertices[mesh.faces].numpy(), v[f]) and mesh.materials[0].wrap == ("CLAMP", "MIRROR")
     with pytest.raises(ValueError, match="face_material"):
-        textured_mesh_from_asset(Asset(v, f, np.array([0, 1]), [AssetMaterial()]))
+        textured_mesh_from_asset(Asset(v, f, np.array([0, 1]), [Material()]))
 
 
 def test_sample_texture_wrap_modes():

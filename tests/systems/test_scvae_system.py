@@ -272,7 +272,9 @@ def test_material_render_target_reads_per_corner_uvs():
                           "metallic_factor": 0.0, "roughness_factor": 1.0, "alpha_mode": "OPAQUE"}]
     verts, faces, textured = _textured_mesh(mesh, torch.device("cpu"))
     assert textured is not None and textured.uvs is not None
-    assert faces.shape == (n_faces, 3) and verts.shape == (3 * n_faces, 3)
+    # the same triangles, corner by corner (corners welded only where position and UV agree)
+    assert faces.shape == (n_faces, 3)
+    assert torch.equal(verts[faces], torch.as_tensor(mesh["vertices"]).float()[torch.as_tensor(mesh["faces"]).long()])
     cam = sample_training_cameras(1, torch.Generator().manual_seed(0), resolution=32, r_min=2.0, r_max=2.5)
     x = batch["material"]
     pred = VoxelAttributes(x.coords[:, 1:], x.feats * 0.5 + 0.5, RES)

@@ -73,7 +73,7 @@ from .shading import (
     shade,
     srgb_to_linear,
 )
-from .textured import (Material, TexturedMesh, load_textured_mesh, render_textured, sample_texture,
+from .textured import (MaterialTextures, TexturedMesh, material_textures, load_textured_mesh, render_textured, sample_texture,
                        textured_mesh_from_asset)
 
 __all__ = [
@@ -109,7 +109,8 @@ __all__ = [
     "sample_point_lights",
     "shade",
     "srgb_to_linear",
-    "Material",
+    "MaterialTextures",
+    "material_textures",
     "TexturedMesh",
     "load_textured_mesh",
     "textured_mesh_from_asset",

@@ -20,48 +20,45 @@ them, shades each layer with :func:`trellis2.render.shading.shade` and composite
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from trellis2.ovoxel.asset import WRAP_MODES, Material, load_asset
+
 from .camera import Camera
 from .rasterize import Rasterization, _resolve_size, antialias as antialias_image, interpolate_pixels, rasterize
 from .shading import PointLights, composite_layers, linear_to_srgb, shade
 
-__all__ = ["Material", "TexturedMesh", "load_textured_mesh", "textured_mesh_from_asset", "render_textured",
+__all__ = ["MaterialTextures", "material_textures", "TexturedMesh", "load_textured_mesh", "textured_mesh_from_asset", "render_textured",
            "sample_texture"]
 
-ALPHA_MODES = ("OPAQUE", "MASK", "BLEND")
-WRAP_MODES = ("REPEAT", "CLAMP", "MIRROR")
 
 
-@dataclass
-class Material:
-    """A glTF metallic-roughness material. Textures are (H, W, C) float tensors in [0, 1]."""
+class MaterialTextures(NamedTuple):
+    """The renderer's textures of one :class:`~trellis2.ovoxel.Material`: (H, W, C) float tensors in [0, 1]
+    (base colour sRGB-encoded with linear alpha; metallic-roughness with G roughness, B metallic), or None."""
 
-    base_color_factor: Tensor = field(default_factory=lambda: torch.tensor([0.8, 0.8, 0.8, 1.0]))
-    base_color_texture: Tensor | None = None  # (H, W, 4) sRGB-encoded, alpha linear
-    metallic_factor: float = 0.0
-    roughness_factor: float = 0.5
-    metallic_roughness_texture: Tensor | None = None  # (H, W, 3): G roughness, B metallic
-    alpha_mode: str = "OPAQUE"
-    alpha_cutoff: float = 0.5
-    double_sided: bool = True
-    name: str = ""
-    wrap: tuple[str, str] = ("REPEAT", "REPEAT")  # glTF sampler wrapS, wrapT
+    base_color: Tensor | None
+    metallic_roughness: Tensor | None
 
-    def __post_init__(self):
-        if self.alpha_mode not in ALPHA_MODES:
-            raise ValueError(f"alpha_mode must be one of {ALPHA_MODES}, got {self.alpha_mode!r}")
-        self.wrap = tuple(self.wrap)
-        if len(self.wrap) != 2 or any(w not in WRAP_MODES for w in self.wrap):
-            raise ValueError(f"wrap must be two of {WRAP_MODES}, got {self.wrap!r}")
-        self.base_color_factor = torch.as_tensor(self.base_color_factor, dtype=torch.float32).reshape(4)
+
+def _texture_tensor(image) -> Tensor | None:
+    if image is None:
+        return None
+    t = torch.as_tensor(np.ascontiguousarray(image))
+    return t.float() / 255.0 if t.dtype == torch.uint8 else t.float()
+
+
+def material_textures(material: Material) -> MaterialTextures:
+    """:class:`MaterialTextures` of a material (uint8 textures → [0, 1])."""
+    return MaterialTextures(_texture_tensor(material.base_color_texture),
+                            _texture_tensor(material.metallic_roughness_texture))
 
 
 @dataclass
@@ -75,7 +72,9 @@ class TexturedMesh:
         vertex_colors: (V, 4) sRGB-encoded colours in [0, 1] multiplied into the base colour, or None.
         vertex_normals: (V, 3) unit shading normals or None (then faces are shaded flat).
         face_material: (F,) int64 index into ``materials``.
-        materials: list of :class:`Material`.
+        materials: list of :class:`~trellis2.ovoxel.Material` (the project's one material type).
+        textures: the materials' textures as float tensors, one :class:`MaterialTextures` per material;
+            derived from ``materials`` when not given (pass them to render textures that require grad).
     """
 
     vertices: Tensor
@@ -85,16 +84,19 @@ class TexturedMesh:
     face_material: Tensor
     materials: list[Material]
     vertex_normals: Tensor | None = None
+    textures: list[MaterialTextures] | None = None
+
+    def __post_init__(self):
+        if self.textures is None:
+            self.textures = [material_textures(m) for m in self.materials]
+        if len(self.textures) != len(self.materials):
+            raise ValueError(f"{len(self.textures)} texture sets for {len(self.materials)} materials")
 
     def to(self, device) -> "TexturedMesh":
         mv = lambda t: None if t is None else t.to(device)  # noqa: E731
-        mats = [
-            Material(m.base_color_factor.to(device), mv(m.base_color_texture), m.metallic_factor, m.roughness_factor,
-                     mv(m.metallic_roughness_texture), m.alpha_mode, m.alpha_cutoff, m.double_sided, m.name, m.wrap)
-            for m in self.materials
-        ]
+        textures = [MaterialTextures(mv(t.base_color), mv(t.metallic_roughness)) for t in self.textures]
         return TexturedMesh(self.vertices.to(device), self.faces.to(device), mv(self.uvs), mv(self.vertex_colors),
-                            self.face_material.to(device), mats, mv(self.vertex_normals))
+                            self.face_material.to(device), self.materials, mv(self.vertex_normals), textures)
 
     def evaluate(self, rast: Rasterization) -> dict[str, Tensor]:
         """Material values at the covered pixels: base_color (P, 3) sRGB, metallic, roughness, alpha (P, 1)."""
@@ -104,17 +106,17 @@ class TexturedMesh:
         mr = torch.empty(p, 2, device=dev, dtype=dt)  # metallic, roughness
         mat_of_pixel = self.face_material[rast.face_index]
         uv = interpolate_pixels(self.uvs, rast) if self.uvs is not None else None
-        for i, m in enumerate(self.materials):
+        for i, (m, tex) in enumerate(zip(self.materials, self.textures)):
             sel = (mat_of_pixel == i).nonzero()[:, 0]
             if sel.numel() == 0:
                 continue
-            bc = m.base_color_factor.to(dev, dt).expand(sel.numel(), 4)
-            if m.base_color_texture is not None and uv is not None:
-                bc = bc * sample_texture(m.base_color_texture, uv[sel], m.wrap)
+            bc = torch.as_tensor(m.base_color_factor, device=dev, dtype=dt).expand(sel.numel(), 4)
+            if tex.base_color is not None and uv is not None:
+                bc = bc * sample_texture(tex.base_color, uv[sel], m.wrap)
             met = torch.full((sel.numel(),), float(m.metallic_factor), device=dev, dtype=dt)
             rough = torch.full((sel.numel(),), float(m.roughness_factor), device=dev, dtype=dt)
-            if m.metallic_roughness_texture is not None and uv is not None:
-                t = sample_texture(m.metallic_roughness_texture, uv[sel], m.wrap)
+            if tex.metallic_roughness is not None and uv is not None:
+                t = sample_texture(tex.metallic_roughness, uv[sel], m.wrap)
                 rough = rough * t[:, 1]
                 met = met * t[:, 2]
             a = bc[:, 3]
@@ -154,26 +156,6 @@ def sample_texture(texture: Tensor, uv: Tensor, wrap: Sequence[str] = ("REPEAT",
 
 
 # --- loading ---------------------------------------------------------------------------------------
-
-
-def _texture_tensor(image: np.ndarray | None) -> Tensor | None:
-    return None if image is None else torch.from_numpy(np.asarray(image, dtype=np.float32) / 255.0)
-
-
-def _render_material(m) -> Material:
-    """The renderer's :class:`Material` of a :class:`trellis2.ovoxel.Material` (uint8 textures → [0, 1])."""
-    return Material(
-        base_color_factor=torch.as_tensor(np.asarray(m.base_color_factor, dtype=np.float32)),
-        base_color_texture=_texture_tensor(m.base_color_texture),
-        metallic_factor=float(m.metallic_factor),
-        roughness_factor=float(m.roughness_factor),
-        metallic_roughness_texture=_texture_tensor(m.metallic_roughness_texture),
-        alpha_mode=m.alpha_mode,
-        alpha_cutoff=float(m.alpha_cutoff),
-        double_sided=bool(getattr(m, "double_sided", True)),
-        name=str(m.name),
-        wrap=tuple(getattr(m, "wrap", ("REPEAT", "REPEAT"))),
-    )
 
 
 def textured_mesh_from_asset(asset) -> TexturedMesh:
@@ -219,7 +201,7 @@ def textured_mesh_from_asset(asset) -> TexturedMesh:
         uvs=pick("uv"),
         vertex_colors=pick("color"),
         face_material=torch.from_numpy(face_material.copy()),
-        materials=[_render_material(m) for m in asset.materials],
+        materials=list(asset.materials),
         vertex_normals=pick("normal"),
     )
 
@@ -233,8 +215,6 @@ def load_textured_mesh(path: str | Path, *, normalize: bool = True, z_up: bool |
     ``FileNotFoundError`` for a missing file, ``OSError`` for an unreadable one, ``ValueError`` for one
     without usable triangles (the :mod:`trellis2.ovoxel.errors` classes).
     """
-    from trellis2.ovoxel.asset import load_asset  # lazy: importing the renderer does not pull in Numba
-
     return textured_mesh_from_asset(load_asset(path, normalize=normalize, z_up=z_up))
 
 

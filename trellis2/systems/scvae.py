@@ -23,11 +23,13 @@ Batches come from the ``ovoxel`` data module: ``shape`` (N, 6) = dual vertex in 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import warnings
 from pathlib import Path
 from typing import Any, Mapping, Optional
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -40,7 +42,9 @@ from trellis2.models.scvae import (
     map_official_state_dict,
 )
 from trellis2.models.scvae.losses import binary_accuracy, bce_fp32, kl_divergence, subdivision_losses
+from trellis2.ovoxel.asset import Asset, Material
 from trellis2.registry import SYSTEMS
+from trellis2.render import textured_mesh_from_asset
 from trellis2.systems.base import TrainingSystem
 
 __all__ = [
@@ -564,54 +568,46 @@ class MaterialVAE(SCVAESystem):
         return out
 
 
-_MATERIAL_FIELDS = ("base_color_factor", "metallic_factor", "roughness_factor", "alpha_mode", "alpha_cutoff", "double_sided", "name")
-
-
 def _textured_mesh(mesh: Mapping[str, Any], device):
     """``(vertices, faces, textured)`` of a batch mesh: the geometry to rasterize and the
     :class:`~trellis2.render.TexturedMesh` giving its ground-truth material maps (None without materials).
 
-    Shards store UVs per face corner (``face_uvs``, so texture seams survive vertex welding); the geometry
-    is then split into one vertex per corner, which leaves the surface, the triangle ids and the
-    barycentrics unchanged, so per-vertex UVs interpolate exactly as the corner UVs do."""
-    verts = mesh["vertices"].to(device).float()
-    faces = mesh["faces"].to(device)
-    uvs = mesh.get("uvs")
-    face_uvs = mesh.get("face_uvs")
-    if uvs is None and face_uvs is not None:
-        verts = verts[faces.reshape(-1).long()]
-        faces = torch.arange(verts.shape[0], device=device, dtype=torch.int64).reshape(-1, 3)
-        uvs = torch.as_tensor(face_uvs).reshape(-1, 2)
+    The shard's mesh (per-corner UVs, so texture seams survive vertex welding) becomes an
+    :class:`~trellis2.ovoxel.Asset` and then the renderer's mesh through the project's one conversion,
+    :func:`trellis2.render.textured_mesh_from_asset`; the geometry rasterized is that mesh's, so triangle ids
+    and barycentrics index its attributes directly."""
     materials = mesh.get("materials")
     if not materials or "face_material" not in mesh:
-        return verts, faces, None
+        return mesh["vertices"].to(device).float(), mesh["faces"].to(device), None
     has_texture = any(m.get(t) is not None for m in materials for t in ("base_color_texture", "metallic_roughness_texture"))
-    if has_texture and uvs is None:
+    face_uvs = mesh.get("face_uvs")
+    if has_texture and face_uvs is None:
         log.warning("material_vae: a textured ground-truth mesh has no UVs; using the ground-truth "
                     "voxel attributes as the render target")
-        return verts, faces, None
-    from trellis2.render import Material, TexturedMesh
-
-    mats = []
-    for m in materials:
-        kwargs = {k: m[k] for k in _MATERIAL_FIELDS if k in m}
-        for k in ("metallic_factor", "roughness_factor", "alpha_cutoff"):
-            if k in kwargs:
-                kwargs[k] = float(kwargs[k])
-        for tex in ("base_color_texture", "metallic_roughness_texture"):
-            t = m.get(tex)
-            if t is not None:
-                t = torch.as_tensor(t)
-                kwargs[tex] = (t.float() / 255.0 if t.dtype == torch.uint8 else t.float()).to(device)
-        mats.append(Material(**kwargs))
-    return verts, faces, TexturedMesh(
-        vertices=verts,
-        faces=faces,
-        uvs=None if uvs is None else torch.as_tensor(uvs).to(device).float(),
-        vertex_colors=None,
-        face_material=torch.as_tensor(mesh["face_material"]).to(device).long(),
-        materials=mats,
+        return mesh["vertices"].to(device).float(), mesh["faces"].to(device), None
+    asset = Asset(
+        vertices=np.asarray(torch.as_tensor(mesh["vertices"]).cpu(), dtype=np.float32),
+        faces=np.asarray(torch.as_tensor(mesh["faces"]).cpu(), dtype=np.int64),
+        face_material=np.asarray(torch.as_tensor(mesh["face_material"]).cpu(), dtype=np.int64),
+        materials=[Material(**{k: _material_value(k, v) for k, v in m.items() if k in _MATERIAL_FIELDS}) for m in materials],
+        face_uvs=None if face_uvs is None else np.asarray(torch.as_tensor(face_uvs).cpu(), dtype=np.float32),
     )
+    textured = textured_mesh_from_asset(asset).to(device)
+    return textured.vertices, textured.faces, textured
+
+
+_MATERIAL_FIELDS = {f.name for f in dataclasses.fields(Material)}
+
+
+def _material_value(key: str, value):
+    """A shard's stored material entry as the :class:`~trellis2.ovoxel.Material` field it came from."""
+    if key == "wrap" and isinstance(value, str):  # stored as "S,T" (trellis2.data.stages)
+        return tuple(value.split(","))
+    if isinstance(value, torch.Tensor):
+        value = value.cpu().numpy()
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        return value.item()
+    return value
 
 
 def _render_material(verts, faces, camera, res, attrs, textured, rasterizer) -> dict[str, torch.Tensor]:
