@@ -69,7 +69,7 @@ def test_euler_and_heun_reproduce_a_gaussian_target():
           f"std {out.std().item():.4f} ({std_err:+.2%}); exact map: mean {exact_mean:.6f}, std {exact_std:.6f} "
           f"({exact_std / s - 1:+.3%}); heun 100 steps: std {heun_std:.6f} ({heun_std / s - 1:+.4%})")
     assert abs(mean_err) < 0.01 and abs(exact_mean - mu) < 1e-9
-    # first-order error: on this path Euler's std comes out about 1.3/steps low for any Gaussian target
+    # first-order error: on this path Euler's std comes out ≥ 1.27/steps low (target stds 0.05 to 10)
     assert abs(std_err) < 0.015 and abs(exact_std / s - 1) < 0.015
     assert abs(heun_mean - mu) < 1e-9 and abs(heun_std / s - 1) < 1e-4
 
@@ -278,3 +278,12 @@ def test_progress_bar_runs(capsys):
     noise, cond, neg = _inputs()
     out = EulerSampler().sample(model, noise, cond, neg, steps=3, guidance_strength=2.0, progress=True)
     assert out.samples.shape == noise.shape and out.timesteps == time_grid(3)
+
+
+def test_sparse_doubling_is_built_once_per_structure():
+    noise, _, _ = _sparse_batch()
+    a, b = SPARSE_OPS.duplicate(noise), SPARSE_OPS.duplicate(noise * 2.0)
+    assert a.structure is b.structure and a.batch_size == 6
+    assert torch.equal(a.coords[:, 0], torch.cat([noise.coords[:, 0], noise.coords[:, 0] + 3]))
+    first, second = SPARSE_OPS.halves(b, noise)
+    assert first.structure is noise.structure and torch.equal(second.feats, noise.feats * 2.0)

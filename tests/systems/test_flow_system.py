@@ -185,3 +185,13 @@ def test_configuration_errors_are_specific():
         _system(timestep_sampler="gaussian")
     with pytest.raises(KeyError, match="x0"):
         _system().flow_inputs({"latent": torch.zeros(1)})
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_loss_and_sampling_on_cuda():
+    system = _system(null_condition="learned", cond_shape=[L, C]).cuda()
+    batch = {"x0": torch.randn(16, DIM, device="cuda"), "cond": torch.randn(16, L, C, device="cuda")}
+    terms = system.flow_loss(system.flow_inputs(batch), system.step_generator(torch.device("cuda")), train=True)
+    assert terms["loss"].is_cuda and terms["t"].is_cuda and torch.isfinite(terms["loss"])
+    out = system.eval().sample(torch.randn(4, DIM, device="cuda"), batch["cond"][:4], steps=3, guidance_strength=2.0)
+    assert out.samples.is_cuda and out.model_calls == 3

@@ -41,9 +41,9 @@ from tqdm.auto import tqdm
 
 from trellis2.flow.cfg import batch_cat
 from trellis2.flow.path import SIGMA_MIN, model_time, shift_time, velocity_from_x0, x0_from_velocity
-from trellis2.flow.state import StateOps, ops_for
+from trellis2.flow.state import SPARSE_OPS, StateOps, ops_for
 from trellis2.registry import FLOW_SAMPLERS
-from trellis2.sparse import SparseTensor, sparse_cat
+from trellis2.sparse import SparseTensor
 
 __all__ = ["FlowSampler", "EulerSampler", "HeunSampler", "SampleOutput", "time_grid", "build_flow_sampler"]
 
@@ -94,7 +94,7 @@ class _Context:
 def _duplicate_input(v: Any) -> Any:
     """A model input for the 2B-sample batched forward: tensors, SparseTensors and dicts are doubled."""
     if isinstance(v, SparseTensor):
-        return sparse_cat([v, v], dim=0)
+        return SPARSE_OPS.duplicate(v)
     if isinstance(v, torch.Tensor):
         return torch.cat([v, v], 0)
     if isinstance(v, Mapping):

@@ -112,7 +112,10 @@ class SparseOps(StateOps):
         return x.replace(_randn(x.feats.shape, x.feats, generator))
 
     def duplicate(self, x: SparseTensor) -> SparseTensor:
-        return sparse_cat([x, x], dim=0)
+        # the doubled structure is a function of the coords: built once per structure, so every step of a
+        # trajectory (and every input on the same voxels) shares it, with the maps a model builds on it
+        doubled = x.structure.memoize("flow.batch_doubled", _doubled_structure)
+        return SparseTensor(torch.cat([x.feats, x.feats], 0), structure=doubled)
 
     def halves(self, out: SparseTensor, like: SparseTensor) -> tuple[SparseTensor, SparseTensor]:
         n = like.num_voxels
@@ -140,6 +143,11 @@ class SparseOps(StateOps):
     def per_sample_mse(self, pred: SparseTensor, target: SparseTensor) -> torch.Tensor:
         sums, counts = self._per_sample_sums(target, (pred.feats.float() - target.feats.float()).square())
         return sums / counts
+
+
+def _doubled_structure(structure):
+    empty = SparseTensor(torch.zeros(structure.num_voxels, 0, device=structure.device), structure=structure)
+    return sparse_cat([empty, empty], dim=0).structure
 
 
 def _randn(shape, like: torch.Tensor, generator: Optional[torch.Generator]) -> torch.Tensor:
