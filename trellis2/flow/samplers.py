@@ -120,6 +120,11 @@ class FlowSampler:
         g = ctx.guidance
         if not g.active(t):
             return self._call(ctx, x, t, ctx.cond, ctx.kwargs)
+        if ctx.neg_cond is None:
+            raise ValueError(
+                f"guidance_strength={g.strength} at t={t:.4f} needs neg_cond (the unconditional input, e.g. "
+                "trellis2.flow.null_condition_like(cond))"
+            )
         if g.strength == 0.0:
             return self._call(ctx, x, t, ctx.neg_cond, ctx.kwargs)
         if g.batched:
@@ -171,11 +176,6 @@ class FlowSampler:
             raise ValueError(f"guidance_rescale must be in [0, 1], got {guidance_rescale}")
         guidance = _Guidance(float(guidance_strength), float(guidance_rescale), (lo, hi), bool(batched_cfg))
         grid = time_grid(steps, rescale_t)
-        if neg_cond is None and any(guidance.active(t) for t in grid[:-1]):
-            raise ValueError(
-                f"guidance_strength={guidance_strength} needs neg_cond (the unconditional input, e.g. "
-                "trellis2.flow.null_condition_like(cond))"
-            )
         ctx = _Context(model_fn, cond, neg_cond, dict(model_kwargs or {}), ops or ops_for(noise), guidance)
         x = noise
         x0_preds: Optional[list[Any]] = [] if return_x0 else None
