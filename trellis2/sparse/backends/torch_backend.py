@@ -37,6 +37,7 @@ import torch
 
 from ...registry import SPARSE_CONV_BACKENDS
 from ..neighbor import NeighborMap, numba_threads, radix_argsort
+from ._rows import RowGather, RowScatter, new_rows
 from .base import SparseConvBackend
 
 __all__ = [
@@ -57,7 +58,7 @@ __all__ = [
 import numba
 
 DEFAULT_PAD_TOLERANCE = 0.1
-DEFAULT_CHUNK_BYTES = 4 << 20
+DEFAULT_CHUNK_BYTES = 2 << 20
 _HALF_TYPES = (torch.float16, torch.bfloat16)
 
 
@@ -75,8 +76,9 @@ class MaskedPlan:
         chunks: per GEMM ``(start, rows, union_id, gather_start)``: sorted rows ``start:start+rows``.
             The last chunk of a block is rounded up to a multiple of ``row_quantum`` rows (so few
             distinct GEMM shapes occur: oneDNN caches one kernel per shape); its extra rows gather
-            zeros and their outputs are overwritten by the next block (or land in ``pad_rows`` spare
-            rows at the end).
+            zeros and their outputs are dropped.
+        chunk_valid: per chunk, how many of its rows belong to its block (``rows`` but for the
+            rounded-up last chunk of a block).
         unions: per union id, the (k,) int64 offset indices (ascending) on the map's device.
         union_sizes: k per union id.
         union_ranges: per union id ``(a, b)`` if its offsets are the contiguous range ``a..b-1`` else None.
@@ -91,6 +93,7 @@ class MaskedPlan:
     inverse: torch.Tensor
     blocks: list
     chunks: list
+    chunk_valid: list
     unions: list
     union_sizes: list
     union_ranges: list
@@ -230,7 +233,7 @@ def build_masked_plan(
         raise ValueError(f"bad chunking: max_chunk_rows={max_chunk_rows}, row_quantum={row_quantum}")
     if n == 0:
         empty = torch.zeros(0, dtype=torch.int64, device=device)
-        return MaskedPlan(empty, empty, [], [], [], [], [], empty, max_chunk_rows, row_quantum, 0, 0, 0, 0, 0, 0, v)
+        return MaskedPlan(empty, empty, [], [], [], [], [], [], empty, max_chunk_rows, row_quantum, 0, 0, 0, 0, 0, 0, v)
     table_np = np.ascontiguousarray(table.cpu().numpy())
     masks, pops, gray = _masks_and_popcounts(table_np)
     order = radix_argsort(gray, (1 << v) - 1)  # stable: deterministic plan
@@ -276,6 +279,7 @@ def build_masked_plan(
         inverse=torch.from_numpy(inverse).to(device),
         blocks=list(zip(starts[:-1].tolist(), starts[1:].tolist(), block_uid.tolist())),
         chunks=list(zip(c_start.tolist(), c_rows.tolist(), c_uid.tolist(), c_gstart[:-1].tolist())),
+        chunk_valid=c_valid.tolist(),
         unions=[union_tensor[uid, :k] for uid, k in enumerate(union_k.tolist())],
         union_sizes=union_k.tolist(),
         union_ranges=ranges,
@@ -331,7 +335,8 @@ class KernelMatrices:
     ``forward``: ``offset(v)`` is ``W_v`` as (Ci, Co); ``grad_in``: ``offset(v)`` is ``W_{V-1-v}ᵀ`` as
     (Co, Ci) (the map is symmetric: a voxel's neighbour at ``v`` sees it at ``V-1-v``). ``union(...)``
     stacks the offsets of a block union into one (k·IN, OUT) matrix — a view for contiguous forward
-    unions, a (k·Ci·Co) copy otherwise. The full weight is never permuted or copied.
+    unions, a (k·Ci·Co) copy into ``buffer`` (``union_buffer(k)``, reused across blocks) otherwise.
+    The full weight is never permuted or copied.
     """
 
     def __init__(self, weight: torch.Tensor, grad_in: bool = False):
@@ -346,40 +351,58 @@ class KernelMatrices:
             return self.w3[:, self.volume - 1 - v, :]
         return self.w3[:, v, :].t()
 
-    def union(self, offsets: torch.Tensor, rng: Optional[tuple]) -> torch.Tensor:
+    def union_buffer(self, k: int) -> torch.Tensor:
+        """Scratch space for :meth:`union` of up to ``k`` offsets."""
+        return self.w3.new_empty(k * self.w3.shape[0] * self.w3.shape[2])
+
+    def union(self, offsets: torch.Tensor, rng: Optional[tuple], buffer: Optional[torch.Tensor] = None) -> torch.Tensor:
         k = offsets.numel()
         co, ci = self.w3.shape[0], self.w3.shape[2]
-        if self.grad_in:
-            m = self.w3.index_select(1, (self.volume - 1) - offsets)  # (Co, k, Ci)
-            return m.permute(1, 0, 2).reshape(k * co, ci)
-        m = self.w3[:, rng[0] : rng[1], :] if rng is not None else self.w3.index_select(1, offsets)
-        return m.reshape(co, k * ci).t()
+        if buffer is None:
+            buffer = self.union_buffer(k)
+        if self.grad_in:  # (k, Co, Ci): row block j is W_{V-1-u_j}ᵀ
+            m = buffer[: k * co * ci].view(k, co, ci)
+            torch.index_select(self.w3.transpose(0, 1), 0, (self.volume - 1) - offsets, out=m)
+            return m.view(k * co, ci)
+        if rng is not None:
+            return self.w3[:, rng[0] : rng[1], :].reshape(co, k * ci).t()  # a view
+        m = buffer[: k * co * ci].view(co, k, ci)
+        torch.index_select(self.w3, 1, offsets, out=m)
+        return m.view(co, k * ci).t()
 
 
 def conv_masked(x: torch.Tensor, w: KernelMatrices, bias: Optional[torch.Tensor], plan: MaskedPlan) -> torch.Tensor:
-    """Masked grouped GEMM: ``x`` (N, IN) → (N, OUT)."""
+    """Masked grouped GEMM: ``x`` (N, IN) → (N, OUT).
+
+    Per chunk: gather the rows' union neighbours into ``A`` (rows, k·IN), one GEMM into a small
+    cache-resident tile, scatter the tile's valid rows to their output rows. Nothing of size N is
+    written but the output itself (on huge pages, see :func:`~._rows.new_rows`).
+    """
     n, ci = x.shape
     co = w.out_ch
     if n == 0:
         return x.new_empty(0, co)
-    out_sorted = x.new_empty(n + plan.pad_rows, co)
-    xp = torch.cat([x, x.new_zeros(1, ci)])
-    buf = x.new_empty(plan.max_chunk_elems * ci)
+    out = new_rows(n, co, x)
+    a_buf = x.new_empty(plan.max_chunk_elems, ci)
+    tile = x.new_empty(plan.max_chunk_rows, co)
+    w_buf = w.union_buffer(max(plan.union_sizes))
+    gather = RowGather(x, plan.gather, a_buf)
+    scatter = RowScatter(tile, plan.order, out)
     prev_uid = -1
     wg = None
     sizes = plan.union_sizes
-    for start, rows, uid, gstart in plan.chunks:
+    for (start, rows, uid, gstart), valid in zip(plan.chunks, plan.chunk_valid):
         k = sizes[uid]
         if uid != prev_uid:
-            wg = w.union(plan.unions[uid], plan.union_ranges[uid])
+            wg = w.union(plan.unions[uid], plan.union_ranges[uid], w_buf)
             prev_uid = uid
-        a = buf[: rows * k * ci].view(rows * k, ci)
-        torch.index_select(xp, 0, plan.gather[gstart : gstart + rows * k], out=a)
+        a = gather.gather(gstart, rows * k).view(rows, k * ci)
         if bias is None:
-            torch.mm(a.view(rows, k * ci), wg, out=out_sorted[start : start + rows])
+            torch.mm(a, wg, out=tile[:rows])
         else:
-            torch.addmm(bias, a.view(rows, k * ci), wg, out=out_sorted[start : start + rows])
-    return out_sorted.index_select(0, plan.inverse)
+            torch.addmm(bias, a, wg, out=tile[:rows])
+        scatter.scatter(start, valid)
+    return out
 
 
 def weight_grad_masked(x: torch.Tensor, grad_out: torch.Tensor, plan: MaskedPlan) -> torch.Tensor:
@@ -391,11 +414,10 @@ def weight_grad_masked(x: torch.Tensor, grad_out: torch.Tensor, plan: MaskedPlan
     gw = torch.zeros(v_total, ci * co, dtype=acc_dtype, device=x.device)
     if n == 0:
         return gw.view(v_total, ci, co)
-    xp = torch.cat([x, x.new_zeros(1, ci)])
     gs = grad_out.index_select(0, plan.order)
     if plan.pad_rows:  # padding rows gather zero inputs, so any finite grad rows do
         gs = torch.cat([gs, gs.new_zeros(plan.pad_rows, co)])
-    buf = x.new_empty(plan.max_chunk_elems * ci)
+    gather = RowGather(x, plan.gather, x.new_empty(plan.max_chunk_elems, ci))
     acc_buf = torch.empty(max(plan.union_sizes) * ci * co, dtype=acc_dtype, device=x.device)
     part_buf = acc_buf if acc_dtype == x.dtype else torch.empty(acc_buf.numel(), dtype=x.dtype, device=x.device)
     sizes = plan.union_sizes
@@ -418,9 +440,7 @@ def weight_grad_masked(x: torch.Tensor, grad_out: torch.Tensor, plan: MaskedPlan
                 flush(prev_uid, acc)
             acc = acc_buf[: k * ci * co].view(k * ci, co)
             prev_uid = uid
-        a = buf[: rows * k * ci].view(rows * k, ci)
-        torch.index_select(xp, 0, plan.gather[gstart : gstart + rows * k], out=a)
-        at = a.view(rows, k * ci).t()
+        at = gather.gather(gstart, rows * k).view(rows, k * ci).t()
         g_rows = gs[start : start + rows]
         if acc_dtype == x.dtype:
             if fresh:
