@@ -60,6 +60,7 @@ import numba
 DEFAULT_PAD_TOLERANCE = 0.1
 DEFAULT_CHUNK_BYTES = 2 << 20
 _HALF_TYPES = (torch.float16, torch.bfloat16)
+_STACK_MAX_ELEMS = 1 << 24  # offset-major weight copies up to 64 MB (fp32) per call
 
 
 # --- plan --------------------------------------------------------------------------------------------
@@ -336,7 +337,8 @@ class KernelMatrices:
     (Co, Ci) (the map is symmetric: a voxel's neighbour at ``v`` sees it at ``V-1-v``). ``union(...)``
     stacks the offsets of a block union into one (k·IN, OUT) matrix — a view for contiguous forward
     unions, a (k·Ci·Co) copy into ``buffer`` (``union_buffer(k)``, reused across blocks) otherwise.
-    The full weight is never permuted or copied.
+    After :meth:`stack` (one offset-major copy of the weight, worth it when many unions are built)
+    a union is k contiguous slices of that copy instead of k·Co strided rows of the weight.
     """
 
     def __init__(self, weight: torch.Tensor, grad_in: bool = False):
@@ -345,6 +347,13 @@ class KernelMatrices:
         self.volume = self.w3.shape[1]
         self.grad_in = grad_in
         self.in_ch, self.out_ch = (co, ci) if grad_in else (ci, co)
+        self.stacked: Optional[torch.Tensor] = None
+
+    def stack(self) -> None:
+        """Keep the (V, IN, OUT) offset-major matrices (``stacked[v] = offset(v)``) for :meth:`union`."""
+        if self.stacked is None:
+            w = self.w3.flip(1) if self.grad_in else self.w3.permute(0, 2, 1)  # (Co, V, Ci) / (Co, Ci, V)
+            self.stacked = (w.transpose(0, 1) if self.grad_in else w.permute(2, 1, 0)).contiguous()
 
     def offset(self, v: int) -> torch.Tensor:
         if self.grad_in:
@@ -360,6 +369,12 @@ class KernelMatrices:
         co, ci = self.w3.shape[0], self.w3.shape[2]
         if buffer is None:
             buffer = self.union_buffer(k)
+        if self.stacked is not None:
+            if rng is not None:
+                return self.stacked[rng[0] : rng[1]].view(k * self.in_ch, self.out_ch)
+            m = buffer[: k * co * ci].view(k, co * ci)
+            torch.index_select(self.stacked.view(self.volume, -1), 0, offsets, out=m)
+            return m.view(k * self.in_ch, self.out_ch)
         if self.grad_in:  # (k, Co, Ci): row block j is W_{V-1-u_j}ᵀ
             m = buffer[: k * co * ci].view(k, co, ci)
             torch.index_select(self.w3.transpose(0, 1), 0, (self.volume - 1) - offsets, out=m)
@@ -386,6 +401,8 @@ def conv_masked(x: torch.Tensor, w: KernelMatrices, bias: Optional[torch.Tensor]
     a_buf = x.new_empty(plan.max_chunk_elems, ci)
     tile = x.new_empty(plan.max_chunk_rows, co)
     w_buf = w.union_buffer(max(plan.union_sizes))
+    if plan.num_switches > 1 and w.w3.numel() <= _STACK_MAX_ELEMS:
+        w.stack()
     gather = RowGather(x, plan.gather, a_buf)
     scatter = RowScatter(tile, plan.order, out)
     prev_uid = -1
