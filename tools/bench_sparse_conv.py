@@ -5,7 +5,10 @@ meshes (when ``../shared/assets/meshes`` exists), a solid block and a random-occ
 Columns: neighbour-map build (ms, kept separate), min-of-N forward and forward+backward (ms),
 effective GFLOP/s (2·pairs·Ci·Co / t, active pairs only), the ratio to spconv fp32 forward at 1
 thread, saved-for-backward memory. spconv (``pip install spconv``, CPU build) runs at 1 thread, since
-its 2-thread CPU path races; the run also reports that race.
+its 2-thread CPU path races; the run also reports that race. The header names the CPU and its measured
+``torch.mm`` rate per dtype (:mod:`trellis2.utils.cpu`); every row shows the rate of its own dtype and
+thread count ("mm GFLOP/s"), so a bf16 row on a CPU without bf16 hardware reads as such. Half types
+whose matmul is more than 8× slower than fp32 here are skipped unless ``--dtypes`` names them.
 
 Examples::
 
@@ -22,7 +25,6 @@ import contextlib
 import gc
 import math
 import os
-import platform
 import sys
 import time
 from dataclasses import dataclass
@@ -39,6 +41,7 @@ if str(REPO_ROOT) not in sys.path:
 
 from trellis2.sparse import build_neighbor_map  # noqa: E402
 from trellis2.sparse.backends.torch_backend import TorchBackend, masked_plan, min_block_rows_for  # noqa: E402
+from trellis2.utils.cpu import cpu_model, matmul_gflops  # noqa: E402
 
 try:
     from tqdm import tqdm
@@ -203,15 +206,6 @@ def saved_bytes(fn: Callable[[], torch.Tensor]) -> int:
     return sum(seen.values())
 
 
-def matmul_peak(dtype: torch.dtype, n_threads: int) -> float:
-    a = torch.randn(4096, 1024).to(dtype)
-    b = torch.randn(1024, 1024).to(dtype)
-    with threads(n_threads):
-        torch.mm(a, b)
-        t = min_time(lambda: torch.mm(a, b), 5)
-    return 2 * 4096 * 1024 * 1024 / t / 1e9
-
-
 # --- runners ---------------------------------------------------------------------------------------------
 
 
@@ -277,6 +271,7 @@ def run_workload(wl: Workload, args, spconv: Optional[SpconvRunner], rows: list,
                     fwd_cpu_ms=fwd_cpu * 1e3,
                     fwdbwd_ms=None if fwdbwd is None else fwdbwd * 1e3,
                     gflops=flops / fwd / 1e9,
+                    mm_gflops=peaks.get((dtype, nthreads), float("nan")),
                     pct_peak=100 * flops / fwd / 1e9 / peaks.get((dtype, nthreads), float("nan")),
                     saved_mib=None if mem is None else mem / 2**20,
                     err=err,
@@ -381,6 +376,7 @@ def print_table(rows: list) -> None:
         ("fwd_cpu_ms", "{:.1f}"),
         ("fwdbwd_ms", "{:.1f}"),
         ("gflops", "{:.1f}"),
+        ("mm_gflops", "{:.1f}"),
         ("pct_peak", "{:.0f}"),
         ("vs_spconv", "{:.2f}x"),
         ("cpu_vs_spconv", "{:.2f}x"),
@@ -388,7 +384,7 @@ def print_table(rows: list) -> None:
         ("err", "{:.1e}"),
     ]
     header = ["workload", "N", "pairs/vox", "Ci", "Co", "impl", "dtype", "thr", "map ms", "plan ms", "fwd ms",
-              "fwd CPU ms", "fwd+bwd ms", "GFLOP/s", "% mm peak", "fwd vs spconv", "CPU-time vs spconv (1 thr)",
+              "fwd CPU ms", "fwd+bwd ms", "GFLOP/s", "mm GFLOP/s", "% mm peak", "fwd vs spconv", "CPU-time vs spconv (1 thr)",
               "saved MiB", "rel err"]
     table = [header]
     for r in rows:
@@ -401,6 +397,11 @@ def print_table(rows: list) -> None:
     print("|" + "|".join("---" for _ in table[0]) + "|")
     for line in table[1:]:
         print("| " + " | ".join(line) + " |")
+    for r in rows:
+        if r["impl"] == "torch-masked" and r["threads"] == 1 and r["dtype"] == "float32" and "vs_spconv" in r:
+            print(f"# {r['workload']} C={r['ci']}→{r['co']}, fp32, 1 thread: torch-masked {r['fwd_ms']:.0f} ms, "
+                  f"spconv {r['fwd_ms'] * r['vs_spconv']:.0f} ms: {r['vs_spconv']:.2f}× "
+                  f"(CPU time {r.get('cpu_vs_spconv', float('nan')):.2f}×)")
     races = [r for r in rows if "race" in r]
     for r in races:
         print(
@@ -438,7 +439,8 @@ def main(argv=None) -> None:
     p.add_argument("--repeats", type=int, default=3, help="min-of-N timing (the machine may be shared)")
     p.add_argument("--threads", type=int, default=2, help="threads for the map build")
     p.add_argument("--thread-list", type=int, nargs="+", default=[1, 2], help="thread counts for our backends")
-    p.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"])
+    p.add_argument("--dtypes", nargs="+", default=None,
+                   help="default: float32 and bfloat16, the latter only where its matmul is within 8× of fp32")
     p.add_argument("--no-spconv", action="store_true")
     p.add_argument("--no-backward", action="store_true")
     p.add_argument("--spconv-race", action="store_true", help="also run spconv at 2 threads twice and report the race")
@@ -448,14 +450,9 @@ def main(argv=None) -> None:
     p.add_argument("--dense-limit-mb", type=float, default=256.0)
     p.add_argument("--only", default=None, help="run only workloads whose name contains this text")
     args = p.parse_args(argv)
-    args.dtypes = [getattr(torch, d) for d in args.dtypes]
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    print(f"# {cpu}, {os.cpu_count()} logical CPUs, torch {torch.__version__}, min of {args.repeats} runs, "
+    explicit_dtypes = args.dtypes is not None
+    args.dtypes = [getattr(torch, d) for d in (args.dtypes or ["float32", "bfloat16"])]
+    print(f"# {cpu_model()}, {os.cpu_count()} logical CPUs, torch {torch.__version__}, min of {args.repeats} runs, "
           f"load average at start {os.getloadavg()[0]:.1f}")
     if args.suite == "neighbor":
         print(f"# neighbour-map build at {args.threads} threads")
@@ -468,11 +465,17 @@ def main(argv=None) -> None:
         except ImportError:
             print("# spconv not importable: baseline column skipped (pip install spconv)")
     peaks = {}
-    for dtype in args.dtypes:
+    for dtype in sorted({torch.float32, torch.bfloat16, *args.dtypes}, key=str):
         for t in sorted(set(args.thread_list) | {1}):
-            peaks[(dtype, t)] = matmul_peak(dtype, t)
-    print("# torch.mm peak GFLOP/s (4096×1024·1024×1024): " + ", ".join(
-        f"{str(d).replace('torch.', '')}@{t}t {v:.0f}" for (d, t), v in sorted(peaks.items(), key=lambda kv: (str(kv[0][0]), kv[0][1]))))
+            peaks[(dtype, t)] = matmul_gflops(dtype, threads=t, min_seconds=0.05)
+    print(f"# {cpu_model()}: torch.mm GFLOP/s (square, up to 1024³): " + ", ".join(
+        f"{str(d).replace('torch.', '')}@{t}t {v:.1f}" for (d, t), v in sorted(peaks.items(), key=lambda kv: (str(kv[0][0]), kv[0][1]))))
+    if not explicit_dtypes:
+        slow = [d for d in args.dtypes if d != torch.float32 and peaks[(d, 1)] * 8 < peaks[(torch.float32, 1)]]
+        for d in slow:
+            print(f"# {str(d).replace('torch.', '')} skipped: its matmul runs at {peaks[(d, 1)]:.1f} GFLOP/s against "
+                  f"{peaks[(torch.float32, 1)]:.1f} for fp32 on this CPU (pass --dtypes to time it anyway)")
+        args.dtypes = [d for d in args.dtypes if d not in slow]
     shared = REPO_ROOT.parent / "shared"
     workloads = suite(args.suite, shared if shared.is_dir() else None)
     if args.only:
