@@ -2,8 +2,11 @@
 outputs on transparent huge pages.
 
 The gather and the scatter are plain bit copies, compiled once per element width (Numba, cached on
-disk): half types travel as int16, so one kernel serves every dtype of that width. On other devices
-the same operations are ``index_select`` on the input with a zero row appended and ``index_copy_``.
+disk): half types travel as int16, so one kernel serves every dtype of that width. The gather reads
+rows scattered over an input larger than the caches, so it is bound by memory latency; it prefetches
+the row it will copy ``_PREFETCH_AHEAD`` indices later (an LLVM ``prefetch`` intrinsic; where this
+Numba/LLVM cannot compile it, the plain loop is used). On other devices the same operations are
+``index_select`` on the input with a zero row appended and ``index_copy_``.
 
 A freshly allocated CPU tensor is backed lazily page by page; on a virtual machine each 4 KiB page
 fault costs microseconds, so writing a new 67 MB output (a 263 K-voxel, 64-channel layer) spends more
@@ -20,6 +23,10 @@ import sys
 import numba
 import numpy as np
 import torch
+from llvmlite import binding as _llvm
+from llvmlite import ir as _ir
+from numba.core import cgutils as _cgutils
+from numba.extending import intrinsic as _intrinsic
 
 __all__ = ["RowGather", "RowScatter", "new_rows"]
 
@@ -56,8 +63,30 @@ def new_rows(n: int, c: int, like: torch.Tensor) -> torch.Tensor:
     return out
 
 
+_PREFETCH_AHEAD = 16
+_PREFETCH_NAME = "llvm.prefetch.p0" if _llvm.llvm_version_info[0] >= 15 else "llvm.prefetch.p0i8"
+
+
+@_intrinsic
+def _prefetch(typingctx, arr, idx):  # pragma: no cover - compiled
+    """Prefetch (read, keep in all cache levels) the element ``idx`` of a 1-D array."""
+
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = _cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]], wraparound=False)
+        i8p = _ir.IntType(8).as_pointer()
+        i32 = _ir.IntType(32)
+        fnty = _ir.FunctionType(_ir.VoidType(), [i8p, i32, i32, i32])
+        fn = _cgutils.get_or_insert_function(builder.module, fnty, _PREFETCH_NAME)
+        builder.call(fn, [builder.bitcast(ptr, i8p), _ir.Constant(i32, 0), _ir.Constant(i32, 3), _ir.Constant(i32, 1)])
+        return context.get_dummy_value()
+
+    return numba.types.void(arr, idx), codegen
+
+
 @numba.njit(cache=True, nogil=True, boundscheck=False)
-def _gather(src, idx, out):  # pragma: no cover - compiled
+def _gather_plain(src, idx, out):  # pragma: no cover - compiled
     n, c = src.shape
     for i in range(idx.shape[0]):
         j = idx[i]
@@ -67,6 +96,44 @@ def _gather(src, idx, out):  # pragma: no cover - compiled
         else:
             for q in range(c):
                 out[i, q] = 0
+
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def _gather_prefetch(src, idx, out):  # pragma: no cover - compiled
+    n, c = src.shape
+    m = idx.shape[0]
+    flat = src.reshape(-1)
+    line = max(1, 64 // src.itemsize)  # elements per cache line
+    for i in range(m):
+        if i + _PREFETCH_AHEAD < m:
+            ahead = idx[i + _PREFETCH_AHEAD]
+            if ahead < n:
+                for q in range(0, c, line):
+                    _prefetch(flat, ahead * c + q)
+        j = idx[i]
+        if j < n:
+            for q in range(c):
+                out[i, q] = src[j, q]
+        else:
+            for q in range(c):
+                out[i, q] = 0
+
+
+def _pick_gather():
+    """The prefetching gather where it compiles and agrees with the plain one, else the plain one."""
+    src = np.arange(12, dtype=np.float32).reshape(6, 2)
+    idx = np.array([5, 6, 0] * 8, dtype=np.int64)
+    expect = np.empty((24, 2), np.float32)
+    _gather_plain(src, idx, expect)
+    try:
+        got = np.empty_like(expect)
+        _gather_prefetch(src, idx, got)
+    except Exception:  # pragma: no cover - Numba/LLVM without the intrinsic
+        return _gather_plain
+    return _gather_prefetch if np.array_equal(got, expect) else _gather_plain
+
+
+_gather = _pick_gather()
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
