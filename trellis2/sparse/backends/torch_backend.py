@@ -401,8 +401,8 @@ def conv_masked(x: torch.Tensor, w: KernelMatrices, bias: Optional[torch.Tensor]
     a_buf = x.new_empty(plan.max_chunk_elems, ci)
     tile = x.new_empty(plan.max_chunk_rows, co)
     w_buf = w.union_buffer(max(plan.union_sizes))
-    if plan.num_switches > 1 and w.w3.numel() <= _STACK_MAX_ELEMS:
-        w.stack()
+    if plan.num_switches > 1 and w.w3.numel() <= _STACK_MAX_ELEMS and x.dtype not in _HALF_TYPES:
+        w.stack()  # half types keep the transposed operand: CPU half GEMMs are far faster with it
     gather = RowGather(x, plan.gather, a_buf)
     scatter = RowScatter(tile, plan.order, out)
     prev_uid = -1
