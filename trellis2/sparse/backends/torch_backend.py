@@ -9,9 +9,13 @@ pairs. For a block with union offsets ``u`` (|u| = k) one gather builds ``A = [r
 neighbours' features (missing ones read a zero row) and one GEMM ``A @ W[u].reshape(k·Ci, Co)``
 writes the block's outputs — no scatter, no per-offset accumulation (bf16 accumulates in fp32
 inside the GEMM), and the work per row is one long dot product (K = k·Ci ≈ 18·Ci on surfaces)
-instead of V short ones. Blocks are processed in row chunks so ``A`` stays small (``chunk_bytes``);
-for half types on CPU the chunk heights are quantised so oneDNN's per-shape kernel cache does not
-thrash.
+instead of V short ones. Blocks are processed in row chunks so ``A`` stays in L2 (``chunk_bytes``);
+each chunk's GEMM writes a small tile that is scattered straight to its output rows (output
+stationary: no per-offset accumulation, no index_add, no sorted copy of the output). On CPU the
+gather and the scatter are compiled row copies (the gather prefetches ahead and reads a zero row for
+a missing neighbour without a padded copy of the input), the output lives on huge pages, and fp32
+union weights are contiguous slices of one offset-major copy of the weight. For half types on CPU
+the chunk heights are quantised so oneDNN's per-shape kernel cache does not thrash.
 Backward: ``grad_in`` is the same grouped GEMM on ``grad_out`` with the flipped, transposed kernel
 (the map is symmetric, so a voxel's mask is the same for both), ``grad_W[u] += Aᵀ · grad_out[rows]``
 with ``A`` re-gathered (nothing but the input and the weight is saved).
