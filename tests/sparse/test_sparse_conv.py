@@ -20,7 +20,7 @@ from trellis2.sparse import (
     submanifold_conv3d,
     use_backend,
 )
-from trellis2.sparse.backends.torch_backend import TorchBackend, build_masked_plan, neighbor_masks
+from trellis2.sparse.backends.torch_backend import KernelMatrices, TorchBackend, build_masked_plan, neighbor_masks
 
 ALGORITHMS = ["masked", "offset"]
 
@@ -104,13 +104,15 @@ def test_masked_plan_invariants(min_rows, max_rows, quantum):
     for b, (start, end, uid) in enumerate(plan.blocks):
         for r in range(start, end):
             block_of[r] = (b, end, uid)
-    for start, rows, uid, gstart in plan.chunks:
+    assert len(plan.chunk_valid) == len(plan.chunks)
+    for (start, rows, uid, gstart), chunk_valid in zip(plan.chunks, plan.chunk_valid):
         assert rows <= max_rows and (rows % quantum == 0 or rows == max_rows)
         _, end, buid = block_of[start]
         assert buid == uid
         k = plan.union_sizes[uid]
         g = plan.gather[gstart : gstart + rows * k].view(rows, k)
         valid = min(rows, end - start)
+        assert chunk_valid == valid  # the rows scattered to the output
         expect = nmap.table[plan.order[start : start + valid]][:, plan.unions[uid]].long()
         expect[expect < 0] = n
         assert torch.equal(g[:valid], expect)
@@ -359,3 +361,21 @@ def test_builtin_backends_registered():
     assert {"torch", "triton"} <= set(SPARSE_CONV_BACKENDS.names())
     assert SPARSE_CONV_BACKENDS.get("torch") is TorchBackend
     assert SPARSE_CONV_BACKENDS.get("triton") is TritonBackend
+
+
+@pytest.mark.parametrize("grad_in", [False, True])
+def test_stacked_kernel_matrices_give_the_same_unions(grad_in):
+    w = rand((5, 3, 3, 3, 4), 30)
+    strided = KernelMatrices(w, grad_in=grad_in)
+    stacked = KernelMatrices(w, grad_in=grad_in)
+    stacked.stack()
+    for v in range(27):
+        assert torch.equal(stacked.stacked[v], strided.offset(v))
+    buf = stacked.union_buffer(27)
+    for offsets in ([0, 4, 5, 13, 26], [13], list(range(27))):
+        u = torch.tensor(offsets)
+        expect = torch.cat([strided.offset(v) for v in offsets])  # (k·IN, OUT)
+        assert torch.equal(strided.union(u, None), expect)
+        assert torch.equal(stacked.union(u, None, buf), expect)
+    rng = torch.arange(9, 18)
+    assert torch.equal(stacked.union(rng, (9, 18), buf), torch.cat([strided.offset(v) for v in range(9, 18)]))
