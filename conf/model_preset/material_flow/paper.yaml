@@ -1,0 +1,8 @@
+# Sparse material flow at the official size: 1,292,302,880 parameters. in_channels = 32 noisy texture + 32 normalised shape (concat_cond).
+in_channels: 64
+out_channels: 32
+model_channels: 1536
+cond_channels: 1024
+num_blocks: 30
+num_heads: 12
+mlp_ratio: 5.3334

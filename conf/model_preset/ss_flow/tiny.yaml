@@ -1,0 +1,9 @@
+# Dense SS flow at CPU size (about 0.4 M parameters): width 64, 2 blocks, 2 heads of 32.
+resolution: 16
+in_channels: 8
+out_channels: 8
+model_channels: 64
+cond_channels: 1024
+num_blocks: 2
+num_heads: 2
+mlp_ratio: 5.3334
