@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Optional, Sequence
 
 import torch
@@ -102,16 +103,21 @@ class Segments:
         """(B + 1,) int32 cumulative lengths (flash-attn convention)."""
         return torch.tensor(self.offsets(), dtype=torch.int32, device=device)
 
+    @cached_property
+    def _rows(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """CPU (sample index, position in sample) of every packed row; a pure function of ``lengths``."""
+        counts = torch.tensor(self.lengths, dtype=torch.int64)
+        starts = torch.tensor(self.offsets()[:-1], dtype=torch.int64)
+        index = torch.repeat_interleave(torch.arange(self.batch_size), counts)
+        return index, torch.arange(self.total) - starts[index]
+
     def batch_index(self, device: torch.device | str = "cpu") -> torch.Tensor:
         """(N,) int64 sample index of every packed row."""
-        counts = torch.tensor(self.lengths, dtype=torch.int64)
-        return torch.repeat_interleave(torch.arange(self.batch_size), counts).to(device)
+        return self._rows[0].to(device)
 
     def position(self, device: torch.device | str = "cpu") -> torch.Tensor:
         """(N,) int64 position of every packed row inside its sample."""
-        starts = torch.tensor(self.offsets()[:-1], dtype=torch.int64)
-        counts = torch.tensor(self.lengths, dtype=torch.int64)
-        return (torch.arange(self.total) - torch.repeat_interleave(starts, counts)).to(device)
+        return self._rows[1].to(device)
 
 
 def _check_packed(name: str, x: torch.Tensor, seg: Segments) -> None:
