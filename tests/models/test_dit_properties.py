@@ -116,10 +116,11 @@ def test_samples_are_isolated(shape_model):
 def test_global_coordinate_shift_leaves_outputs_unchanged(shape_model):
     x = _sparse_batch([30, 19], 32, seed=6)
     out = shape_model(x, T2, _cond(2)).feats
-    shift = torch.tensor([0, 5, 17, 300], dtype=torch.int32)
+    shift = torch.zeros_like(x.coords)
+    shift[x.layout[1]] = torch.tensor([0, 5, 17, 300], dtype=torch.int32)  # sample 1 only
     moved = shape_model(SparseTensor(x.feats, x.coords + shift), T2, _cond(2)).feats
     diff = (moved - out).abs().max().item()
-    print(f"shift (5,17,300): max |diff| = {diff:.3g}")
+    print(f"sample 1 shifted by (5,17,300): max |diff| = {diff:.3g}")
     assert diff <= 1e-4
     # a non-uniform change of the coordinates does change the output (RoPE is active)
     warped = shape_model(SparseTensor(x.feats, x.coords * torch.tensor([1, 2, 1, 1], dtype=torch.int32)), T2,
