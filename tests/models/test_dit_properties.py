@@ -62,6 +62,14 @@ def test_fresh_models_output_zero():
     assert out.shape == (2, 8, 8, 8, 8) and torch.equal(out, torch.zeros_like(out))
 
 
+def test_dtype_cast_keeps_complex_rope_phases():
+    d = build("ss_flow", preset="tiny", cond_channels=COND, resolution=4)
+    ref = d.rope_phases.clone()
+    d.to(torch.bfloat16)
+    assert d.input_layer.weight.dtype == torch.bfloat16
+    assert d.rope_phases.dtype == torch.complex64 and torch.equal(d.rope_phases, ref)
+
+
 def test_scaled_init_stds():
     m = build("shape_flow", preset="small", cond_channels=64)
     C, L = m.model_channels, m.num_blocks

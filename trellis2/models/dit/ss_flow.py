@@ -9,6 +9,8 @@ integer grid coordinates and is stored as the persistent buffer ``rope_phases`` 
 
 from __future__ import annotations
 
+import warnings
+
 import torch
 
 from trellis2.models.dit.base import FlowDiT
@@ -33,6 +35,17 @@ class SSFlowDiT(FlowDiT):
         self.resolution = resolution
         coords = dense_grid_coords(resolution, device=self.input_layer.weight.device)
         self.register_buffer("rope_phases", rope_phases(coords, self.head_dim), persistent=True)
+
+    def _apply(self, fn, recurse=True):
+        # ``module.to(dtype)`` casts complex buffers too (bf16 would drop the phases' imaginary part):
+        # the phases are a pure function of the grid, so recompute them in complex64 on their device.
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Casting complex values to real")
+            super()._apply(fn, recurse)
+        if self.rope_phases.dtype != torch.complex64:
+            coords = dense_grid_coords(self.resolution, device=self.rope_phases.device)
+            self.rope_phases = rope_phases(coords, self.head_dim)
+        return self
 
     def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         R = self.resolution
