@@ -3,6 +3,7 @@ configs (meta device), and the official forward oracles (tiny configs, fp32) to 
 
 from __future__ import annotations
 
+import functools
 import json
 
 import pytest
@@ -20,6 +21,7 @@ PAPER = {
 }
 
 
+@functools.lru_cache(maxsize=None)  # one meta build per model for the two tests below
 def _meta_paper(name: str) -> torch.nn.Module:
     with torch.device("meta"):
         return build(name, preset="paper")
