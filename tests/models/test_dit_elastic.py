@@ -106,3 +106,19 @@ def test_model_uses_an_attached_controller():
     assert m.last_checkpoint_blocks == m.num_blocks and m.last_num_tokens == 42
     ctrl.observe(m.last_num_tokens, m.last_memory_ratio, peak["peak_bytes"])
     assert peak["peak_bytes"] > 0 and ctrl.steps == 1
+
+
+def test_bf16_autocast_step_with_checkpointing_matches_without():
+    m = _model()
+    x, cond, t = _batch([40, 25]), torch.randn(2, 5, 16), torch.tensor([250.0, 700.0])
+    grads = []
+    for k in (0, m.num_blocks):
+        m.checkpoint_blocks = k
+        m.zero_grad(set_to_none=True)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = m(x, t, cond).feats
+        assert out.dtype == torch.bfloat16
+        out.float().square().mean().backward()
+        grads.append({n: p.grad.clone() for n, p in m.named_parameters()})
+    for n, g in grads[0].items():
+        assert torch.isfinite(g).all() and torch.equal(g, grads[1][n]), n
