@@ -13,6 +13,7 @@ import json
 import os
 import struct
 from pathlib import Path
+from typing import Iterator
 from urllib.parse import unquote
 
 
@@ -26,6 +27,7 @@ __all__ = [
     "InvalidMeshError",
     "check_asset_file",
     "check_mesh_arrays",
+    "referenced_files",
 ]
 
 SUPPORTED_EXTENSIONS = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off")
@@ -58,16 +60,21 @@ def _is_external_uri(uri: str) -> bool:
     return not uri.startswith("data:") and "://" not in uri
 
 
+def _gltf_uris(doc: dict) -> Iterator[tuple[str, int, str]]:
+    """(kind, index, uri) of every buffer and image that lives in a file of its own."""
+    for kind in ("buffers", "images"):
+        for i, entry in enumerate(doc.get(kind, []) or []):
+            uri = entry.get("uri") if isinstance(entry, dict) else None
+            if uri and _is_external_uri(uri):
+                yield kind, i, uri
+
+
 def _check_gltf_json(doc: dict, base: Path, name: str) -> None:
     if not isinstance(doc, dict) or "asset" not in doc:
         raise CorruptAssetError(f"{name}: glTF JSON has no 'asset' object")
-    for kind in ("buffers", "images"):
-        for i, entry in enumerate(doc.get(kind, []) or []):
-            uri = entry.get("uri")
-            if uri and _is_external_uri(uri):
-                target = base / unquote(uri)
-                if not target.is_file():
-                    raise MissingResourceError(f"{name}: {kind[:-1]} {i} references missing file {uri!r}")
+    for kind, i, uri in _gltf_uris(doc):
+        if not (base / unquote(uri)).is_file():
+            raise MissingResourceError(f"{name}: {kind[:-1]} {i} references missing file {uri!r}")
 
 
 def _check_glb(path: Path) -> None:
@@ -125,14 +132,29 @@ def _resolve_map_path(rest: str, base: Path) -> Path | None:
     return None
 
 
-def _check_obj(path: Path) -> list[str]:
+def _obj_text(path: Path) -> str:
     raw = path.read_bytes()
     if b"\x00" in raw[:4096]:
         raise CorruptAssetError(f"{path.name}: binary data in a file named .obj (OBJ is a text format)")
     try:
-        text = raw.decode("utf-8")
+        return raw.decode("utf-8")
     except UnicodeDecodeError:
-        text = raw.decode("latin-1")
+        return raw.decode("latin-1")
+
+
+def _mtl_maps(mtl: Path) -> Iterator[tuple[str, str, Path | None]]:
+    """(statement, argument, resolved file or None) of every texture statement of an MTL file."""
+    for line in mtl.read_text(errors="replace").splitlines():
+        s = line.strip()
+        statement = s.split(maxsplit=1)[0] if s else ""
+        key = statement.lower()
+        if key.startswith("map_") or key in ("bump", "disp", "decal", "norm"):
+            rest = s.split(maxsplit=1)[1] if len(s.split(maxsplit=1)) > 1 else ""
+            yield statement, rest, _resolve_map_path(rest, mtl.parent)
+
+
+def _check_obj(path: Path) -> list[str]:
+    text = _obj_text(path)
     has_v = has_f = False
     mtllibs = []
     for line in text.splitlines():
@@ -153,15 +175,10 @@ def _check_obj(path: Path) -> list[str]:
             # geometry-only exports often keep a dangling mtllib line; the mesh is still usable
             warnings.append(f"{MISSING_MATERIAL_LIBRARY} {lib!r} not found; loaded without materials")
             continue
-        for line in mtl.read_text(errors="replace").splitlines():
-            s = line.strip()
-            statement = s.split(maxsplit=1)[0] if s else ""
-            key = statement.lower()
-            if key.startswith("map_") or key in ("bump", "disp", "decal", "norm"):
-                rest = s.split(maxsplit=1)[1] if len(s.split(maxsplit=1)) > 1 else ""
-                if _resolve_map_path(rest, mtl.parent) is None:
-                    raise MissingResourceError(
-                        f"{path.name}: texture {rest!r} referenced by {lib} ({statement}) not found")
+        for statement, rest, found in _mtl_maps(mtl):
+            if found is None:
+                raise MissingResourceError(
+                    f"{path.name}: texture {rest!r} referenced by {lib} ({statement}) not found")
     return warnings
 
 
@@ -201,6 +218,60 @@ _CHECKERS = {
     ".stl": _check_stl,
     ".off": _check_off,
 }
+
+
+def _glb_json(path: Path) -> dict | None:
+    """The JSON chunk of a GLB, read from its header alone; None when the container is malformed."""
+    with open(path, "rb") as f:
+        head = f.read(20)
+        if len(head) < 20 or head[:4] != b"glTF":
+            return None
+        chunk_len, chunk_type = struct.unpack_from("<I4s", head, 12)
+        if chunk_type != b"JSON":
+            return None
+        try:
+            return json.loads(f.read(chunk_len).decode("utf-8").rstrip(" \x00"))
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            return None
+
+
+def referenced_files(path: str | os.PathLike) -> list[Path]:
+    """The existing files an asset file references, in reference order without repeats: glTF/GLB
+    buffers and images with external URIs, an OBJ's material libraries and their texture maps.
+
+    Missing references are left out (:func:`check_asset_file` reports them); a container too malformed
+    to list its references gives ``[]`` (the check reports that as well). Raises ``OSError`` when the
+    asset or a material library cannot be read."""
+    p = Path(path)
+    ext = p.suffix.lower()
+    found: list[Path] = []
+    if ext in (".gltf", ".glb"):
+        if ext == ".gltf":
+            try:
+                doc = json.loads(p.read_text(encoding="utf-8"))
+            except (UnicodeDecodeError, json.JSONDecodeError):
+                doc = None
+        else:
+            doc = _glb_json(p)
+        if isinstance(doc, dict):
+            found = [p.parent / unquote(uri) for _, _, uri in _gltf_uris(doc)]
+    elif ext == ".obj":
+        try:
+            text = _obj_text(p)
+        except CorruptAssetError:
+            return []
+        for line in text.splitlines():
+            s = line.lstrip()
+            if s.startswith("mtllib"):
+                mtl = p.parent / s[len("mtllib"):].strip()
+                if mtl.is_file():
+                    found.append(mtl)
+                    found += [f for _, _, f in _mtl_maps(mtl) if f is not None]
+    unique: list[Path] = []
+    for f in found:
+        if f.is_file() and f not in unique:
+            unique.append(f)
+    return unique
 
 
 def check_asset_file(path: str | os.PathLike) -> list[str]:

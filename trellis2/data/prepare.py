@@ -5,18 +5,23 @@
 
 Inputs are folders (searched recursively for glb/gltf/obj/ply/stl/off), globs, single files, or CSV files
 with a ``path`` column (relative to the CSV) and optional ``score`` (a user quality score kept in the
-manifest) and ``split`` columns. Each asset becomes one sample keyed by the sha256 of its file; identical
-files are processed once. Settings come from :class:`PrepareConfig` defaults, then ``--config`` YAML,
+manifest) and ``split`` columns. Each asset becomes one sample keyed by the sha256 of its file and of
+every file it references (:func:`trellis2.data.shards.asset_key`); identical assets are processed once.
+Splits come from the key (``val_fraction``); a dataset of at least 2 samples keeps at least one
+validation asset. Settings come from :class:`PrepareConfig` defaults, then ``--config`` YAML,
 then ``key=value`` overrides; the resolved config is saved as ``prepare_config.yaml`` in the output.
 
 The run is resumable: committed samples and recorded failures are skipped (``retry_failed=true`` retries
 failures), and a run killed at any point is completed by running the same command again, with no
-duplicates (see :mod:`trellis2.data.shards`). One bad asset never stops the run: its stage and reason go
-to ``failures.jsonl``; ``summary.json`` has the counts and per-stage timings.
+duplicates (see :mod:`trellis2.data.shards`). Ctrl-C (SIGINT) or SIGTERM stops it within the asset being
+processed, commits the finished samples and exits with status 130. One bad asset never stops the run:
+its stage (``hash`` for a file that cannot be read) and reason go to ``failures.jsonl``;
+``summary.json`` has the counts and per-stage timings.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import glob
 import json
@@ -34,7 +39,8 @@ from typing import Any, Callable, Iterator, Optional, Sequence
 
 from .checks import SUPPORTED_EXTENSIONS
 from .stages import StageFailure, StageUnavailableError, check_stage_apis
-from .shards import FailureLog, ShardWriter, atomic_write_text, scan_shards, sha256_file, split_for_key, write_manifest
+from .shards import (FailureLog, ShardWriter, asset_key, atomic_write_text, scan_shards, split_for_key, split_score,
+                     write_manifest)
 
 __all__ = ["PrepareConfig", "AssetTask", "discover_inputs", "prepare", "load_config", "main"]
 
@@ -112,8 +118,11 @@ class AssetTask:
 
 
 def _expand_folder(folder: Path, recursive: bool) -> list[Path]:
+    """Asset files of a folder; a dangling link with an asset's name is kept (it becomes a failure with
+    its reason instead of vanishing from the run)."""
     pattern = "**/*" if recursive else "*"
-    return sorted(p for p in folder.glob(pattern) if p.is_file() and p.suffix.lower() in SUPPORTED_EXTENSIONS)
+    return sorted(p for p in folder.glob(pattern)
+                  if (p.is_file() or (p.is_symlink() and not p.exists())) and p.suffix.lower() in SUPPORTED_EXTENSIONS)
 
 
 def _read_csv(path: Path) -> list[dict]:
@@ -167,10 +176,13 @@ def discover_inputs(inputs: Sequence[str], recursive: bool = True) -> list[dict]
 # worker side
 
 
+# a pool worker process builds its sample builder once, in its initialiser; the in-process mode
+# (workers <= 1) passes its builder explicitly and leaves this unset
 _WORKER_BUILDER: Optional[Callable[[AssetTask], tuple[dict, dict]]] = None
 
 
 def _init_worker(config: dict, threads: int) -> None:
+    """Initialiser of a pool worker process (never called in the caller's process)."""
     global _WORKER_BUILDER
     os.environ["OMP_NUM_THREADS"] = str(threads)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and shuts the pool down
@@ -182,11 +194,12 @@ def _init_worker(config: dict, threads: int) -> None:
     _WORKER_BUILDER = OVoxelSampleBuilder(PrepareConfig(**config))
 
 
-def _run_task(task: AssetTask) -> dict:
-    """Process one asset in a worker; never raises (failures come back as data)."""
+def _run_task(task: AssetTask, builder: Optional[Callable[[AssetTask], tuple[dict, dict]]] = None) -> dict:
+    """Process one asset; never raises an ``Exception`` (failures come back as data). A
+    ``KeyboardInterrupt`` propagates, so Ctrl-C stops an in-process run."""
     t0 = time.perf_counter()
     try:
-        members, record = _WORKER_BUILDER(task)
+        members, record = (builder or _WORKER_BUILDER)(task)
         return {"ok": True, "task": task, "members": members, "record": record}
     except StageFailure as exc:
         return {"ok": False, "task": task, "stage": exc.stage, "error_type": type(exc.error).__name__,
@@ -196,23 +209,59 @@ def _run_task(task: AssetTask) -> dict:
                 "reason": str(exc) or repr(exc), "seconds": time.perf_counter() - t0}
 
 
+@contextlib.contextmanager
+def _thread_limit(threads: int) -> Iterator[None]:
+    """torch intra-op threads and ``OMP_NUM_THREADS`` set to ``threads`` for the block, then restored:
+    an in-process run must not leave its worker setting in the caller (e.g. a trainer)."""
+    import torch
+
+    previous_threads = torch.get_num_threads()
+    previous_env = os.environ.get("OMP_NUM_THREADS")
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous_threads)
+        if previous_env is None:
+            os.environ.pop("OMP_NUM_THREADS", None)
+        else:
+            os.environ["OMP_NUM_THREADS"] = previous_env
+
+
 # --------------------------------------------------------------------------------------------------
 # driver
 
 
-def _hash_all(paths: list[Path], progress: bool) -> list[str]:
+def _key_or_error(path: Path) -> tuple[Optional[str], Optional[BaseException]]:
+    try:
+        return asset_key(path), None
+    except Exception as exc:  # noqa: BLE001 - an unreadable asset is one asset's failure
+        return None, exc
+
+
+def _hash_all(paths: list[Path], progress: bool) -> list[tuple[Optional[str], Optional[BaseException]]]:
+    """``(key, None)`` or ``(None, error)`` per path."""
     from tqdm.auto import tqdm
 
     with ThreadPoolExecutor(max_workers=4) as ex:  # hashing is I/O bound and releases the GIL
-        return list(tqdm(ex.map(sha256_file, paths), total=len(paths), desc="hashing", disable=not progress))
+        return list(tqdm(ex.map(_key_or_error, paths), total=len(paths), desc="hashing", disable=not progress))
+
+
+HASH_STAGE = "hash"  # failures of this stage have no key; they are re-examined by every run
 
 
 def _results(cfg: PrepareConfig, tasks: list[AssetTask]) -> Iterator[dict]:
+    """Results of the tasks, in process (``workers <= 1``: Ctrl-C interrupts the asset being processed,
+    signal handlers are untouched and the thread setting is restored afterwards) or in a spawn pool."""
     config = asdict(cfg)
     if cfg.workers <= 1:
-        _init_worker(config, cfg.threads_per_worker)
-        for t in tasks:
-            yield _run_task(t)
+        from .stages import OVoxelSampleBuilder
+
+        with _thread_limit(cfg.threads_per_worker):
+            builder = OVoxelSampleBuilder(PrepareConfig(**config))
+            for t in tasks:
+                yield _run_task(t, builder)
         return
     # spawn: workers must not inherit the parent's torch/OpenMP thread state
     ctx = mp.get_context("spawn")
@@ -244,10 +293,21 @@ def prepare(cfg: PrepareConfig) -> dict:
     if cfg.retry_failed and failed:
         failed = {}
         failures.rewrite([])
+    stale = [k for k, r in failed.items() if r.get("stage") == HASH_STAGE]
+    if stale:  # files that could not be read last time are hashed again now
+        failed = {k: r for k, r in failed.items() if r.get("stage") != HASH_STAGE}
+        failures.rewrite(failed.values())
 
     tasks, seen, duplicates = [], {}, []
-    skipped_done = skipped_failed = 0
-    for row, key in zip(found, keys):
+    skipped_done = skipped_failed = n_fail = 0
+    hashed_split: set[int] = set()   # indices of tasks whose split came from the key
+    for row, (key, error) in zip(found, keys):
+        if error is not None:
+            failures.append({"key": None, "source": str(row["path"]), "stage": HASH_STAGE,
+                             "error_type": type(error).__name__, "reason": str(error) or repr(error)})
+            log.warning("failed %s at %s: %s: %s", row["path"], HASH_STAGE, type(error).__name__, error)
+            n_fail += 1
+            continue
         if key in seen:
             duplicates.append({"path": str(row["path"]), "same_as": seen[key]})
             continue
@@ -258,8 +318,11 @@ def prepare(cfg: PrepareConfig) -> dict:
         if key in failed:
             skipped_failed += 1
             continue
+        if not row["split"]:
+            hashed_split.add(len(tasks))
         split = row["split"] or split_for_key(key, cfg.val_fraction)
         tasks.append(AssetTask(str(row["path"]), key, split, row["score"], cfg.seed))
+    _keep_one_validation_asset(cfg, tasks, hashed_split, [scan.records[k] for k in seen if k in scan.records])
 
     # SIGTERM (a scheduler's stop) commits the shards written so far, like Ctrl-C; SIGKILL is covered by
     # the resume scan
@@ -268,11 +331,12 @@ def prepare(cfg: PrepareConfig) -> dict:
         previous_term = signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
     writers: dict[str, ShardWriter] = {}
     stage_seconds: dict[str, float] = {}
-    n_ok = n_fail = 0
+    n_ok = 0
     interrupted = False
     bar = tqdm(total=len(tasks), desc="prepare", disable=not cfg.progress)
+    results = _results(cfg, tasks)
     try:
-        for res in _results(cfg, tasks):
+        for res in results:
             task = res["task"]
             if res["ok"]:
                 w = writers.get(task.split)
@@ -295,6 +359,7 @@ def prepare(cfg: PrepareConfig) -> dict:
         interrupted = True
         log.warning("interrupted: committing the shards written so far; rerun to continue")
     finally:
+        results.close()  # restores the thread setting / shuts the pool down now, not at garbage collection
         bar.close()
         for w in writers.values():
             w.close()
@@ -304,6 +369,10 @@ def prepare(cfg: PrepareConfig) -> dict:
     final = scan_shards(out)
     rows = write_manifest(out, final.records.values())
     all_failures = failures.load()
+    splits_done = {r["split"] for r in rows}
+    if cfg.val_fraction > 0 and len(rows) >= 2 and "val" not in splits_done and not interrupted:
+        log.warning("NO VALIDATION SPLIT: %d samples, none in 'val' (val_fraction=%s); give splits in a CSV "
+                    "input or raise val_fraction", len(rows), cfg.val_fraction)
     summary = {
         "inputs": len(found),
         "duplicates": duplicates,
@@ -324,6 +393,27 @@ def prepare(cfg: PrepareConfig) -> dict:
     }
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
     return summary
+
+
+def _keep_one_validation_asset(cfg: PrepareConfig, tasks: list[AssetTask], hashed_split: set[int],
+                               committed: list[dict]) -> None:
+    """With ``val_fraction > 0`` and at least 2 samples, a dataset where the per-key rule put nothing in
+    ``val`` (e.g. 15 assets at the default 0.01) gets one validation asset: the pending asset with the
+    smallest :func:`split_score` whose split was not given by a CSV. Deterministic for a given input set,
+    so a resumed run picks the same asset."""
+    if cfg.val_fraction <= 0 or len(tasks) + len(committed) < 2:
+        return
+    if any(t.split == "val" for t in tasks) or any(r.get("split") == "val" for r in committed):
+        return
+    candidates = [tasks[i] for i in sorted(hashed_split)]
+    if not candidates:
+        log.warning("NO VALIDATION SPLIT: no pending asset can be moved to 'val' (splits given by the input "
+                    "CSV, or every sample already committed as 'train')")
+        return
+    pick = min(candidates, key=lambda t: split_score(t.key))
+    pick.split = "val"
+    log.warning("val_fraction=%s puts none of %d assets in 'val'; keeping one validation asset: %s",
+                cfg.val_fraction, len(tasks) + len(committed), pick.path)
 
 
 def _raise_keyboard_interrupt(signum, frame):
@@ -383,6 +473,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except StageUnavailableError as exc:
         print(f"prepare: {exc}", file=sys.stderr)
         return 3
+    except KeyboardInterrupt:  # before any asset was processed (discovery, hashing): nothing to commit
+        print("prepare: interrupted before processing started; rerun to continue", file=sys.stderr)
+        return 130
     _print_summary(summary, cfg.output)
     return 130 if summary["interrupted"] else 0
 

@@ -27,10 +27,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Mapping
 
+from .checks import referenced_files
+
 __all__ = [
     "KEY_PATTERN",
     "SHARD_PATTERN",
     "sha256_file",
+    "asset_key",
+    "split_score",
     "split_for_key",
     "ShardWriter",
     "ShardScan",
@@ -59,13 +63,34 @@ def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
+def asset_key(path: str | os.PathLike) -> str:
+    """The sample key of an asset: the sha256 of its file, combined with the name and sha256 of every
+    file it references (a ``.gltf``'s buffers and images, an OBJ's MTL and textures; see
+    :func:`trellis2.data.checks.referenced_files`), so assets that share a file but not their resources
+    are different samples. A file without references keeps its plain file hash."""
+    path = Path(path)
+    refs = referenced_files(path)
+    main = sha256_file(path)
+    if not refs:
+        return main
+    h = hashlib.sha256(("asset:" + main).encode())
+    for ref in refs:
+        rel = os.path.relpath(ref, path.parent).replace(os.sep, "/")
+        h.update(f"\0{rel}\0{sha256_file(ref)}".encode())
+    return h.hexdigest()
+
+
+def split_score(key: str) -> float:
+    """The key's uniform number in [0, 1) behind :func:`split_for_key` (smallest = first to be val)."""
+    digest = hashlib.sha256(("split:" + key).encode()).digest()
+    return int.from_bytes(digest[:8], "big") / 2.0**64
+
+
 def split_for_key(key: str, val_fraction: float) -> str:
     """Stable train/val assignment from the key alone (independent of run order and of other assets)."""
     if not 0.0 <= val_fraction <= 1.0:
         raise ValueError(f"val_fraction must be in [0, 1], got {val_fraction}")
-    digest = hashlib.sha256(("split:" + key).encode()).digest()
-    u = int.from_bytes(digest[:8], "big") / 2.0**64
-    return "val" if u < val_fraction else "train"
+    return "val" if split_score(key) < val_fraction else "train"
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
