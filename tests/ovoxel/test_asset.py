@@ -36,7 +36,7 @@ def test_normalisation_is_the_official_float32_one():
     ext = (v32.max(0) - v32.min(0)).max()
     assert np.array_equal(center, (v32.min(0) + v32.max(0)) / np.float32(2))
     assert scale == (np.float32(1) / ext) * np.float32(0.99999)
-    assert np.array_equal(out, (v32 - center) * scale)
+    assert np.array_equal(out, (v32 - center.astype(np.float32)) * scale)
 
 
 def _write(tmp_path, name, text):

@@ -33,11 +33,21 @@ def _flag_closure_holds(ov) -> bool:
 
 
 @pytest.mark.slow
+def _reference_input(path):
+    """The mesh the reference figures were made from: the file's scene with its node transforms. For a
+    skinned glTF (Silver) that differs from ``load_asset``, which poses skinned meshes by their joints."""
+    if path.suffix.lower() not in (".glb", ".gltf") or "skins" not in path.read_bytes()[:1 << 16].decode("latin-1"):
+        asset = load_asset(path, z_up=False)
+        return asset.vertices, asset.faces
+    mesh = trimesh.load(path, process=False, force="mesh")
+    return normalize_vertices(np.asarray(mesh.vertices))[0], np.asarray(mesh.faces)
+
+
 def test_voxel_counts_match_the_official_converter(mesh_files):
     for name, (n64, n256) in OFFICIAL_COUNTS.items():
-        asset = load_asset(mesh_files[name], z_up=False)
+        vertices, faces = _reference_input(mesh_files[name])
         for res, expected in ((64, n64), (256, n256)):
-            ov = mesh_to_ovoxel(asset.vertices, asset.faces, res)
+            ov = mesh_to_ovoxel(vertices, faces, res)
             assert ov.num_voxels == expected, f"{name} @{res}: {ov.num_voxels} voxels, official {expected}"
             dv = ov.dual_vertices
             assert float(dv.min()) >= 0.0 and float(dv.max()) <= 1.0

@@ -146,3 +146,13 @@ def test_malformed_ovoxels_raise_instead_of_crashing(sphere_ov):
         ovoxel_to_mesh(outside)
     with pytest.raises(FaceIndexError):
         orient_faces(torch.zeros(3, 3), torch.tensor([[0, 1, 5]]))
+
+
+@pytest.mark.parametrize("train", [False, True])
+@pytest.mark.parametrize("oriented", [False, True])
+def test_empty_ovoxel_gives_an_empty_mesh(train, oriented):
+    empty = OVoxel(16, torch.zeros((0, 3), dtype=torch.int32), torch.zeros((0, 3)), torch.zeros((0, 3), dtype=torch.bool),
+                   split_weights=torch.ones(0) if train else None)
+    v, f = ovoxel_to_mesh(empty, train=train, oriented=oriented)
+    assert v.shape == (0, 3) and f.shape == (0, 3) and f.dtype == torch.int64 and v.dtype == torch.float32
+    assert quad_indices(empty).shape == (0, 4)

@@ -10,7 +10,14 @@ imported through Blender). :func:`z_up_to_y_up` is its inverse, used by the GLB 
 have no defined up axis and keep their axes unless asked otherwise.
 
 Normalisation is the official one, in float32: bounding-box centre to the origin, then scale by
-``0.99999 / longest extent`` so the asset fits in ``[-0.5, 0.5]³``. Vertex positions are welded per part
+``0.99999 / longest extent`` so the asset fits in ``[-0.5, 0.5]³``. Far from the origin (coordinates
+beyond 256 extents, e.g. a part exported in world units at 1e5–1e7) float32 cannot hold the mesh's
+detail, so there the bounding-box centre is taken out in float64 before the float32 rounding (welding
+included); near the origin nothing changes, bit for bit.
+
+Skinned glTF meshes follow the specification: the node transform of a skinned mesh is ignored and each
+vertex is placed by its joints (linear blend skinning with ``JOINTS_n``/``WEIGHTS_n``, joint world
+matrices times inverse bind matrices, in the file's rest pose; animations are not played). Vertex positions are welded per part
 (identical positions merged, as the official Blender import does), while UVs, vertex colours and shading
 normals are kept per face corner so texture seams and creases survive the welding.
 """
@@ -71,7 +78,7 @@ class Asset:
     ``face_colors`` (F, 3, 4) uint8 vertex colours per corner or None; ``corner_normals`` (F, 3, 3)
     float32 unit shading normals per corner (the file's, or angle-weighted smooth ones when the file has
     none) or None. ``converted_from_y_up`` tells whether the file's Y-up was turned into Z-up;
-    ``center``/``scale`` undo the normalisation in that (converted) frame:
+    ``center`` (float64) / ``scale`` undo the normalisation in that (converted) frame:
     ``unnormalised = vertices / scale + center``.
     """
 
@@ -83,7 +90,7 @@ class Asset:
     face_colors: Optional[np.ndarray] = None
     corner_normals: Optional[np.ndarray] = None
     converted_from_y_up: bool = False
-    center: np.ndarray = field(default_factory=lambda: np.zeros(3, dtype=np.float32))
+    center: np.ndarray = field(default_factory=lambda: np.zeros(3))
     scale: float = 1.0
     source: str = ""
 
@@ -92,10 +99,35 @@ class Asset:
         return int(self.faces.shape[0])
 
 
+# |coordinate| / longest extent above which float32 rounding of raw coordinates loses more than 2^-16
+# of the extent (1/64 voxel at 1024³): such meshes are centred in float64 first
+FLOAT32_SAFE_REACH = 256.0
+
+
+def far_offset(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The float64 shift taken out of a mesh with bounding box ``[lo, hi]`` before any float32 rounding:
+    zero near the origin (so the official float32 rounding is kept bit for bit), the bounding-box centre
+    when the coordinates reach beyond :data:`FLOAT32_SAFE_REACH` extents."""
+    lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+    extent = float((hi - lo).max())
+    reach = float(np.maximum(np.abs(lo), np.abs(hi)).max())
+    if np.isfinite(reach) and extent > 0 and reach > FLOAT32_SAFE_REACH * extent:
+        return (lo + hi) / 2.0
+    return np.zeros(3)
+
+
 def normalize_vertices(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.float32]:
     """The official normalisation in float32: ``(v − (min+max)/2) · 0.99999/max(max−min)``, rounded
-    exactly as the official (torch float32) code rounds it, so voxel sets match bit for bit."""
-    v = np.asarray(vertices).astype(np.float32)
+    exactly as the official (torch float32) code rounds it, so voxel sets match bit for bit.
+
+    Returns ``(normalised float32 (V, 3), centre float64 (3,), scale float32)`` with
+    ``vertices ≈ normalised / scale + centre``. Far from the origin (:func:`far_offset`) the centre is
+    subtracted in float64 first, so a mesh keeps its detail wherever it lies."""
+    v64 = np.asarray(vertices, dtype=np.float64)
+    if v64.ndim != 2 or v64.shape[0] == 0:
+        raise EmptyMeshError(f"mesh has no vertices (shape {v64.shape})")
+    shift = far_offset(v64.min(axis=0), v64.max(axis=0))
+    v = (v64 - shift).astype(np.float32) if shift.any() else np.asarray(vertices).astype(np.float32)
     lo, hi = v.min(axis=0), v.max(axis=0)
     center = (lo + hi) / np.float32(2)
     extent = (hi - lo).max()
@@ -103,7 +135,7 @@ def normalize_vertices(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np
         raise EmptyMeshError("mesh has zero extent (all vertices coincide)")
     # torch evaluates ``0.99999 / tensor`` as ``reciprocal(tensor) * 0.99999``; round the same way
     scale = (np.float32(1.0) / extent) * np.float32(0.99999)
-    return (v - center) * scale, center, scale
+    return (v - center) * scale, shift + center.astype(np.float64), scale
 
 
 def y_up_to_z_up(points):
@@ -140,6 +172,218 @@ def _read_gltf_json(path: Path) -> Optional[dict]:
             return json.loads(fh.read(length).decode("utf-8"))
     except (OSError, ValueError, UnicodeDecodeError):
         return None
+
+
+_GL_COMPONENTS = {5120: "<i1", 5121: "<u1", 5122: "<i2", 5123: "<u2", 5125: "<u4", 5126: "<f4"}
+_GL_COMPONENT_COUNT = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
+
+
+def _gltf_buffers(path: Path, doc: dict) -> list[bytes]:
+    """The bytes of every glTF buffer: the GLB's BIN chunk, data URIs and files next to the asset."""
+    import base64
+    from urllib.parse import unquote
+
+    bin_chunk = b""
+    if path.suffix.lower() == ".glb":
+        data = path.read_bytes()
+        offset = 12
+        while offset + 8 <= len(data):
+            length, ctype = struct.unpack_from("<I4s", data, offset)
+            if ctype == b"BIN\x00":
+                bin_chunk = data[offset + 8: offset + 8 + length]
+                break
+            offset += 8 + length
+    out = []
+    for i, buf in enumerate(doc.get("buffers", [])):
+        uri = buf.get("uri")
+        if uri is None:
+            out.append(bin_chunk)
+        elif uri.startswith("data:"):
+            out.append(base64.b64decode(uri.split(",", 1)[1]))
+        else:
+            target = path.parent / unquote(uri)
+            if not target.is_file():
+                raise AssetLoadError(f"{path}: buffer {i} references missing file {uri!r}")
+            out.append(target.read_bytes())
+    return out
+
+
+def _gltf_accessor(doc: dict, buffers: list[bytes], index: int, path: Path) -> np.ndarray:
+    """Accessor ``index`` as a (count, components) array (normalised integers mapped to [0, 1] / [-1, 1])."""
+    acc = doc["accessors"][index]
+    if "sparse" in acc:
+        raise AssetLoadError(f"{path}: sparse accessor {index} in a skinned mesh is not supported")
+    dtype = np.dtype(_GL_COMPONENTS[acc["componentType"]])
+    width = _GL_COMPONENT_COUNT[acc["type"]]
+    count = int(acc["count"])
+    if "bufferView" not in acc:
+        return np.zeros((count, width), dtype)
+    view = doc["bufferViews"][acc["bufferView"]]
+    data = buffers[view["buffer"]]
+    start = int(view.get("byteOffset", 0)) + int(acc.get("byteOffset", 0))
+    stride = int(view.get("byteStride") or width * dtype.itemsize)
+    end = start + (count - 1) * stride + width * dtype.itemsize if count else start
+    if end > len(data) or end > int(view.get("byteOffset", 0)) + int(view["byteLength"]):
+        raise AssetLoadError(f"{path}: accessor {index} runs past the end of its buffer view")
+    arr = np.ndarray((count, width), dtype, buffer=data, offset=start, strides=(stride, dtype.itemsize)).copy()
+    if acc.get("normalized") and dtype.kind in "iu":
+        arr = np.maximum(arr / float(np.iinfo(dtype).max), -1.0)
+    return arr
+
+
+def _quaternion_matrix(q) -> np.ndarray:
+    x, y, z, w = (float(c) for c in q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def _node_matrix(node: dict) -> np.ndarray:
+    """A glTF node's local matrix: ``matrix`` (column-major) or ``T · R · S``."""
+    if "matrix" in node:
+        return np.asarray(node["matrix"], np.float64).reshape(4, 4).T
+    m = np.eye(4)
+    m[:3, :3] = _quaternion_matrix(node.get("rotation", [0, 0, 0, 1])) * np.asarray(node.get("scale", [1, 1, 1]), np.float64)
+    m[:3, 3] = node.get("translation", [0, 0, 0])
+    return m
+
+
+def _world_matrices(doc: dict, roots: list[int]) -> dict[int, np.ndarray]:
+    """World matrix of every node reachable from ``roots`` (the rest pose: node transforms as stored)."""
+    nodes = doc.get("nodes", [])
+    world: dict[int, np.ndarray] = {}
+    stack = [(r, np.eye(4)) for r in roots]
+    while stack:
+        i, parent = stack.pop()
+        if i in world:
+            continue
+        world[i] = parent @ _node_matrix(nodes[i])
+        stack.extend((c, world[i]) for c in nodes[i].get("children", []))
+    return world
+
+
+def _skin_vertices(doc, buffers, prim: dict, joint_mats: np.ndarray, path: Path) -> tuple[np.ndarray, Optional[np.ndarray]]:
+    """Linear blend skinning of one primitive: (positions, normals or None), float32."""
+    attrs = prim["attributes"]
+    pos = _gltf_accessor(doc, buffers, attrs["POSITION"], path).astype(np.float64)
+    sets = sorted(k[len("JOINTS_"):] for k in attrs if k.startswith("JOINTS_") and f"WEIGHTS_{k[7:]}" in attrs)
+    blend = np.zeros((pos.shape[0], 4, 4))
+    total = np.zeros(pos.shape[0])
+    for s in sets:
+        joints = _gltf_accessor(doc, buffers, attrs[f"JOINTS_{s}"], path).astype(np.int64)
+        weights = _gltf_accessor(doc, buffers, attrs[f"WEIGHTS_{s}"], path).astype(np.float64)
+        if joints.shape != weights.shape or joints.shape[0] != pos.shape[0]:
+            raise AssetLoadError(f"{path}: JOINTS_{s}/WEIGHTS_{s} do not match the primitive's vertices")
+        used = weights != 0
+        if (used & ((joints < 0) | (joints >= len(joint_mats)))).any():
+            raise AssetLoadError(f"{path}: JOINTS_{s} names joints outside the skin's {len(joint_mats)} joints")
+        blend += np.einsum("vk,vkij->vij", weights, joint_mats[np.clip(joints, 0, len(joint_mats) - 1)])
+        total += weights.sum(axis=1)
+    if not sets:
+        if not np.allclose(joint_mats, joint_mats[:1], rtol=1e-6, atol=1e-9):
+            raise AssetLoadError(f"{path}: a skinned primitive has no JOINTS_0/WEIGHTS_0 and its joints disagree")
+        blend[:] = joint_mats[0]
+        total[:] = 1.0
+    ok = total > 0
+    blend[ok] /= total[ok, None, None]
+    blend[~ok] = np.eye(4)  # unweighted vertices stay where the file put them
+    out = np.einsum("vij,vj->vi", blend[:, :3, :3], pos) + blend[:, :3, 3]
+    normals = None
+    if "NORMAL" in attrs:
+        n = _gltf_accessor(doc, buffers, attrs["NORMAL"], path).astype(np.float64)
+        n = np.einsum("vji,vj->vi", np.linalg.pinv(blend[:, :3, :3]), n)   # inverse transpose
+        length = np.linalg.norm(n, axis=1, keepdims=True)
+        normals = (n / np.where(length > 0, length, 1.0)).astype(np.float32)
+    return out.astype(np.float32), normals
+
+
+def _apply_skins(path: Path, doc: dict) -> Optional[dict]:
+    """A copy of the glTF document whose skinned meshes are posed by their joints and placed at the scene
+    root without their node's transform (glTF 2.0 §5.25: the transform of a skinned mesh's node is
+    ignored); None when the loaded scene has no skinned mesh."""
+    import base64
+    import copy
+
+    nodes = doc.get("nodes", [])
+    scenes = doc.get("scenes", [])
+    if not doc.get("skins") or not scenes:
+        return None
+    scene = int(doc.get("scene", 0))
+    world = _world_matrices(doc, list(scenes[scene].get("nodes", [])))
+    skinned = [i for i in sorted(world) if "skin" in nodes[i] and "mesh" in nodes[i]]
+    if not skinned:
+        return None
+    doc = copy.deepcopy(doc)
+    buffers = _gltf_buffers(path, doc)
+    blob = bytearray()
+    new_buffer = len(doc.get("buffers", []))
+
+    def add_accessor(arr: np.ndarray, kind: str) -> int:
+        blob.extend(b"\0" * ((-len(blob)) % 4))
+        doc.setdefault("bufferViews", []).append({"buffer": new_buffer, "byteOffset": len(blob),
+                                                  "byteLength": arr.nbytes})
+        blob.extend(np.ascontiguousarray(arr, "<f4").tobytes())
+        acc = {"bufferView": len(doc["bufferViews"]) - 1, "componentType": 5126, "count": len(arr), "type": kind}
+        if kind == "VEC3" and len(arr):
+            acc.update(min=arr.min(axis=0).tolist(), max=arr.max(axis=0).tolist())
+        doc["accessors"].append(acc)
+        return len(doc["accessors"]) - 1
+
+    for i in skinned:
+        node = doc["nodes"][i]
+        skin = doc["skins"][node["skin"]]
+        joints = skin.get("joints", [])
+        if not joints:
+            raise AssetLoadError(f"{path}: skin {node['skin']} has no joints")
+        if "inverseBindMatrices" in skin:
+            ibm = _gltf_accessor(doc, buffers, skin["inverseBindMatrices"], path).astype(np.float64)
+            ibm = ibm.reshape(-1, 4, 4).transpose(0, 2, 1)   # column-major
+        else:
+            ibm = np.broadcast_to(np.eye(4), (len(joints), 4, 4))
+        if len(ibm) < len(joints):
+            raise AssetLoadError(f"{path}: skin {node['skin']} has {len(ibm)} inverse bind matrices for "
+                                 f"{len(joints)} joints")
+        joint_world = [world.get(j) if j in world else _world_matrices(doc, [j])[j] for j in joints]
+        joint_mats = np.stack([w @ ibm[k] for k, w in enumerate(joint_world)])
+        mesh = copy.deepcopy(doc["meshes"][node["mesh"]])
+        mesh.pop("weights", None)
+        for prim in mesh.get("primitives", []):
+            if "POSITION" not in prim.get("attributes", {}):
+                continue
+            positions, normals = _skin_vertices(doc, buffers, prim, joint_mats, path)
+            attrs = prim["attributes"]
+            attrs["POSITION"] = add_accessor(positions, "VEC3")
+            if normals is not None:
+                attrs["NORMAL"] = add_accessor(normals, "VEC3")
+            attrs.pop("TANGENT", None)
+            prim.pop("targets", None)
+        doc["meshes"].append(mesh)
+        doc["nodes"].append({"name": node.get("name", f"skinned_{i}"), "mesh": len(doc["meshes"]) - 1})
+        doc["scenes"][scene].setdefault("nodes", []).append(len(doc["nodes"]) - 1)
+        node.pop("mesh")
+        node.pop("skin")
+    for i, buf in enumerate(doc.get("buffers", [])):
+        if buf.get("uri") is None:   # the GLB's BIN chunk travels as a data URI in the rewritten JSON
+            buf["uri"] = "data:application/octet-stream;base64," + base64.b64encode(buffers[i]).decode()
+    doc.setdefault("buffers", []).append({"byteLength": len(blob),
+                                          "uri": "data:application/octet-stream;base64," + base64.b64encode(bytes(blob)).decode()})
+    return doc
+
+
+def _load_trimesh(path: Path, suffix: str):
+    """trimesh's scene of the file; glTF skinned meshes are posed first (:func:`_apply_skins`)."""
+    import io
+
+    import trimesh
+
+    if suffix in (".glb", ".gltf"):
+        doc = _read_gltf_json(path)
+        posed = _apply_skins(path, doc) if isinstance(doc, dict) else None
+        if posed is not None:
+            return trimesh.load(io.BytesIO(json.dumps(posed).encode()), file_type="gltf",
+                                resolver=trimesh.resolvers.FilePathResolver(str(path.parent) + os.sep),
+                                process=False, force=None)
+    return trimesh.load(str(path), process=False, force=None)
 
 
 def _gltf_wraps(doc: Optional[dict]) -> dict[str, tuple[str, str]]:
@@ -301,8 +545,12 @@ def load_asset(path: Union[str, os.PathLike], *, normalize: bool = True, z_up: O
         z_up = suffix in Y_UP_SUFFIXES
     elif not isinstance(z_up, (bool, np.bool_)):
         raise TypeError(f"z_up must be None, True or False, got {z_up!r}")
+    if path.stat().st_size == 0:
+        raise AssetLoadError(f"cannot read asset {path}: empty file (0 bytes)")
     try:
-        loaded = trimesh.load(str(path), process=False, force=None)
+        loaded = _load_trimesh(path, suffix)
+    except AssetLoadError:
+        raise
     except IndexError as exc:
         raise FaceIndexError(f"{path}: face indices out of range ({exc})") from exc
     except Exception as exc:  # noqa: BLE001 - trimesh raises many types for bad files
@@ -368,16 +616,22 @@ def load_asset(path: Union[str, os.PathLike], *, normalize: bool = True, z_up: O
         elif kind == "face":
             corner_col = np.repeat(np.asarray(visual.face_colors, dtype=np.uint8)[:, None], 3, axis=1)
             any_col = True
-        wv, wf = _weld(verts, faces)
-        all_v.append(wv)
-        all_f.append(wf + offset)
-        offset += wv.shape[0]
+        all_v.append(verts)
+        all_f.append(faces)
         all_m.append(np.full(faces.shape[0], mid, dtype=np.int64))
         all_uv.append(corner_uv)
         all_col.append(corner_col)
     if not all_f:
         raise EmptyMeshError(f"{path}: no non-empty mesh parts (no vertices or no faces)")
-    vertices = np.concatenate(all_v)
+    # far from the origin, the float64 centre comes out before welding rounds positions to float32
+    shift = far_offset(np.min([v.min(axis=0) for v in all_v], axis=0), np.max([v.max(axis=0) for v in all_v], axis=0))
+    welded, offset = [], 0
+    for k, (verts, faces) in enumerate(zip(all_v, all_f)):
+        wv, wf = _weld(verts - shift if shift.any() else verts, faces)
+        welded.append(wv)
+        all_f[k] = wf + offset
+        offset += wv.shape[0]
+    vertices = np.concatenate(welded)
     faces = np.concatenate(all_f).astype(np.int64)
     check_mesh_arrays(vertices, faces)
     face_material = np.concatenate(all_m)
@@ -391,10 +645,12 @@ def load_asset(path: Union[str, os.PathLike], *, normalize: bool = True, z_up: O
         # mesh bit for bit; + 0.0 turns the −0.0 of negated zeros into +0.0 so welding keys stay unique
         vertices = y_up_to_z_up(vertices) + np.float32(0.0)
         corner_normals = y_up_to_z_up(corner_normals) + np.float32(0.0)
+        shift = y_up_to_z_up(shift) + 0.0
     if normalize:
         normalized, center, scale = normalize_vertices(vertices)
+        center = center + shift
     else:
-        normalized, center, scale = vertices.astype(np.float32), np.zeros(3, np.float32), np.float32(1.0)
+        normalized, center, scale = (vertices + shift).astype(np.float32), np.zeros(3), np.float32(1.0)
     return Asset(
         vertices=normalized,
         faces=faces,

@@ -109,8 +109,8 @@ def _quads_cpu(ov: OVoxel, weights: Optional[torch.Tensor], decide: bool):
     """Quads and their diagonals in one Numba pass (CPU)."""
     c = ov.coords.numpy()
     res = ov.resolution
-    if c.shape[0] == 0:
-        return torch.empty((0, 4), dtype=torch.int64), torch.empty(0, dtype=torch.bool)
+    if c.shape[0] == 0:  # an empty O-Voxel has no quads (the callers wrap these arrays with torch)
+        return np.empty((0, 4), dtype=np.int64), np.empty(0, dtype=np.bool_)
     keys = (c[:, 0].astype(np.int64) * res + c[:, 1]) * res + c[:, 2]
     sk, perm = _sorted_keys_numpy(keys)
     mode = 2 if not decide else (1 if weights is not None else 0)
@@ -187,7 +187,8 @@ def ovoxel_to_mesh(
 
     The official winding makes every quad face −axis, so half the faces of a closed surface point inwards;
     ``oriented=True`` re-winds them consistently (outward for closed components, see :func:`orient_faces`).
-    Works on CPU and CUDA tensors; gradients flow through ``ov.dual_vertices`` and the weights.
+    Works on CPU and CUDA tensors; gradients flow through ``ov.dual_vertices`` and the weights. An empty
+    O-Voxel gives an empty mesh (``(0, 3)`` vertices and faces).
     """
     _check_decodable(ov)
     weights = split_weights if split_weights is not None else ov.split_weights
