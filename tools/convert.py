@@ -8,6 +8,11 @@ Examples::
     python tools/convert.py to-glb bunny_256.ovx bunny_256.glb --texture-size 1024 --simplify-to 50000
     python tools/convert.py info bunny_256.ovx
 
+``to-ovoxel`` applies the checks of ``python -m trellis2.data.prepare`` (``trellis2.data.checks``):
+a missing texture, buffer or material texture, a truncated or empty file, a mesh without faces and a
+conversion without voxels are refused with one line naming the file and the reason (status 2), and no
+output is written.
+
 Frame: O-Voxels are in the Z-up world frame. ``to-ovoxel`` loads with ``trellis2.ovoxel.load_asset``,
 which turns glTF's Y-up into Z-up (``--up`` overrides the file's up axis); ``to-glb`` writes glTF Y-up
 (``--keep-axes`` writes the O-Voxel's axes unchanged), so a GLB export re-loads onto its O-Voxel.
@@ -22,6 +27,9 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from trellis2.data.checks import AssetCheckError, check_asset_file, check_mesh_arrays, check_voxel_count  # noqa: E402
+from trellis2.ovoxel.errors import OVoxelError  # noqa: E402
 
 
 UP_TO_Z_UP = {"auto": None, "y": True, "z": False}   # --up → load_asset(z_up=...)
@@ -40,7 +48,11 @@ def cmd_to_ovoxel(args: argparse.Namespace) -> None:
     from trellis2.ovoxel.material import voxelize_material
     from trellis2.ovoxel.storage import write_ovoxel
 
+    name = Path(args.input).name
+    for warning in check_asset_file(args.input):
+        print(f"  warning: {name}: {warning}")
     asset = _timed("load + normalise", load_asset, args.input, z_up=UP_TO_Z_UP[args.up])
+    check_mesh_arrays(asset.vertices, asset.faces, name=name)
     frame = "Y-up file turned Z-up" if asset.converted_from_y_up else "file axes kept"
     print(f"  {asset.vertices.shape[0]} vertices, {asset.num_faces} faces, {len(asset.materials)} material(s), "
           f"{frame}")
@@ -50,6 +62,7 @@ def cmd_to_ovoxel(args: argparse.Namespace) -> None:
                 regularization_weight=args.regularization_weight, timings=timings)
     print("  " + ", ".join(f"{k} {v:.3f}" for k, v in timings.items()))
     print(f"  {ov.num_voxels} voxels, {int(ov.flags.sum())} flags")
+    check_voxel_count(ov.num_voxels, args.resolution, name=name)
     if args.material:
         ov.attrs.update(_timed("voxelize material", voxelize_material, asset, ov))
     n = _timed("write", write_ovoxel, ov, args.output, dual_vertex_dtype=args.dv_dtype)
@@ -92,7 +105,7 @@ def cmd_info(args: argparse.Namespace) -> None:
     print(json.dumps(header, indent=2))
 
 
-def main(argv=None) -> None:
+def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
     a = sub.add_parser("to-ovoxel", help="mesh file -> O-Voxel file")
@@ -123,8 +136,13 @@ def main(argv=None) -> None:
     d.add_argument("input")
     d.set_defaults(fn=cmd_info)
     args = p.parse_args(argv)
-    args.fn(args)
+    try:
+        args.fn(args)
+    except (AssetCheckError, OVoxelError, OSError) as exc:   # bad input: one line, no traceback
+        print(f"convert {args.cmd}: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -25,8 +25,10 @@ __all__ = [
     "CorruptAssetError",
     "MissingResourceError",
     "InvalidMeshError",
+    "EmptyOVoxelError",
     "check_asset_file",
     "check_mesh_arrays",
+    "check_voxel_count",
     "referenced_files",
 ]
 
@@ -54,6 +56,10 @@ class MissingResourceError(AssetCheckError):
 
 class InvalidMeshError(AssetCheckError):
     """The loaded geometry is empty, non-finite or has out-of-range indices."""
+
+
+class EmptyOVoxelError(AssetCheckError):
+    """The conversion produced no voxels (degenerate or zero-area geometry)."""
 
 
 def _is_external_uri(uri: str) -> bool:
@@ -298,3 +304,10 @@ def check_mesh_arrays(vertices, faces, name: str = "mesh") -> None:
         check_ovoxel_input(vertices, faces)
     except MeshInputError as exc:
         raise InvalidMeshError(f"{name}: {exc}") from exc
+
+
+def check_voxel_count(num_voxels: int, resolution: int, name: str = "mesh") -> None:
+    """Raise :class:`EmptyOVoxelError` when a conversion gave no voxels: an empty O-Voxel is no
+    training sample and no usable ``.ovx`` file."""
+    if num_voxels == 0:
+        raise EmptyOVoxelError(f"{name}: no voxels at resolution {resolution} (degenerate or zero-area geometry)")

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from . import format as fmt
-from .checks import MISSING_MATERIAL_LIBRARY, check_asset_file, check_mesh_arrays
+from .checks import MISSING_MATERIAL_LIBRARY, check_asset_file, check_mesh_arrays, check_voxel_count
 from .filters import voxel_count_key
 
 __all__ = [
@@ -214,8 +214,7 @@ class OVoxelSampleBuilder:
             for res in cfg.resolutions:
                 ov = mesh_to_ovoxel(vertices, faces, res, boundary_weight=cfg.boundary_weight,
                                     regularization_weight=cfg.regularization_weight)
-                if ov.num_voxels == 0:
-                    raise ValueError(f"no voxels at resolution {res} (degenerate or zero-area geometry)")
+                check_voxel_count(ov.num_voxels, res, name=Path(task.path).name)
                 ovoxels[res] = ov
                 voxel_counts[res] = int(ov.num_voxels)
 
