@@ -14,7 +14,9 @@ then the number of latent tokens and "decode time" the encode + decode + mesh ex
 a folder of ``.tar`` files, or a glob); from shards the normalised ``mesh.npz`` member is used.
 
 Writes ``per_asset.csv`` and ``table.md`` (per-asset rows and the mean) under ``--out`` and prints the
-table. Metrics (``trellis2.metrics``): MD ×1e6 and F1 @ 1e-8 on full surfaces (1 M + 1 M points,
+table. An asset that cannot be read or scored does not stop the run: it gets a row with its ``error``
+in the CSV and a line under "Failed" in the table, the mean covers the scored assets, and the exit
+status is 1 (0 when every asset was scored). Metrics (``trellis2.metrics``): MD ×1e6 and F1 @ 1e-8 on full surfaces (1 M + 1 M points,
 point-to-mesh), CD ×1e6 and F1 @ 1e-6 on outer surfaces (100 depth views, 1 M + 1 M points), normal-map
 PSNR / LPIPS over the 4 evaluation views.
 """
@@ -77,8 +79,9 @@ def _shard_paths(spec: str) -> list[str] | None:
 
 
 def iter_assets(spec: str, limit: int | None):
-    """Yield ``(name, vertices (V, 3) float64, faces (F, 3) int64, asset or None)`` normalised to the unit
-    cube; ``asset`` (a :class:`trellis2.ovoxel.asset.Asset`, with materials) for mesh files."""
+    """Yield ``(name, vertices (V, 3) float64, faces (F, 3) int64, asset or None, error or None)``
+    normalised to the unit cube; ``asset`` (a :class:`trellis2.ovoxel.asset.Asset`, with materials) for
+    mesh files. An asset that cannot be read is yielded with ``None`` arrays and the exception."""
     shards = _shard_paths(spec)
     count = 0
     if shards is not None:
@@ -91,8 +94,13 @@ def iter_assets(spec: str, limit: int | None):
         for sample in wds.WebDataset(shards, shardshuffle=False, empty_check=False):
             if "mesh.npz" not in sample:
                 continue
-            mesh = decode_mesh(sample["mesh.npz"])
-            yield sample["__key__"], np.asarray(mesh["vertices"], np.float64), np.asarray(mesh["faces"], np.int64), None
+            try:
+                mesh = decode_mesh(sample["mesh.npz"])
+            except Exception as exc:  # noqa: BLE001 - one broken sample is one failed row
+                yield sample["__key__"], None, None, None, exc
+            else:
+                yield (sample["__key__"], np.asarray(mesh["vertices"], np.float64),
+                       np.asarray(mesh["faces"], np.int64), None, None)
             count += 1
             if limit and count >= limit:
                 return
@@ -106,8 +114,12 @@ def iter_assets(spec: str, limit: int | None):
     if not files:
         raise SystemExit(f"--meshes: no mesh files ({', '.join(MESH_SUFFIXES)}) in {folder}")
     for f in files[:limit] if limit else files:
-        asset = load_asset(f)
-        yield f.stem, np.asarray(asset.vertices, np.float64), np.asarray(asset.faces, np.int64), asset
+        try:
+            asset = load_asset(f)
+        except Exception as exc:  # noqa: BLE001 - one unreadable file is one failed row
+            yield f.stem, None, None, None, exc
+            continue
+        yield f.stem, np.asarray(asset.vertices, np.float64), np.asarray(asset.faces, np.int64), asset, None
 
 
 # --- reconstruction --------------------------------------------------------------------------------
@@ -235,6 +247,36 @@ def mean_row(rows: list[dict], columns=COLUMNS) -> dict:
     return out
 
 
+def evaluate_asset(args, name: str, gv: np.ndarray, gf: np.ndarray, asset, system, cameras, lpips_fn) -> dict:
+    """One asset's row: reconstruction (O-Voxel round trip or SC-VAE) and every metric."""
+    from trellis2.metrics import MeshScene, as_triangle_mesh, mesh_distance, normal_images, outer_chamfer_distance, psnr
+
+    rec = (vae_reconstruction(system, gv, gf, args.resolution, name) if system is not None
+           else ovoxel_roundtrip(gv, gf, args.resolution))
+    row = {"asset": name, "faces": int(len(gf)), "tokens": rec["tokens"], "encode_s": rec["encode_s"],
+           "decode_s": rec["decode_s"]}
+    rv, rf = rec["vertices"], rec["faces"]
+    if len(rf) == 0:
+        row.update(md=float("nan"), md_f1=0.0, cd=float("nan"), cd_f1=0.0, normal_psnr=float("nan"))
+        return row
+    # validate each mesh and build its BVH once, for all the metrics of this pair
+    pm, gm = as_triangle_mesh(rv, rf, name="reconstruction"), as_triangle_mesh(gv, gf, name=name)
+    scenes = {"pred_scene": MeshScene(pm), "gt_scene": MeshScene(gm)}
+    md = mesh_distance(pm, None, gm, None, n_points=args.md_points, seed=args.seed, **scenes)
+    cd = outer_chamfer_distance(pm, None, gm, None, n_points=args.cd_points, n_views=args.cd_views,
+                                resolution=args.cd_view_resolution, seed=args.seed, **scenes)
+    a = normal_images(pm, cameras=cameras, backend=args.normal_backend, scene=scenes["pred_scene"])
+    b = normal_images(gm, cameras=cameras, backend=args.normal_backend, scene=scenes["gt_scene"])
+    row.update(md=md.reported, md_f1=md.f1, md_precision=md.precision, md_recall=md.recall,
+               cd=cd.reported, cd_f1=cd.f1, cd_precision=cd.precision, cd_recall=cd.recall,
+               normal_psnr=float(psnr(a, b).mean()))
+    if lpips_fn is not None:
+        row["normal_lpips"] = float(lpips_fn(a, b).mean())
+    if args.materials and asset is not None and "ovoxel" in rec:
+        row.update(material_row(asset, rec, args.image_size, lpips_fn))
+    return row
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--meshes", required=True, help="folder of meshes, or data shards (.tar / folder / glob)")
@@ -259,7 +301,6 @@ def main(argv: list[str] | None = None) -> int:
 
     from tqdm import tqdm
 
-    from trellis2.metrics import MeshScene, as_triangle_mesh, mesh_distance, normal_images, outer_chamfer_distance, psnr
     from trellis2.metrics.render_metrics import eval_views, load_lpips
 
     torch.set_num_threads(args.threads)
@@ -288,45 +329,32 @@ def main(argv: list[str] | None = None) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     bar = tqdm(assets, desc=f"eval R={args.resolution}", unit="asset")
     t_start = time.perf_counter()
-    for name, gv, gf, asset in bar:
+    failed: list[dict] = []
+    for name, gv, gf, asset, error in bar:
         bar.set_postfix_str(name)
         t_asset = time.perf_counter()
-        rec = (vae_reconstruction(system, gv, gf, args.resolution, name) if system is not None
-               else ovoxel_roundtrip(gv, gf, args.resolution))
-        row = {"asset": name, "faces": int(len(gf)), "tokens": rec["tokens"], "encode_s": rec["encode_s"],
-               "decode_s": rec["decode_s"]}
-        rv, rf = rec["vertices"], rec["faces"]
-        if len(rf) == 0:
-            row.update(md=float("nan"), md_f1=0.0, cd=float("nan"), cd_f1=0.0, normal_psnr=float("nan"))
-        else:
-            # validate each mesh and build its BVH once, for all the metrics of this pair
-            pm, gm = as_triangle_mesh(rv, rf, name="reconstruction"), as_triangle_mesh(gv, gf, name=name)
-            scenes = {"pred_scene": MeshScene(pm), "gt_scene": MeshScene(gm)}
-            md = mesh_distance(pm, None, gm, None, n_points=args.md_points, seed=args.seed, **scenes)
-            cd = outer_chamfer_distance(pm, None, gm, None, n_points=args.cd_points, n_views=args.cd_views,
-                                        resolution=args.cd_view_resolution, seed=args.seed, **scenes)
-            a = normal_images(pm, cameras=cameras, backend=args.normal_backend, scene=scenes["pred_scene"])
-            b = normal_images(gm, cameras=cameras, backend=args.normal_backend, scene=scenes["gt_scene"])
-            row.update(md=md.reported, md_f1=md.f1, md_precision=md.precision, md_recall=md.recall,
-                       cd=cd.reported, cd_f1=cd.f1, cd_precision=cd.precision, cd_recall=cd.recall,
-                       normal_psnr=float(psnr(a, b).mean()))
-            if lpips_fn is not None:
-                row["normal_lpips"] = float(lpips_fn(a, b).mean())
-            if args.materials and asset is not None and "ovoxel" in rec:
-                row.update(material_row(asset, rec, args.image_size, lpips_fn))
+        try:
+            if error is not None:
+                raise error
+            row = evaluate_asset(args, name, gv, gf, asset, system, cameras, lpips_fn)
+        except Exception as exc:  # noqa: BLE001 - the other assets are still scored
+            failed.append({"asset": name, "error": f"{type(exc).__name__}: {exc}"})
+            print(f"failed {name}: {type(exc).__name__}: {exc}", file=sys.stderr)
+            continue
         row["eval_s"] = time.perf_counter() - t_asset
         rows.append(row)
     total = time.perf_counter() - t_start
 
-    fields = [k for k, _, _ in COLUMNS] + ["md_precision", "md_recall", "cd_precision", "cd_recall", "eval_s"]
+    fields = [k for k, _, _ in COLUMNS] + ["md_precision", "md_recall", "cd_precision", "cd_recall", "eval_s", "error"]
     if args.materials:
         fields += [k for k, _, _ in MATERIAL_COLUMNS[1:]]
     with open(out_dir / "per_asset.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
         writer.writeheader()
-        writer.writerows(rows)
+        writer.writerows(rows + failed)
     source = f"SC-VAE reconstruction ({Path(args.ckpt).name})" if args.ckpt else "mesh → O-Voxel → mesh"
-    header = (f"{source} at {args.resolution}³, {len(rows)} assets from `{Path(args.meshes).name}`; "
+    failed_note = f" ({len(failed)} failed)" if failed else ""
+    header = (f"{source} at {args.resolution}³, {len(rows)} assets{failed_note} from `{Path(args.meshes).name}`; "
               f"MD {args.md_points:,} + {args.md_points:,} points, CD {args.cd_views} views / "
               f"{args.cd_points:,} points, normal maps 4 views at {args.image_size}², LPIPS: {lpips_note}; "
               f"{total:.0f} s total with {torch.get_num_threads()} threads.")
@@ -335,12 +363,15 @@ def main(argv: list[str] | None = None) -> int:
     if mat_rows:
         table += ("\n\nMaterials (voxel attributes on the reconstructed mesh vs the textured asset, same 4 views):\n\n"
                   + markdown_table(mat_rows + [mean_row(mat_rows, MATERIAL_COLUMNS)], MATERIAL_COLUMNS))
+    if failed:
+        table += f"\n\nFailed ({len(failed)}), not in the mean:\n\n" + "\n".join(
+            f"- {f['asset']}: {f['error']}" for f in failed)
     (out_dir / "table.md").write_text(header + "\n\n" + table + "\n")
     print(header)
     print()
     print(table)
     print(f"\nwrote {out_dir / 'per_asset.csv'} and {out_dir / 'table.md'}")
-    return 0
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":
