@@ -91,11 +91,38 @@ def iter_samples(data_dir: Path, splits):
         print(f"tar read errors: {errors}")
 
 
-def contact_sheet(data_dir: Path, splits, out: Path, max_views: int, tile: int) -> int:
+def asset_label(sample: dict) -> str:
+    """A sample's name for people: the stem of its source file (from ``meta.json``), else its key."""
+    try:
+        source = json.loads(sample[fmt.META]).get("source")
+    except (KeyError, ValueError):
+        source = None
+    return Path(source).stem if source else str(sample.get("__key__", "?"))
+
+
+def label_tile(tile_img, text: str):
+    """The tile with ``text`` on a dark strip along its bottom edge (clipped to the tile's width)."""
+    from PIL import ImageDraw, ImageFont
+
+    w, h = tile_img.size
+    strip = max(6, min(14, h // 5))
+    draw = ImageDraw.Draw(tile_img)
+    draw.rectangle([0, h - strip, w, h], fill=(32, 32, 32))
+    try:
+        font = ImageFont.load_default(size=max(6, strip - 3))
+    except TypeError:  # Pillow < 10.1: one bitmap size
+        font = ImageFont.load_default()
+    draw.text((2, h - strip + 1), text, fill=(255, 255, 255), font=font)
+    return tile_img
+
+
+def contact_sheet(data_dir: Path, splits, out: Path, max_views: int, tile: int) -> list[str]:
+    """Write a grid of prompt views, each tile labelled with its asset's name; returns the labels."""
     from PIL import Image
 
-    tiles = []
+    tiles, labels = [], []
     for _, s in iter_samples(data_dir, splits):
+        label = asset_label(s)
         for name in fmt.view_fields(s):
             try:
                 img = Image.fromarray(fmt.decode_image(s[name]))
@@ -104,14 +131,15 @@ def contact_sheet(data_dir: Path, splits, out: Path, max_views: int, tile: int) 
                 continue
             bg = Image.new("RGBA", img.size, (255, 255, 255, 255))
             bg.alpha_composite(img.convert("RGBA"))
-            tiles.append(bg.convert("RGB").resize((tile, tile)))
+            tiles.append(label_tile(bg.convert("RGB").resize((tile, tile)), label))
+            labels.append(label)
             if len(tiles) >= max_views:
                 break
         if len(tiles) >= max_views:
             break
     if not tiles:
         print("no prompt views found")
-        return 0
+        return []
     cols = min(len(tiles), max(1, int(math.ceil(math.sqrt(len(tiles))))))
     rows = int(math.ceil(len(tiles) / cols))
     sheet = Image.new("RGB", (cols * tile, rows * tile), (255, 255, 255))
@@ -119,8 +147,8 @@ def contact_sheet(data_dir: Path, splits, out: Path, max_views: int, tile: int) 
         sheet.paste(t, ((i % cols) * tile, (i // cols) * tile))
     out.parent.mkdir(parents=True, exist_ok=True)
     sheet.save(out)
-    print(f"contact sheet: {len(tiles)} views -> {out}")
-    return len(tiles)
+    print(f"contact sheet: {len(tiles)} views of {len(set(labels))} assets -> {out}")
+    return labels
 
 
 def verify(data_dir: Path, splits) -> int:
