@@ -246,3 +246,28 @@ def test_small_dataset_keeps_one_validation_asset(tmp_path):
     none = prepare(PrepareConfig(inputs=[str(tmp_path / "in")], output=str(tmp_path / "out0"),
                                  val_fraction=0.0, **TINY))
     assert none["samples_per_split"] == {"train": 15}
+
+
+def test_validation_asset_is_not_lost_when_the_first_choice_fails(tmp_path, monkeypatch):
+    from trellis2.data import stages
+    from trellis2.data.shards import asset_key, split_score
+
+    paths = generate(tmp_path / "in", num=6, seed=7, progress=False)
+    first_choice = min(paths, key=lambda p: split_score(asset_key(p)))
+    real_call = stages.OVoxelSampleBuilder.__call__
+
+    def failing(self, task):
+        if Path(task.path) == first_choice:
+            raise stages.StageFailure("convert", ValueError("broken on purpose"))
+        return real_call(self, task)
+
+    monkeypatch.setattr(stages.OVoxelSampleBuilder, "__call__", failing)
+    out = tmp_path / "out"
+    summary = prepare(PrepareConfig(inputs=[str(tmp_path / "in")], output=str(out), **TINY))
+    assert summary["samples_per_split"] == {"train": 4, "val": 1} and summary["failed"] == 1, summary
+    val = [r for r in read_manifest(out) if r["split"] == "val"]
+    assert Path(val[0]["source"]) != first_choice
+    # the split in the sample's own meta.json agrees with the manifest
+    with tarfile.open(list_shards(out, "val")[0]) as t:
+        meta = json.loads(t.extractfile([n for n in t.getnames() if n.endswith(".meta.json")][0]).read())
+    assert meta["split"] == "val"

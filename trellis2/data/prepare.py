@@ -322,7 +322,8 @@ def prepare(cfg: PrepareConfig) -> dict:
             hashed_split.add(len(tasks))
         split = row["split"] or split_for_key(key, cfg.val_fraction)
         tasks.append(AssetTask(str(row["path"]), key, split, row["score"], cfg.seed))
-    _keep_one_validation_asset(cfg, tasks, hashed_split, [scan.records[k] for k in seen if k in scan.records])
+    val_candidates = _validation_candidates(cfg, tasks, hashed_split,
+                                            [scan.records[k] for k in seen if k in scan.records])
 
     # SIGTERM (a scheduler's stop) commits the shards written so far, like Ctrl-C; SIGKILL is covered by
     # the resume scan
@@ -334,32 +335,51 @@ def prepare(cfg: PrepareConfig) -> dict:
     n_ok = 0
     interrupted = False
     bar = tqdm(total=len(tasks), desc="prepare", disable=not cfg.progress)
-    results = _results(cfg, tasks)
+
+    def consume(batch: list[AssetTask]) -> int:
+        """Process ``batch``, writing samples and failures; returns the number of samples written."""
+        nonlocal n_ok, n_fail
+        ok_before = n_ok
+        results = _results(cfg, batch)
+        try:
+            for res in results:
+                task = res["task"]
+                if res["ok"]:
+                    w = writers.get(task.split)
+                    if w is None:
+                        w = writers[task.split] = ShardWriter(
+                            out, task.split, start_index=scan.next_index.get(task.split, 0),
+                            max_bytes=cfg.shard_max_bytes, max_samples=cfg.shard_max_samples)
+                    w.write(task.key, res["members"], res["record"])
+                    for stage, sec in res["record"].get("timings", {}).items():
+                        stage_seconds[stage] = stage_seconds.get(stage, 0.0) + sec
+                    n_ok += 1
+                else:
+                    failures.append({"key": task.key, "source": task.path, "stage": res["stage"],
+                                     "error_type": res["error_type"], "reason": res["reason"]})
+                    log.warning("failed %s at %s: %s: %s", task.path, res["stage"], res["error_type"], res["reason"])
+                    n_fail += 1
+                bar.update(1)
+                bar.set_postfix(ok=n_ok, failed=n_fail)
+        finally:
+            results.close()  # restores the thread setting / shuts the pool down now, not at garbage collection
+        return n_ok - ok_before
+
     try:
-        for res in results:
-            task = res["task"]
-            if res["ok"]:
-                w = writers.get(task.split)
-                if w is None:
-                    w = writers[task.split] = ShardWriter(
-                        out, task.split, start_index=scan.next_index.get(task.split, 0),
-                        max_bytes=cfg.shard_max_bytes, max_samples=cfg.shard_max_samples)
-                w.write(task.key, res["members"], res["record"])
-                for stage, sec in res["record"].get("timings", {}).items():
-                    stage_seconds[stage] = stage_seconds.get(stage, 0.0) + sec
-                n_ok += 1
-            else:
-                failures.append({"key": task.key, "source": task.path, "stage": res["stage"],
-                                 "error_type": res["error_type"], "reason": res["reason"]})
-                log.warning("failed %s at %s: %s: %s", task.path, res["stage"], res["error_type"], res["reason"])
-                n_fail += 1
-            bar.update(1)
-            bar.set_postfix(ok=n_ok, failed=n_fail)
+        pending = list(tasks)
+        # a small dataset's validation asset: candidates in split-score order until one is written
+        for cand in val_candidates:
+            pending.remove(cand)
+            cand.split = "val"
+            if consume([cand]):
+                log.warning("val_fraction=%s puts none of the assets in 'val'; keeping one validation asset: %s",
+                            cfg.val_fraction, cand.path)
+                break
+        consume(pending)
     except KeyboardInterrupt:
         interrupted = True
         log.warning("interrupted: committing the shards written so far; rerun to continue")
     finally:
-        results.close()  # restores the thread setting / shuts the pool down now, not at garbage collection
         bar.close()
         for w in writers.values():
             w.close()
@@ -395,25 +415,21 @@ def prepare(cfg: PrepareConfig) -> dict:
     return summary
 
 
-def _keep_one_validation_asset(cfg: PrepareConfig, tasks: list[AssetTask], hashed_split: set[int],
-                               committed: list[dict]) -> None:
+def _validation_candidates(cfg: PrepareConfig, tasks: list[AssetTask], hashed_split: set[int],
+                           committed: list[dict]) -> list[AssetTask]:
     """With ``val_fraction > 0`` and at least 2 samples, a dataset where the per-key rule put nothing in
-    ``val`` (e.g. 15 assets at the default 0.01) gets one validation asset: the pending asset with the
-    smallest :func:`split_score` whose split was not given by a CSV. Deterministic for a given input set,
-    so a resumed run picks the same asset."""
+    ``val`` (e.g. 15 assets at the default 0.01) keeps one validation asset: the pending assets whose
+    split was not given by a CSV, smallest :func:`split_score` first; the first of them that is written
+    becomes the validation sample (one that fails gives way to the next). Empty when none is needed."""
     if cfg.val_fraction <= 0 or len(tasks) + len(committed) < 2:
-        return
+        return []
     if any(t.split == "val" for t in tasks) or any(r.get("split") == "val" for r in committed):
-        return
-    candidates = [tasks[i] for i in sorted(hashed_split)]
+        return []
+    candidates = sorted((tasks[i] for i in hashed_split), key=lambda t: split_score(t.key))
     if not candidates:
         log.warning("NO VALIDATION SPLIT: no pending asset can be moved to 'val' (splits given by the input "
                     "CSV, or every sample already committed as 'train')")
-        return
-    pick = min(candidates, key=lambda t: split_score(t.key))
-    pick.split = "val"
-    log.warning("val_fraction=%s puts none of %d assets in 'val'; keeping one validation asset: %s",
-                cfg.val_fraction, len(tasks) + len(committed), pick.path)
+    return candidates
 
 
 def _raise_keyboard_interrupt(signum, frame):
