@@ -285,7 +285,8 @@ def check_asset_file(path: str | os.PathLike) -> list[str]:
     about things that do not stop the asset from being used (e.g. a dangling OBJ ``mtllib``)."""
     p = Path(path)
     if not p.is_file():
-        raise MissingResourceError(f"{p.name}: file not found")
+        what = "not a file (a folder)" if p.is_dir() else "file not found"
+        raise MissingResourceError(f"{p.name}: {what}")
     ext = p.suffix.lower()
     if ext not in _CHECKERS:
         raise UnsupportedFormatError(f"{p.name}: unsupported extension {ext!r}; supported: {', '.join(SUPPORTED_EXTENSIONS)}")
