@@ -325,11 +325,15 @@ def prepare(cfg: PrepareConfig) -> dict:
     val_candidates = _validation_candidates(cfg, tasks, hashed_split,
                                             [scan.records[k] for k in seen if k in scan.records])
 
-    # SIGTERM (a scheduler's stop) commits the shards written so far, like Ctrl-C; SIGKILL is covered by
-    # the resume scan
-    previous_term = None
+    # SIGTERM (a scheduler's stop) commits the shards written so far, like Ctrl-C (SIGKILL is covered by
+    # the resume scan). Either signal arriving while a shard or the failures file is being written is
+    # deferred to the end of that write, so an interrupt never leaves a half-written shard; the caller's
+    # handlers are restored afterwards
+    interrupts = _Interrupts()
+    previous_handlers = {}
     if threading.current_thread() is threading.main_thread():
-        previous_term = signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous_handlers[sig] = signal.signal(sig, interrupts.handler)
     writers: dict[str, ShardWriter] = {}
     stage_seconds: dict[str, float] = {}
     n_ok = 0
@@ -350,13 +354,15 @@ def prepare(cfg: PrepareConfig) -> dict:
                         w = writers[task.split] = ShardWriter(
                             out, task.split, start_index=scan.next_index.get(task.split, 0),
                             max_bytes=cfg.shard_max_bytes, max_samples=cfg.shard_max_samples)
-                    w.write(task.key, res["members"], res["record"])
+                    with interrupts.deferred():
+                        w.write(task.key, res["members"], res["record"])
                     for stage, sec in res["record"].get("timings", {}).items():
                         stage_seconds[stage] = stage_seconds.get(stage, 0.0) + sec
                     n_ok += 1
                 else:
-                    failures.append({"key": task.key, "source": task.path, "stage": res["stage"],
-                                     "error_type": res["error_type"], "reason": res["reason"]})
+                    with interrupts.deferred():
+                        failures.append({"key": task.key, "source": task.path, "stage": res["stage"],
+                                         "error_type": res["error_type"], "reason": res["reason"]})
                     log.warning("failed %s at %s: %s: %s", task.path, res["stage"], res["error_type"], res["reason"])
                     n_fail += 1
                 bar.update(1)
@@ -381,10 +387,12 @@ def prepare(cfg: PrepareConfig) -> dict:
         log.warning("interrupted: committing the shards written so far; rerun to continue")
     finally:
         bar.close()
-        for w in writers.values():
-            w.close()
-        if previous_term is not None:
-            signal.signal(signal.SIGTERM, previous_term)
+        with interrupts.deferred(reraise=False):  # a second Ctrl-C does not abort the final commit
+            for w in writers.values():
+                w.close()
+        for sig, previous in previous_handlers.items():
+            signal.signal(sig, previous)
+        interrupted = interrupted or interrupts.pending is not None
 
     final = scan_shards(out)
     rows = write_manifest(out, final.records.values())
@@ -432,8 +440,30 @@ def _validation_candidates(cfg: PrepareConfig, tasks: list[AssetTask], hashed_sp
     return candidates
 
 
-def _raise_keyboard_interrupt(signum, frame):
-    raise KeyboardInterrupt(f"signal {signum}")
+class _Interrupts:
+    """SIGINT/SIGTERM handler of a run: raises ``KeyboardInterrupt``, except inside :meth:`deferred`
+    blocks (shard and failure-log writes), where the signal is remembered and raised at the block's end."""
+
+    def __init__(self) -> None:
+        self.depth = 0
+        self.pending: Optional[int] = None
+
+    def handler(self, signum, frame) -> None:
+        if self.depth:
+            self.pending = signum
+            return
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    @contextlib.contextmanager
+    def deferred(self, reraise: bool = True) -> Iterator[None]:
+        self.depth += 1
+        try:
+            yield
+        finally:
+            self.depth -= 1
+        if reraise and not self.depth and self.pending is not None:
+            signum, self.pending = self.pending, None
+            raise KeyboardInterrupt(f"signal {signum}")
 
 
 def _count_by(rows, field_name: str) -> dict:
