@@ -183,6 +183,7 @@ def scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox, g
     order = np.empty(3, dtype=np.int64)
     coord = np.empty(3, dtype=np.int64)
     point = np.empty(3, dtype=np.float64)
+    wpt = np.empty(3, dtype=np.float64)
 
     for f in range(tri.shape[0]):
         # touched voxels have x within one voxel of the triangle's x-extent: skip triangles off the slab
@@ -236,6 +237,10 @@ def scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox, g
                             continue
                         if ax2 == 0 and (zi < x_lo or zi >= x_hi):
                             continue
+                        if global_frame:
+                            wpt[ax0] = x
+                            wpt[ax1] = y
+                            wpt[ax2] = z
                         point[ax0] = x / vs_d
                         point[ax1] = y / vs_d
                         point[ax2] = z / vs_d
@@ -282,9 +287,9 @@ def scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox, g
                                     n += 1
                                 if global_frame:
                                     _add_plane(acc, v, n0, n1, n2, dvs, 1.0)
-                                    acc[v, ACC_PSUM] += np.float32(point[0] * vs_d)
-                                    acc[v, ACC_PSUM + 1] += np.float32(point[1] * vs_d)
-                                    acc[v, ACC_PSUM + 2] += np.float32(point[2] * vs_d)
+                                    acc[v, ACC_PSUM] += np.float32(wpt[0])
+                                    acc[v, ACC_PSUM + 1] += np.float32(wpt[1])
+                                    acc[v, ACC_PSUM + 2] += np.float32(wpt[2])
                                 else:
                                     dd = dvs + n0 * cx + n1 * cy + n2 * cz
                                     _add_plane(acc, v, n0, n1, n2, dd, 1.0)
@@ -442,6 +447,36 @@ def face_term(tri, normals, planes, res, vs, bkeys, bvals, bshift, bmask, bvox, 
 
 
 @njit(cache=True)
+def _line_quadric_f32(d, v0x, v0y, v0z, w, out):
+    """The official float32 line quadric of a boundary segment, times ``w`` (float32), into ``out`` in the
+    accumulator layout: ``A = I − float(d dᵀ)``, ``b = −A v0``, ``c = v0ᵀ A v0`` with Eigen's evaluation
+    order for fixed-size 3-vectors (``x0 + (x1 + x2)``)."""
+    one = np.float32(1.0)
+    zero = np.float32(0.0)
+    a = np.empty((3, 3), dtype=np.float32)
+    for r in range(3):
+        for cc in range(3):
+            a[r, cc] = (one if r == cc else zero) - np.float32(d[r] * d[cc])
+    b0 = -(a[0, 0] * v0x + (a[0, 1] * v0y + a[0, 2] * v0z))
+    b1 = -(a[1, 0] * v0x + (a[1, 1] * v0y + a[1, 2] * v0z))
+    b2 = -(a[2, 0] * v0x + (a[2, 1] * v0y + a[2, 2] * v0z))
+    r0 = v0x * a[0, 0] + (v0y * a[1, 0] + v0z * a[2, 0])
+    r1 = v0x * a[0, 1] + (v0y * a[1, 1] + v0z * a[2, 1])
+    r2 = v0x * a[0, 2] + (v0y * a[1, 2] + v0z * a[2, 2])
+    c = r0 * v0x + (r1 * v0y + r2 * v0z)
+    out[0] = w * a[0, 0]
+    out[1] = w * a[0, 1]
+    out[2] = w * a[0, 2]
+    out[3] = w * b0
+    out[4] = w * a[1, 1]
+    out[5] = w * a[1, 2]
+    out[6] = w * b1
+    out[7] = w * a[2, 2]
+    out[8] = w * b2
+    out[9] = w * c
+
+
+@njit(cache=True)
 def boundary_term(seg, weight, res, vs, bkeys, bvals, bshift, bmask, bvox, nb, acc, global_frame=False):
     """Add ``weight`` × squared distance to each boundary segment's line to the voxels it passes through.
 
@@ -455,11 +490,13 @@ def boundary_term(seg, weight, res, vs, bkeys, bvals, bshift, bmask, bvox, nb, a
     tdelta = np.empty(3, dtype=np.float64)
     d = np.empty(3, dtype=np.float64)
     a = np.empty((3, 3), dtype=np.float64)
+    q32 = np.empty(10, dtype=np.float32)
     vs_d = np.float64(vs)
     for si in range(seg.shape[0]):
         for k in range(3):
             d[k] = np.float64(seg[si, 1, k] - seg[si, 0, k])
-        length = np.sqrt(d[0] * d[0] + (d[1] * d[1] + d[2] * d[2]))
+        # Eigen's vectorised double reduction order for a 3-vector: (d0² + d1²) + d2²
+        length = np.sqrt((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2])
         if length < 1e-6:
             continue
         for k in range(3):
@@ -467,6 +504,8 @@ def boundary_term(seg, weight, res, vs, bkeys, bvals, bshift, bmask, bvox, nb, a
         for r in range(3):
             for cc in range(3):
                 a[r, cc] = (1.0 if r == cc else 0.0) - d[r] * d[cc]
+        if global_frame:
+            _line_quadric_f32(d, seg[si, 0, 0], seg[si, 0, 1], seg[si, 0, 2], np.float32(weight), q32)
         for k in range(3):
             cur[k] = _trunc(np.floor(seg[si, 0, k] / vs))
             step[k] = 1 if d[k] > 0.0 else -1
@@ -480,16 +519,14 @@ def boundary_term(seg, weight, res, vs, bkeys, bvals, bshift, bmask, bvox, nb, a
         while True:
             if (0 <= cur[0] < res) and (0 <= cur[1] < res) and (0 <= cur[2] < res):
                 v = map_lookup(bkeys, bvals, bvox, bshift, bmask, nb, cur[0], cur[1], cur[2])
-                if v >= 0:
+                if v >= 0 and global_frame:
+                    for k in range(10):
+                        acc[v, k] += q32[k]
+                elif v >= 0:
                     # line through the local endpoint p: |A(u - p)|² = uᵀAu - 2(Ap)ᵀu + pᵀAp
-                    if global_frame:
-                        p0 = np.float64(seg[si, 0, 0])
-                        p1 = np.float64(seg[si, 0, 1])
-                        p2 = np.float64(seg[si, 0, 2])
-                    else:
-                        p0 = np.float64(seg[si, 0, 0]) / vs_d - cur[0]
-                        p1 = np.float64(seg[si, 0, 1]) / vs_d - cur[1]
-                        p2 = np.float64(seg[si, 0, 2]) / vs_d - cur[2]
+                    p0 = np.float64(seg[si, 0, 0]) / vs_d - cur[0]
+                    p1 = np.float64(seg[si, 0, 1]) / vs_d - cur[1]
+                    p2 = np.float64(seg[si, 0, 2]) / vs_d - cur[2]
                     ap0 = a[0, 0] * p0 + a[0, 1] * p1 + a[0, 2] * p2
                     ap1 = a[1, 0] * p0 + a[1, 1] * p1 + a[1, 2] * p2
                     ap2 = a[2, 0] * p0 + a[2, 1] * p1 + a[2, 2] * p2
@@ -812,3 +849,304 @@ def merge_slabs(counts, stamps, keys, flags, dv):
         odv[i, 2] = dv[best, h, 2]
         head[best] = h + 1
     return okeys, oflags, odv
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Official float32 solve (emulate_official_precision): Eigen's ColPivHouseholderQR on the float32 world-frame
+# 4x4 quadric, then the official 6 + 12 + 8 candidate enumeration with float32 energies. Many voxels whose
+# unconstrained minimum leaves the box have candidates whose energies differ by less than the float32
+# rounding of ``pᵀQp`` (O(1) terms cancelling to O(vs²)), so the official choice among them is decided by
+# rounding: only the same float32 operations in the same order reproduce it.
+# ---------------------------------------------------------------------------------------------------------
+_F32_EPS = np.float32(1.1920929e-07)
+_F32_TINY = np.float32(1.1754944e-38)
+
+
+@njit(cache=True, inline="always")
+def _sqnorm_fixed(a, k, n):
+    # squared norm of a fixed-size column of n <= 3 floats: Eigen unrolls it as x0 + (x1 + x2)
+    if n == 1:
+        return a[0, k] * a[0, k]
+    if n == 2:
+        return a[0, k] * a[0, k] + a[1, k] * a[1, k]
+    return a[0, k] * a[0, k] + (a[1, k] * a[1, k] + a[2, k] * a[2, k])
+
+
+@njit(cache=True)
+def _cpqr_decompose(a, n, hc, perm, nd, nu, trans):
+    """In-place ColPivHouseholderQR of the n×n (n <= 3) float32 block ``a`` as Eigen computes it (column
+    norms, pivoting on the largest updated norm, Householder reflectors, norm downdating). Returns the
+    number of non-zero pivots."""
+    one = np.float32(1.0)
+    zero = np.float32(0.0)
+    for k in range(n):
+        nd[k] = np.sqrt(_sqnorm_fixed(a, k, n))
+        nu[k] = nd[k]
+    mx = nu[0]
+    for k in range(1, n):
+        if nu[k] > mx:
+            mx = nu[k]
+    t = mx * _F32_EPS
+    thr = t * t / np.float32(n)
+    ndt = np.sqrt(_F32_EPS)
+    nz = n
+    for k in range(n):
+        bi = k
+        bv = nu[k]
+        for j in range(k + 1, n):
+            if nu[j] > bv:
+                bi = j
+                bv = nu[j]
+        if nz == n and bv * bv < thr * np.float32(n - k):
+            nz = k
+        trans[k] = bi
+        if bi != k:
+            for r in range(n):
+                tmp = a[r, k]
+                a[r, k] = a[r, bi]
+                a[r, bi] = tmp
+            tmp = nu[k]
+            nu[k] = nu[bi]
+            nu[bi] = tmp
+            tmp = nd[k]
+            nd[k] = nd[bi]
+            nd[bi] = tmp
+        c0 = a[k, k]
+        tsq = zero
+        if k + 1 < n:
+            tsq = a[k + 1, k] * a[k + 1, k]
+            for i in range(k + 2, n):
+                tsq = tsq + a[i, k] * a[i, k]
+        if tsq <= _F32_TINY:
+            tau = zero
+            beta = c0
+            for i in range(k + 1, n):
+                a[i, k] = zero
+        else:
+            beta = np.sqrt(c0 * c0 + tsq)
+            if c0 >= zero:
+                beta = -beta
+            den = c0 - beta
+            for i in range(k + 1, n):
+                a[i, k] = a[i, k] / den
+            tau = (beta - c0) / beta
+        a[k, k] = beta
+        hc[k] = tau
+        if n - k > 1 and tau != zero:
+            for j in range(k + 1, n):
+                tmp = a[k + 1, k] * a[k + 1, j]
+                for i in range(k + 2, n):
+                    tmp = tmp + a[i, k] * a[i, j]
+                tmp = tmp + a[k, j]
+                a[k, j] = a[k, j] - tau * tmp
+                for i in range(k + 1, n):
+                    a[i, j] = a[i, j] - tmp * (tau * a[i, k])
+        for j in range(k + 1, n):
+            if nu[j] != zero:
+                temp = abs(a[k, j]) / nu[j]
+                temp = (one + temp) * (one - temp)
+                if temp < zero:
+                    temp = zero
+                ratio = nu[j] / nd[j]
+                temp2 = temp * (ratio * ratio)
+                if temp2 <= ndt:
+                    s = zero
+                    if k + 1 < n:
+                        s = a[k + 1, j] * a[k + 1, j]
+                        for i in range(k + 2, n):
+                            s = s + a[i, j] * a[i, j]
+                    nd[j] = np.sqrt(s)
+                    nu[j] = nd[j]
+                else:
+                    nu[j] = nu[j] * np.sqrt(temp)
+    for k in range(n):
+        perm[k] = k
+    for k in range(n):
+        tmpi = perm[k]
+        perm[k] = perm[trans[k]]
+        perm[trans[k]] = tmpi
+    return nz
+
+
+@njit(cache=True)
+def _cpqr_solve(a, n, hc, perm, nz, rhs, c, x):
+    """x = solve(rhs) with a decomposition from :func:`_cpqr_decompose` (Eigen's order of operations)."""
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    if nz == 0:
+        for i in range(n):
+            x[i] = zero
+        return
+    for i in range(n):
+        c[i] = rhs[i]
+    for k in range(nz):
+        tau = hc[k]
+        if n - k == 1:
+            c[k] = c[k] * (one - tau)
+        elif tau != zero:
+            tmp = a[k + 1, k] * c[k + 1]
+            for i in range(k + 2, n):
+                tmp = tmp + a[i, k] * c[i]
+            tmp = tmp + c[k]
+            c[k] = c[k] - tau * tmp
+            for i in range(k + 1, n):
+                c[i] = c[i] - tmp * (tau * a[i, k])
+    for i in range(nz - 1, -1, -1):
+        if c[i] != zero:
+            c[i] = c[i] / a[i, i]
+            for s in range(i):
+                c[s] = c[s] - c[i] * a[s, i]
+    for i in range(nz):
+        x[perm[i]] = c[i]
+    for i in range(nz, n):
+        x[perm[i]] = zero
+
+
+@njit(cache=True, inline="always")
+def _energy_f32(q, p0, p1, p2):
+    """pᵀQp (p = (p0, p1, p2, 1)) in float32 as Eigen evaluates ``p.transpose() * Q * p`` for a Vector4f:
+    each (pᵀQ)_j as one 4-float packet reduced ((x0 + x2) + (x1 + x3)), then (t0 + t1) + (t2 + t3)."""
+    one = np.float32(1.0)
+    r0 = (p0 * q[0, 0] + p2 * q[2, 0]) + (p1 * q[1, 0] + one * q[3, 0])
+    r1 = (p0 * q[0, 1] + p2 * q[2, 1]) + (p1 * q[1, 1] + one * q[3, 1])
+    r2 = (p0 * q[0, 2] + p2 * q[2, 2]) + (p1 * q[1, 2] + one * q[3, 2])
+    r3 = (p0 * q[0, 3] + p2 * q[2, 3]) + (p1 * q[1, 3] + one * q[3, 3])
+    return (r0 * p0 + r1 * p1) + (r2 * p2 + r3 * one)
+
+
+@njit(cache=True)
+def _solve_official_one(q, lo, hi, out, a, hc, perm, nd, nu, trans, rhs, c, x):
+    """Official dual vertex (world units relative to the aabb minimum) of the float32 quadric ``q`` (4×4,
+    regularisation included) in the box [lo, hi]."""
+    for r in range(3):
+        for cc in range(3):
+            a[r, cc] = q[r, cc]
+        rhs[r] = -q[r, 3]
+    nz = _cpqr_decompose(a, 3, hc, perm, nd, nu, trans)
+    _cpqr_solve(a, 3, hc, perm, nz, rhs, c, x)
+    v0, v1, v2 = x[0], x[1], x[2]
+    if (v0 >= lo[0] and v0 <= hi[0] and v1 >= lo[1] and v1 <= hi[1] and v2 >= lo[2] and v2 <= hi[2]):
+        out[0] = v0
+        out[1] = v1
+        out[2] = v2
+        return
+    best = np.float32(np.inf)
+    pp = np.empty(3, dtype=np.float32)
+    for fa in range(3):          # one coordinate on a face of the box, the other two solved (2×2 QR)
+        a1 = (fa + 1) % 3
+        a2 = (fa + 2) % 3
+        a[0, 0] = q[a1, a1]
+        a[0, 1] = q[a1, a2]
+        a[1, 0] = q[a2, a1]
+        a[1, 1] = q[a2, a2]
+        nz2 = _cpqr_decompose(a, 2, hc, perm, nd, nu, trans)
+        for side in range(2):
+            bound = lo[fa] if side == 0 else hi[fa]
+            rhs[0] = -(q[a1, fa] * bound) + -q[a1, 3]
+            rhs[1] = -(q[a2, fa] * bound) + -q[a2, 3]
+            _cpqr_solve(a, 2, hc, perm, nz2, rhs, c, x)
+            if x[0] >= lo[a1] and x[0] <= hi[a1] and x[1] >= lo[a2] and x[1] <= hi[a2]:
+                pp[fa] = bound
+                pp[a1] = x[0]
+                pp[a2] = x[1]
+                err = _energy_f32(q, pp[0], pp[1], pp[2])
+                if err < best:
+                    best = err
+                    out[0] = pp[0]
+                    out[1] = pp[1]
+                    out[2] = pp[2]
+    for fr in range(3):          # two coordinates on the box, one solved
+        a1 = (fr + 1) % 3
+        a2 = (fr + 2) % 3
+        aa = q[fr, fr]
+        for t1 in range(2):
+            for t2 in range(2):
+                q1 = lo[a1] if t1 == 0 else hi[a1]
+                q2 = hi[a2] if t2 == 1 else lo[a2]
+                xv = -(q[fr, a1] * q1 + (q[fr, a2] * q2 + q[fr, 3])) / aa
+                if xv >= lo[fr] and xv <= hi[fr]:
+                    pp[fr] = xv
+                    pp[a1] = q1
+                    pp[a2] = q2
+                    err = _energy_f32(q, pp[0], pp[1], pp[2])
+                    if err < best:
+                        best = err
+                        out[0] = pp[0]
+                        out[1] = pp[1]
+                        out[2] = pp[2]
+    for cx in range(2):          # corners (the official loop starts at the max corner)
+        for cy in range(2):
+            for cz in range(2):
+                p0 = lo[0] if cx else hi[0]
+                p1 = lo[1] if cy else hi[1]
+                p2 = lo[2] if cz else hi[2]
+                err = _energy_f32(q, p0, p1, p2)
+                if err < best:
+                    best = err
+                    out[0] = p0
+                    out[1] = p1
+                    out[2] = p2
+
+
+@njit(cache=True, parallel=True)
+def solve_official(acc, keys, res, vs, reg_weight):
+    """Dual vertices in voxel-local units of a float32 world-frame accumulator (``global_frame=True``),
+    solved with the official float32 arithmetic (:func:`_solve_official_one`)."""
+    n = acc.shape[0]
+    out = np.empty((n, 3), dtype=np.float32)
+    nchunks = 64
+    rw = np.float32(reg_weight)
+    rr = np.int64(res) * np.int64(res)
+    for ch in prange(nchunks):
+        q = np.empty((4, 4), dtype=np.float32)
+        a = np.empty((3, 3), dtype=np.float32)
+        hc = np.empty(3, dtype=np.float32)
+        perm = np.empty(3, dtype=np.int64)
+        trans = np.empty(3, dtype=np.int64)
+        nd = np.empty(3, dtype=np.float32)
+        nu = np.empty(3, dtype=np.float32)
+        rhs = np.empty(3, dtype=np.float32)
+        c = np.empty(3, dtype=np.float32)
+        x = np.empty(3, dtype=np.float32)
+        lo = np.empty(3, dtype=np.float32)
+        hi = np.empty(3, dtype=np.float32)
+        v = np.empty(3, dtype=np.float32)
+        coord = np.empty(3, dtype=np.int64)
+        for i in range((n * ch) // nchunks, (n * (ch + 1)) // nchunks):
+            q[0, 0] = acc[i, 0]
+            q[0, 1] = acc[i, 1]
+            q[0, 2] = acc[i, 2]
+            q[0, 3] = acc[i, 3]
+            q[1, 1] = acc[i, 4]
+            q[1, 2] = acc[i, 5]
+            q[1, 3] = acc[i, 6]
+            q[2, 2] = acc[i, 7]
+            q[2, 3] = acc[i, 8]
+            q[3, 3] = acc[i, 9]
+            if rw > np.float32(0.0):
+                cnt = acc[i, ACC_CNT]
+                m0 = acc[i, ACC_PSUM] / cnt
+                m1 = acc[i, ACC_PSUM + 1] / cnt
+                m2 = acc[i, ACC_PSUM + 2] / cnt
+                s = rw * cnt
+                q[0, 0] = q[0, 0] + s
+                q[1, 1] = q[1, 1] + s
+                q[2, 2] = q[2, 2] + s
+                q[0, 3] = q[0, 3] + s * (-m0)
+                q[1, 3] = q[1, 3] + s * (-m1)
+                q[2, 3] = q[2, 3] + s * (-m2)
+                q[3, 3] = q[3, 3] + s * (m0 * m0 + (m1 * m1 + m2 * m2))
+            for r in range(4):
+                for cc in range(r):
+                    q[r, cc] = q[cc, r]
+            key = keys[i]
+            coord[0] = key // rr
+            coord[1] = (key // res) % res
+            coord[2] = key % res
+            for k in range(3):
+                lo[k] = np.float32(coord[k]) * vs
+                hi[k] = np.float32(coord[k] + 1) * vs
+            _solve_official_one(q, lo, hi, v, a, hc, perm, nd, nu, trans, rhs, c, x)
+            for k in range(3):
+                out[i, k] = v[k] / vs - np.float32(coord[k])
+    return out

@@ -102,40 +102,6 @@ def _triangle_planes(tri: np.ndarray, vs: np.float32) -> tuple[np.ndarray, np.nd
     return n, np.ascontiguousarray(planes)
 
 
-def _solve_official_precision(keys, acc, res, vs, rw) -> np.ndarray:
-    """float32 world-frame solve as in the official code; the box-constrained fallback (outside the voxel)
-    is the exact box QP, in float64, on the float32 quadric."""
-    n = keys.shape[0]
-    f32 = np.float32
-    coords = np.stack([keys // (res * res), (keys // res) % res, keys % res], axis=1)
-    a = np.zeros((n, 3, 3), dtype=np.float32)
-    for (i, j), k in zip(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)), (0, 1, 2, 4, 5, 7)):
-        a[:, i, j] = acc[:, k]
-        a[:, j, i] = acc[:, k]
-    b = acc[:, [3, 6, 8]].astype(np.float32)
-    cnt = acc[:, K.ACC_CNT].astype(np.float32)
-    mean = acc[:, K.ACC_PSUM:K.ACC_PSUM + 3] / cnt[:, None]
-    if rw > 0:
-        w = f32(rw) * cnt
-        a = a + w[:, None, None] * np.eye(3, dtype=np.float32)
-        b = b - w[:, None] * mean
-    with np.errstate(all="ignore"):
-        x = np.linalg.solve(a, -b[:, :, None])[:, :, 0].astype(np.float32)
-    lo = coords.astype(np.float32) * vs
-    hi = (coords + 1).astype(np.float32) * vs
-    inside = np.isfinite(x).all(axis=1) & (x >= lo).all(axis=1) & (x <= hi).all(axis=1)
-    dv = np.empty((n, 3), dtype=np.float32)
-    dv[inside] = x[inside] / vs - coords[inside]
-    u = np.empty(3)
-    for i in np.flatnonzero(~inside):
-        a64 = a[i].astype(np.float64)
-        o = lo[i].astype(np.float64)
-        lb = (a64 @ o + b[i].astype(np.float64)) / float(vs)
-        K._solve_box_qp(a64, lb, (mean[i].astype(np.float64) - o) / float(vs), u)
-        dv[i] = u
-    return np.clip(dv, 0.0, 1.0)
-
-
 def area_l1_axis_x(tri: np.ndarray, vs) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per triangle: L1 area in voxel units and the voxel x-range it spans (for slab balancing)."""
     cross = np.cross(tri[:, 1].astype(np.float64) - tri[:, 0], tri[:, 2].astype(np.float64) - tri[:, 0])
@@ -193,7 +159,9 @@ def _convert_serial(tri, normals, planes, local, faces, res, vs, vox_est, gf, fa
             K.boundary_term(seg, float(boundary_weight), res, vs, *vmap, acc, gf)
     t3 = time.perf_counter()
     if gf:
-        dv = _solve_official_precision(keys, acc, res, vs, rw)
+        with threads_for(n):
+            dv = K.solve_official(acc, keys, res, vs, rw)
+        dv = np.clip(dv, 0.0, 1.0)
     else:
         with threads_for(n):
             dv = K.solve_dual_vertices(acc, rw)
