@@ -122,7 +122,7 @@ def _sample_mip(tex, tex_info, level_info, tid, level, u, v, wrap_s, wrap_t, out
     first = tex_info[tid, 0]
     nlev = tex_info[tid, 1]
     ch = tex_info[tid, 2]
-    if not (level > 0.0):      # also catches NaN
+    if not (level > 0.0) or not np.isfinite(level):     # official: non-finite or <= 0 → base level
         lo, hi, t = 0, 0, 0.0
     elif level >= nlev - 1:
         lo, hi, t = nlev - 1, nlev - 1, 0.0
@@ -201,7 +201,7 @@ def shade_pairs(seg_start, pair_tri, pair_vox_coord, tri, tri_uv, tri_col, tri_m
             b = mat_f[m, 2] * vc2
             a = mat_f[m, 3] * vc3
             if bc_tex >= 0:
-                level = np.log2(tri_miplen[f] * tex_info[bc_tex, 3])
+                level = np.float64(np.log2(tri_miplen[f] * np.float32(tex_info[bc_tex, 3])))
                 _sample_mip(tex, tex_info, level_info, bc_tex, level, u, v, wrap_s, wrap_t, smp, tmp)
                 r *= smp[0] / 255.0
                 g *= smp[1] / 255.0
@@ -210,7 +210,7 @@ def shade_pairs(seg_start, pair_tri, pair_vox_coord, tri, tri_uv, tri_col, tri_m
             metal = mat_f[m, 4]
             rough = mat_f[m, 5]
             if mr_tex >= 0:
-                level = np.log2(tri_miplen[f] * tex_info[mr_tex, 3])
+                level = np.float64(np.log2(tri_miplen[f] * np.float32(tex_info[mr_tex, 3])))
                 _sample_mip(tex, tex_info, level_info, mr_tex, level, u, v, wrap_s, wrap_t, smp, tmp)
                 rough *= smp[1] / 255.0
                 metal *= smp[2] / 255.0

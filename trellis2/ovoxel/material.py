@@ -47,22 +47,32 @@ def build_mipmaps(tex: np.ndarray) -> list[np.ndarray]:
 
 
 def triangle_mip_lengths(tri: np.ndarray, uv: np.ndarray, voxel_size: float) -> np.ndarray:
-    """UV units per voxel, ``vs / sqrt(|dP/du|·|dP/dv|)``, per triangle (1e6 for degenerate UVs)."""
-    e1 = tri[:, 1].astype(np.float64) - tri[:, 0]
-    e2 = tri[:, 2].astype(np.float64) - tri[:, 0]
-    du1 = uv[:, 1, 0].astype(np.float64) - uv[:, 0, 0]
-    dv1 = uv[:, 1, 1].astype(np.float64) - uv[:, 0, 1]
-    du2 = uv[:, 2, 0].astype(np.float64) - uv[:, 0, 0]
-    dv2 = uv[:, 2, 1].astype(np.float64) - uv[:, 0, 1]
-    det = du1 * dv2 - du2 * dv1
-    ok = np.abs(det) >= 1e-6
-    safe = np.where(ok, det, 1.0)[:, None]
-    dpdu = (e1 * dv2[:, None] - e2 * dv1[:, None]) / safe
-    dpdv = (e2 * du1[:, None] - e1 * du2[:, None]) / safe
-    denom = np.sqrt(np.linalg.norm(dpdu, axis=1) * np.linalg.norm(dpdv, axis=1))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        out = np.where(ok & (denom > 0), float(voxel_size) / denom, 1e6)
-    return out
+    """UV units per voxel, ``vs / sqrt(|dP/du|·|dP/dv|)``, per triangle (float32, as the official code).
+
+    Triangles whose UV determinant is below 1e-6 take the official default ``|dP/du| = |dP/dv| = 1e6``,
+    i.e. ``vs · 1e-6`` UV units per voxel: they sample the base level, not the coarsest one.
+    """
+    f32 = np.float32
+    t = tri.astype(f32)
+    u = uv.astype(f32)
+    e1 = t[:, 1] - t[:, 0]
+    e2 = t[:, 2] - t[:, 0]
+    du1 = u[:, 1, 0] - u[:, 0, 0]
+    dv1 = u[:, 1, 1] - u[:, 0, 1]
+    du2 = u[:, 2, 0] - u[:, 0, 0]
+    dv2 = u[:, 2, 1] - u[:, 0, 1]
+    det = du1 * dv2 - dv1 * du2
+    ok = np.abs(det.astype(np.float64)) >= 1e-6
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        inv = f32(1.0) / np.where(ok, det, f32(1.0))
+        tv = dv2[:, None] * e1 - dv1[:, None] * e2           # det · dP/du
+        bv = du1[:, None] * e2 - du2[:, None] * e1           # det · dP/dv
+        tn = np.sqrt(tv[:, 0] * tv[:, 0] + (tv[:, 1] * tv[:, 1] + tv[:, 2] * tv[:, 2]))
+        bn = np.sqrt(bv[:, 0] * bv[:, 0] + (bv[:, 1] * bv[:, 1] + bv[:, 2] * bv[:, 2]))
+        mu = np.where(ok, inv * tn, f32(1e6))
+        mv = np.where(ok, inv * bn, f32(1e6))
+        out = f32(voxel_size) / np.sqrt(mu * mv)
+    return out.astype(f32)
 
 
 def _pack_materials(materials: list[Material]):
