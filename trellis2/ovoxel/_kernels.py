@@ -6,9 +6,11 @@ index out of bounds. Every voxel coordinate a kernel writes is range-checked aga
 
 The scan-line, face-box and boundary-DDA kernels reproduce the official converter's arithmetic (float32
 inputs, double-precision scan lines, ``int()`` truncation, clamps, closed/strict comparisons) so that the
-voxel set, its order and the flags are identical. The quadrics differ on purpose (see
-``docs/differences.md``): each voxel accumulates them in its own frame, in voxel units (``x = (coord +
-u)·vs``), so float32 sums of O(1) numbers stay accurate and the solve needs no large-offset cancellation.
+voxel set, its order and the flags are identical. The quadrics are accumulated as the official code does
+them too: float32 4×4 plane and line quadrics in world units relative to the aabb minimum, summed in
+float32 in the official order. That is what makes the dual vertices reproducible: where a voxel's
+unconstrained minimum leaves the voxel, the official box-constrained choice among nearly equal candidates
+is decided by the float32 rounding of these sums (see :func:`solve_dual_vertices`).
 
 Per-voxel arrays are indexed in first-touch order, which is the official output order.
 """
@@ -66,8 +68,8 @@ def _slot(key, shift):
 BRICK_SHIFT = 2
 BRICK_VOX = 64
 
-# per-voxel accumulator (float32, voxel-local coordinates in voxel units):
-#   0..9 plane/line quadric (a00 a01 a02 b0 a11 a12 b1 a22 b2 c), 10..12 sum of crossing points, 13 count
+# per-voxel accumulator (float32, world units relative to the aabb minimum): 0..9 the upper triangle of the
+# 4x4 quadric (q00 q01 q02 q03 q11 q12 q13 q22 q23 q33), 10..12 sum of crossing points, 13 crossing count
 ACC_SIZE = 14
 ACC_PSUM = 10
 ACC_CNT = 13
@@ -98,18 +100,23 @@ def map_lookup(bkeys, bvals, bvox, bshift, bmask, nb, x, y, z):
 
 
 @njit(cache=True, inline="always")
-def _add_plane(acc, v, n0, n1, n2, dd, w):
-    """acc[v] += w · quadric of the plane n·u + dd = 0 (local voxel units)."""
-    acc[v, 0] += np.float32(w * n0 * n0)
-    acc[v, 1] += np.float32(w * n0 * n1)
-    acc[v, 2] += np.float32(w * n0 * n2)
-    acc[v, 3] += np.float32(w * n0 * dd)
-    acc[v, 4] += np.float32(w * n1 * n1)
-    acc[v, 5] += np.float32(w * n1 * n2)
-    acc[v, 6] += np.float32(w * n1 * dd)
-    acc[v, 7] += np.float32(w * n2 * n2)
-    acc[v, 8] += np.float32(w * n2 * dd)
-    acc[v, 9] += np.float32(w * dd * dd)
+def _plane_quadric_f32(planes, f, out):
+    """The official float32 plane quadric ``[n; d][n; d]ᵀ`` of triangle ``f`` (float32 products: the
+    float64 product of two float32 values rounded once) into ``out`` in the accumulator layout."""
+    n0 = planes[f, 0]
+    n1 = planes[f, 1]
+    n2 = planes[f, 2]
+    d = planes[f, 3]
+    out[0] = np.float32(n0 * n0)
+    out[1] = np.float32(n0 * n1)
+    out[2] = np.float32(n0 * n2)
+    out[3] = np.float32(n0 * d)
+    out[4] = np.float32(n1 * n1)
+    out[5] = np.float32(n1 * n2)
+    out[6] = np.float32(n1 * d)
+    out[7] = np.float32(n2 * n2)
+    out[8] = np.float32(n2 * d)
+    out[9] = np.float32(d * d)
 
 
 @njit(cache=True, inline="always")
@@ -133,20 +140,19 @@ def _scan_frame(tri, f, ax0, ax1, ax2, px, py, pz):
 
 
 @njit(cache=True)
-def scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox, global_frame=False,
-                   x_lo=0, x_hi=-1, stamps=None):
+def scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox, x_lo=0, x_hi=-1, stamps=None):
     """Scan-line crossings of every triangle with the three families of interior lattice lines.
 
     ``tri``: (F, 3, 3) float32 vertex positions relative to the aabb minimum. ``planes``: (F, 4) float64
-    unit normal and offset ``d/vs`` of each triangle's plane (``n·x + d = 0``). ``vs``: float32 voxel size.
+    copies of the float32 unit normal and offset of each triangle's plane (``n·x + d = 0``, world units
+    relative to the aabb minimum). ``vs``: float32 voxel size.
     Output buffers (zero-filled, allocated by the caller): ``keys`` (cap,) int64 linear keys ``x·R²+y·R+z``,
     ``acc`` (cap, ACC_SIZE) float32, ``flags`` (cap,) uint8 (bit a: the axis-a edge at the max corner is
     crossed), and the voxel map ``bkeys``/``bvals`` (power-of-two brick hash table) and ``bvox`` (bricks,
     64). Voxels are numbered in first-touch order.
 
     Returns ``(n_voxels, n_bricks)``, or ``(-1, -1)`` if a buffer was too small (the caller retries with
-    larger buffers; the hot loop never reallocates). ``global_frame=True`` accumulates in world units
-    relative to the aabb minimum instead (``planes[:, 3]`` is then ``d`` itself), as the official code does.
+    larger buffers; the hot loop never reallocates).
 
     Only voxels with ``x_lo <= x < x_hi`` are created (default: all), so disjoint x-slabs can be scanned in
     parallel; each voxel still sees its crossings in the serial order, so its sums are bitwise those of a
@@ -182,8 +188,8 @@ def scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox, g
     pz = np.empty(3, dtype=np.float64)
     order = np.empty(3, dtype=np.int64)
     coord = np.empty(3, dtype=np.int64)
-    point = np.empty(3, dtype=np.float64)
-    wpt = np.empty(3, dtype=np.float64)
+    wpt = np.empty(3, dtype=np.float32)
+    q = np.empty(10, dtype=np.float32)
 
     for f in range(tri.shape[0]):
         # touched voxels have x within one voxel of the triangle's x-extent: skip triangles off the slab
@@ -191,10 +197,7 @@ def scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox, g
         tx_hi = max(tri[f, 0, 0], max(tri[f, 1, 0], tri[f, 2, 0])) * inv_vs_f
         if tx_hi < x_lo - 2 or tx_lo > x_hi + 1:
             continue
-        n0 = planes[f, 0]
-        n1 = planes[f, 1]
-        n2 = planes[f, 2]
-        dvs = planes[f, 3]
+        _plane_quadric_f32(planes, f, q)
         for ax2 in range(3):
             ax0 = (ax2 + 1) % 3
             ax1 = (ax2 + 2) % 3
@@ -237,13 +240,9 @@ def scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox, g
                             continue
                         if ax2 == 0 and (zi < x_lo or zi >= x_hi):
                             continue
-                        if global_frame:
-                            wpt[ax0] = x
-                            wpt[ax1] = y
-                            wpt[ax2] = z
-                        point[ax0] = x / vs_d
-                        point[ax1] = y / vs_d
-                        point[ax2] = z / vs_d
+                        wpt[ax0] = np.float32(x)
+                        wpt[ax1] = np.float32(y)
+                        wpt[ax2] = np.float32(z)
                         for dx in range(2):
                             for dy in range(2):
                                 coord[ax0] = xi + dx
@@ -285,17 +284,11 @@ def scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox, g
                                         stamps[n] = (((((f * 3 + ax2) * 2 + half) * res + yi) * res + xi) * 4
                                                      + dx * 2 + dy)
                                     n += 1
-                                if global_frame:
-                                    _add_plane(acc, v, n0, n1, n2, dvs, 1.0)
-                                    acc[v, ACC_PSUM] += np.float32(wpt[0])
-                                    acc[v, ACC_PSUM + 1] += np.float32(wpt[1])
-                                    acc[v, ACC_PSUM + 2] += np.float32(wpt[2])
-                                else:
-                                    dd = dvs + n0 * cx + n1 * cy + n2 * cz
-                                    _add_plane(acc, v, n0, n1, n2, dd, 1.0)
-                                    acc[v, ACC_PSUM] += np.float32(point[0] - cx)
-                                    acc[v, ACC_PSUM + 1] += np.float32(point[1] - cy)
-                                    acc[v, ACC_PSUM + 2] += np.float32(point[2] - cz)
+                                for k in range(10):
+                                    acc[v, k] += q[k]
+                                acc[v, ACC_PSUM] += wpt[0]
+                                acc[v, ACC_PSUM + 1] += wpt[1]
+                                acc[v, ACC_PSUM + 2] += wpt[2]
                                 acc[v, ACC_CNT] += np.float32(1.0)
                                 if dx == 0 and dy == 0:
                                     flags[v] |= np.uint8(1 << ax2)
@@ -319,8 +312,7 @@ def _edge_setup(out, o, na, nb, va, vb, vsa, vsb):
 
 
 @njit(cache=True)
-def _face_term_slab(tri, normals, planes, res, vs, bkeys, bvals, bshift, bmask, bvox, nb, acc, x_lo, x_hi,
-                    global_frame):
+def _face_term_slab(tri, normals, planes, res, vs, bkeys, bvals, bshift, bmask, bvox, nb, acc, x_lo, x_hi):
     """Add each triangle's plane quadric to every active voxel it overlaps.
 
     The overlap test is the official conservative triangle/box test (plane through the box, then the
@@ -338,6 +330,7 @@ def _face_term_slab(tri, normals, planes, res, vs, bkeys, bvals, bshift, bmask, 
     cst = np.empty(27, dtype=np.float32)
     idx = np.empty(3, dtype=np.int64)
     nf = np.empty(3, dtype=np.float64)
+    q = np.empty(10, dtype=np.float32)
     for f in range(tri.shape[0]):
         n0 = normals[f, 0]
         n1 = normals[f, 1]
@@ -392,10 +385,7 @@ def _face_term_slab(tri, normals, planes, res, vs, bkeys, bvals, bshift, bmask, 
         nk_vs = nf[ak] * vs_d
         plo = min(-np.float64(d1), -np.float64(d2))
         phi = max(-np.float64(d1), -np.float64(d2))
-        pn0 = planes[f, 0]
-        pn1 = planes[f, 1]
-        pn2 = planes[f, 2]
-        dvs = planes[f, 3]
+        _plane_quadric_f32(planes, f, q)
         for ii in range(lo[ai], hi[ai]):
             for jj in range(lo[aj], hi[aj]):
                 sfix = nf[ai] * (ii * vs_d) + nf[aj] * (jj * vs_d)
@@ -431,29 +421,27 @@ def _face_term_slab(tri, normals, planes, res, vs, bkeys, bvals, bshift, bmask, 
                         continue
                     v = map_lookup(bkeys, bvals, bvox, bshift, bmask, nb, idx[0], idx[1], idx[2])
                     if v >= 0:
-                        dd = dvs if global_frame else dvs + pn0 * idx[0] + pn1 * idx[1] + pn2 * idx[2]
-                        _add_plane(acc, v, pn0, pn1, pn2, dd, 1.0)
+                        for k in range(10):
+                            acc[v, k] += q[k]
 
 
 @njit(cache=True, parallel=True)
-def face_term(tri, normals, planes, res, vs, bkeys, bvals, bshift, bmask, bvox, nb, acc, slab_bounds,
-              global_frame=False):
+def face_term(tri, normals, planes, res, vs, bkeys, bvals, bshift, bmask, bvox, nb, acc, slab_bounds):
     """:func:`_face_term_slab` over the x-slabs ``slab_bounds[s]:slab_bounds[s+1]`` in parallel (each voxel
     belongs to one slab, so no two threads write the same accumulator; the summation order per voxel is
     the triangle order, as in a serial run)."""
     for s in prange(slab_bounds.shape[0] - 1):
         _face_term_slab(tri, normals, planes, res, vs, bkeys, bvals, bshift, bmask, bvox, nb, acc,
-                        slab_bounds[s], slab_bounds[s + 1], global_frame)
+                        slab_bounds[s], slab_bounds[s + 1])
 
 
 @njit(cache=True)
-def _line_quadric_f32(d, v0x, v0y, v0z, w, out):
+def _line_quadric_f32(d, v0x, v0y, v0z, w, a, out):
     """The official float32 line quadric of a boundary segment, times ``w`` (float32), into ``out`` in the
     accumulator layout: ``A = I − float(d dᵀ)``, ``b = −A v0``, ``c = v0ᵀ A v0`` with Eigen's evaluation
     order for fixed-size 3-vectors (``x0 + (x1 + x2)``)."""
     one = np.float32(1.0)
     zero = np.float32(0.0)
-    a = np.empty((3, 3), dtype=np.float32)
     for r in range(3):
         for cc in range(3):
             a[r, cc] = (one if r == cc else zero) - np.float32(d[r] * d[cc])
@@ -477,8 +465,9 @@ def _line_quadric_f32(d, v0x, v0y, v0z, w, out):
 
 
 @njit(cache=True)
-def boundary_term(seg, weight, res, vs, bkeys, bvals, bshift, bmask, bvox, nb, acc, global_frame=False):
-    """Add ``weight`` × squared distance to each boundary segment's line to the voxels it passes through.
+def boundary_term(seg, weight, res, vs, bkeys, bvals, bshift, bmask, bvox, nb, acc):
+    """Add ``weight`` (float32) × the squared-distance quadric of each boundary segment's line to the voxels
+    it passes through.
 
     ``seg``: (S, 2, 3) float32 endpoints relative to the aabb minimum. The voxel walk is the official 3-D
     DDA from the first endpoint (same float32/double mix, same tie-breaking, same stop test).
@@ -489,7 +478,7 @@ def boundary_term(seg, weight, res, vs, bkeys, bvals, bshift, bmask, bvox, nb, a
     tmax = np.empty(3, dtype=np.float64)
     tdelta = np.empty(3, dtype=np.float64)
     d = np.empty(3, dtype=np.float64)
-    a = np.empty((3, 3), dtype=np.float64)
+    a32 = np.empty((3, 3), dtype=np.float32)
     q32 = np.empty(10, dtype=np.float32)
     vs_d = np.float64(vs)
     for si in range(seg.shape[0]):
@@ -501,11 +490,7 @@ def boundary_term(seg, weight, res, vs, bkeys, bvals, bshift, bmask, bvox, nb, a
             continue
         for k in range(3):
             d[k] /= length
-        for r in range(3):
-            for cc in range(3):
-                a[r, cc] = (1.0 if r == cc else 0.0) - d[r] * d[cc]
-        if global_frame:
-            _line_quadric_f32(d, seg[si, 0, 0], seg[si, 0, 1], seg[si, 0, 2], np.float32(weight), q32)
+        _line_quadric_f32(d, seg[si, 0, 0], seg[si, 0, 1], seg[si, 0, 2], np.float32(weight), a32, q32)
         for k in range(3):
             cur[k] = _trunc(np.floor(seg[si, 0, k] / vs))
             step[k] = 1 if d[k] > 0.0 else -1
@@ -519,27 +504,9 @@ def boundary_term(seg, weight, res, vs, bkeys, bvals, bshift, bmask, bvox, nb, a
         while True:
             if (0 <= cur[0] < res) and (0 <= cur[1] < res) and (0 <= cur[2] < res):
                 v = map_lookup(bkeys, bvals, bvox, bshift, bmask, nb, cur[0], cur[1], cur[2])
-                if v >= 0 and global_frame:
+                if v >= 0:
                     for k in range(10):
                         acc[v, k] += q32[k]
-                elif v >= 0:
-                    # line through the local endpoint p: |A(u - p)|² = uᵀAu - 2(Ap)ᵀu + pᵀAp
-                    p0 = np.float64(seg[si, 0, 0]) / vs_d - cur[0]
-                    p1 = np.float64(seg[si, 0, 1]) / vs_d - cur[1]
-                    p2 = np.float64(seg[si, 0, 2]) / vs_d - cur[2]
-                    ap0 = a[0, 0] * p0 + a[0, 1] * p1 + a[0, 2] * p2
-                    ap1 = a[1, 0] * p0 + a[1, 1] * p1 + a[1, 2] * p2
-                    ap2 = a[2, 0] * p0 + a[2, 1] * p1 + a[2, 2] * p2
-                    acc[v, 0] += np.float32(weight * a[0, 0])
-                    acc[v, 1] += np.float32(weight * a[0, 1])
-                    acc[v, 2] += np.float32(weight * a[0, 2])
-                    acc[v, 3] += np.float32(-weight * ap0)
-                    acc[v, 4] += np.float32(weight * a[1, 1])
-                    acc[v, 5] += np.float32(weight * a[1, 2])
-                    acc[v, 6] += np.float32(-weight * ap1)
-                    acc[v, 7] += np.float32(weight * a[2, 2])
-                    acc[v, 8] += np.float32(-weight * ap2)
-                    acc[v, 9] += np.float32(weight * (ap0 * p0 + ap1 * p1 + ap2 * p2))
             if tmax[0] < tmax[1]:
                 ax = 0 if tmax[0] < tmax[2] else 2
             else:
@@ -548,238 +515,6 @@ def boundary_term(seg, weight, res, vs, bkeys, bvals, bshift, bmask, bvox, nb, a
                 break
             cur[ax] += step[ax]
             tmax[ax] += tdelta[ax]
-
-
-@njit(cache=True, inline="always")
-def _energy(a, b, u0, u1, u2):
-    return (a[0, 0] * u0 * u0 + a[1, 1] * u1 * u1 + a[2, 2] * u2 * u2
-            + 2.0 * (a[0, 1] * u0 * u1 + a[0, 2] * u0 * u2 + a[1, 2] * u1 * u2)
-            + 2.0 * (b[0] * u0 + b[1] * u1 + b[2] * u2))
-
-
-@njit(cache=True)
-def _jacobi_pinv_solve(a, rhs, center, out):
-    """out = center + pinv(a) (rhs - a center), with a symmetric 3x3 (cyclic Jacobi eigen-decomposition)."""
-    m = a.copy()
-    vec = np.eye(3)
-    for _sweep in range(30):
-        off = abs(m[0, 1]) + abs(m[0, 2]) + abs(m[1, 2])
-        if off < 1e-300:
-            break
-        for p in range(2):
-            for q in range(p + 1, 3):
-                if abs(m[p, q]) < 1e-300:
-                    continue
-                theta = (m[q, q] - m[p, p]) / (2.0 * m[p, q])
-                t = (1.0 if theta >= 0 else -1.0) / (abs(theta) + np.sqrt(theta * theta + 1.0))
-                cs = 1.0 / np.sqrt(t * t + 1.0)
-                sn = t * cs
-                for k in range(3):
-                    mkp = m[k, p]
-                    mkq = m[k, q]
-                    m[k, p] = cs * mkp - sn * mkq
-                    m[k, q] = sn * mkp + cs * mkq
-                for k in range(3):
-                    mpk = m[p, k]
-                    mqk = m[q, k]
-                    m[p, k] = cs * mpk - sn * mqk
-                    m[q, k] = sn * mpk + cs * mqk
-                for k in range(3):
-                    vkp = vec[k, p]
-                    vkq = vec[k, q]
-                    vec[k, p] = cs * vkp - sn * vkq
-                    vec[k, q] = sn * vkp + cs * vkq
-    lmax = max(abs(m[0, 0]), max(abs(m[1, 1]), abs(m[2, 2])))
-    r = np.empty(3)
-    for k in range(3):
-        r[k] = rhs[k] - (a[k, 0] * center[0] + a[k, 1] * center[1] + a[k, 2] * center[2])
-    for k in range(3):
-        out[k] = center[k]
-    for e in range(3):
-        lam = m[e, e]
-        if abs(lam) <= 1e-7 * lmax or lam == 0.0:
-            continue
-        proj = (vec[0, e] * r[0] + vec[1, e] * r[1] + vec[2, e] * r[2]) / lam
-        for k in range(3):
-            out[k] += proj * vec[k, e]
-
-
-@njit(cache=True, inline="always")
-def _inside(u0, u1, u2):
-    return 0.0 <= u0 <= 1.0 and 0.0 <= u1 <= 1.0 and 0.0 <= u2 <= 1.0
-
-
-@njit(cache=True)
-def _solve_box_qp(a, b, center, out):
-    """Minimise uᵀAu + 2bᵀu over the closed unit cube [0,1]³ (A symmetric PSD), exactly.
-
-    The interior candidate is the unconstrained minimum; otherwise the minimum lies in the relative
-    interior of one face, edge or corner of the cube, so every one of the 6 + 12 + 8 restricted minima
-    is evaluated and the feasible one with the lowest energy is kept. Allocation-free on the common path.
-    """
-    det = (a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[1, 2])
-           - a[0, 1] * (a[0, 1] * a[2, 2] - a[1, 2] * a[0, 2])
-           + a[0, 2] * (a[0, 1] * a[1, 2] - a[1, 1] * a[0, 2]))
-    tr = a[0, 0] + a[1, 1] + a[2, 2]
-    if tr > 0.0 and det > 1e-9 * tr * tr * tr:
-        inv = 1.0 / det
-        c00 = a[1, 1] * a[2, 2] - a[1, 2] * a[1, 2]
-        c01 = a[0, 2] * a[1, 2] - a[0, 1] * a[2, 2]
-        c02 = a[0, 1] * a[1, 2] - a[0, 2] * a[1, 1]
-        c11 = a[0, 0] * a[2, 2] - a[0, 2] * a[0, 2]
-        c12 = a[0, 1] * a[0, 2] - a[0, 0] * a[1, 2]
-        c22 = a[0, 0] * a[1, 1] - a[0, 1] * a[0, 1]
-        out[0] = -(c00 * b[0] + c01 * b[1] + c02 * b[2]) * inv
-        out[1] = -(c01 * b[0] + c11 * b[1] + c12 * b[2]) * inv
-        out[2] = -(c02 * b[0] + c12 * b[1] + c22 * b[2]) * inv
-    else:
-        rhs = np.empty(3)
-        rhs[0] = -b[0]
-        rhs[1] = -b[1]
-        rhs[2] = -b[2]
-        _jacobi_pinv_solve(a, rhs, center, out)
-    if _inside(out[0], out[1], out[2]):
-        return
-    best = np.inf
-    bu0, bu1, bu2 = 0.5, 0.5, 0.5
-    scale = max(tr, 1e-300)
-    # faces: one coordinate fixed at 0 or 1, the other two solved
-    for fa in range(3):
-        f1 = (fa + 1) % 3
-        f2 = (fa + 2) % 3
-        det2 = a[f1, f1] * a[f2, f2] - a[f1, f2] * a[f1, f2]
-        if det2 <= 1e-12 * scale * scale:
-            continue
-        for t in range(2):
-            tv = np.float64(t)
-            r1 = -(b[f1] + a[f1, fa] * tv)
-            r2 = -(b[f2] + a[f2, fa] * tv)
-            x1 = (a[f2, f2] * r1 - a[f1, f2] * r2) / det2
-            x2 = (a[f1, f1] * r2 - a[f1, f2] * r1) / det2
-            if 0.0 <= x1 <= 1.0 and 0.0 <= x2 <= 1.0:
-                if fa == 0:
-                    u0, u1, u2 = tv, x1, x2
-                elif fa == 1:
-                    u0, u1, u2 = x2, tv, x1
-                else:
-                    u0, u1, u2 = x1, x2, tv
-                en = _energy(a, b, u0, u1, u2)
-                if en < best:
-                    best = en
-                    bu0, bu1, bu2 = u0, u1, u2
-    # edges: one coordinate free, the other two at 0 or 1
-    for fa in range(3):
-        f1 = (fa + 1) % 3
-        f2 = (fa + 2) % 3
-        if a[fa, fa] <= 1e-12 * scale:
-            continue
-        for t1 in range(2):
-            for t2 in range(2):
-                x = -(b[fa] + a[fa, f1] * t1 + a[fa, f2] * t2) / a[fa, fa]
-                if 0.0 <= x <= 1.0:
-                    if fa == 0:
-                        u0, u1, u2 = x, np.float64(t1), np.float64(t2)
-                    elif fa == 1:
-                        u0, u1, u2 = np.float64(t2), x, np.float64(t1)
-                    else:
-                        u0, u1, u2 = np.float64(t1), np.float64(t2), x
-                    en = _energy(a, b, u0, u1, u2)
-                    if en < best:
-                        best = en
-                        bu0, bu1, bu2 = u0, u1, u2
-    # corners
-    for cx in range(2):
-        for cy in range(2):
-            for cz in range(2):
-                en = _energy(a, b, np.float64(cx), np.float64(cy), np.float64(cz))
-                if en < best:
-                    best = en
-                    bu0, bu1, bu2 = np.float64(cx), np.float64(cy), np.float64(cz)
-    out[0] = bu0
-    out[1] = bu1
-    out[2] = bu2
-
-
-@njit(cache=True)
-def _solve_range(acc, reg_weight, out, lo, hi):
-    """Serial body of :func:`solve_dual_vertices` for voxels ``lo:hi``."""
-    a = np.empty((3, 3))
-    b = np.empty(3)
-    center = np.empty(3)
-    u = np.empty(3)
-    for i in range(lo, hi):
-        c = np.float64(acc[i, ACC_CNT])
-        m0 = np.float64(acc[i, ACC_PSUM]) / c
-        m1 = np.float64(acc[i, ACC_PSUM + 1]) / c
-        m2 = np.float64(acc[i, ACC_PSUM + 2]) / c
-        w = reg_weight * c if reg_weight > 0.0 else 0.0
-        a00 = np.float64(acc[i, 0]) + w
-        a01 = np.float64(acc[i, 1])
-        a02 = np.float64(acc[i, 2])
-        a11 = np.float64(acc[i, 4]) + w
-        a12 = np.float64(acc[i, 5])
-        a22 = np.float64(acc[i, 7]) + w
-        b0 = np.float64(acc[i, 3]) - w * m0
-        b1 = np.float64(acc[i, 6]) - w * m1
-        b2 = np.float64(acc[i, 8]) - w * m2
-        c00 = a11 * a22 - a12 * a12
-        c01 = a02 * a12 - a01 * a22
-        c02 = a01 * a12 - a02 * a11
-        det = a00 * c00 + a01 * c01 + a02 * c02
-        tr = a00 + a11 + a22
-        if tr > 0.0 and det > 1e-9 * tr * tr * tr:
-            c11 = a00 * a22 - a02 * a02
-            c12 = a01 * a02 - a00 * a12
-            c22 = a00 * a11 - a01 * a01
-            inv = -1.0 / det
-            u0 = (c00 * b0 + c01 * b1 + c02 * b2) * inv
-            u1 = (c01 * b0 + c11 * b1 + c12 * b2) * inv
-            u2 = (c02 * b0 + c12 * b1 + c22 * b2) * inv
-            if 0.0 <= u0 <= 1.0 and 0.0 <= u1 <= 1.0 and 0.0 <= u2 <= 1.0:
-                out[i, 0] = np.float32(u0)
-                out[i, 1] = np.float32(u1)
-                out[i, 2] = np.float32(u2)
-                continue
-        a[0, 0] = a00
-        a[0, 1] = a01
-        a[0, 2] = a02
-        a[1, 0] = a01
-        a[1, 1] = a11
-        a[1, 2] = a12
-        a[2, 0] = a02
-        a[2, 1] = a12
-        a[2, 2] = a22
-        b[0] = b0
-        b[1] = b1
-        b[2] = b2
-        center[0] = m0
-        center[1] = m1
-        center[2] = m2
-        _solve_box_qp(a, b, center, u)
-        for k in range(3):
-            val = u[k]
-            if val < 0.0:
-                val = 0.0
-            elif val > 1.0:
-                val = 1.0
-            out[i, k] = np.float32(val)
-
-
-@njit(cache=True, parallel=True)
-def solve_dual_vertices(acc, reg_weight):
-    """Dual vertex of each voxel in voxel-local units [0, 1]³ (float32).
-
-    ``acc`` holds each voxel's quadric in its local frame (``x = (coord + u)·vs``, energies divided by
-    vs², which leaves the minimiser unchanged); ``reg_weight``·cnt·|u − mean crossing|² is added and the
-    result minimised over the closed unit cube: the unconstrained minimum (closed form, scalar code) when it
-    lies inside, else the exact box QP of :func:`_solve_box_qp`.
-    """
-    n = acc.shape[0]
-    out = np.empty((n, 3), dtype=np.float32)
-    nchunks = 64
-    for ch in prange(nchunks):
-        _solve_range(acc, reg_weight, out, (n * ch) // nchunks, (n * (ch + 1)) // nchunks)
-    return out
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -793,7 +528,7 @@ def scan_slabs(tri, planes, res, vs, bounds, keys, acc, flags, stamps, bkeys, bv
     counts = np.zeros(ns, dtype=np.int64)
     for s in prange(ns):
         n, _ = scan_crossings(tri, planes, res, vs, keys[s], acc[s], flags[s], bkeys[s], bvals[s], bvox[s],
-                              False, bounds[s], bounds[s + 1], stamps[s])
+                              bounds[s], bounds[s + 1], stamps[s])
         counts[s] = n
     return counts
 
@@ -802,23 +537,14 @@ def scan_slabs(tri, planes, res, vs, bounds, keys, acc, flags, stamps, bkeys, bv
 def face_slabs(tri, normals, planes, res, vs, bounds, bkeys, bvals, bshift, bmask, bvox, nb, acc):
     for s in prange(bounds.shape[0] - 1):
         _face_term_slab(tri, normals, planes, res, vs, bkeys[s], bvals[s], bshift, bmask, bvox[s], nb, acc[s],
-                        bounds[s], bounds[s + 1], False)
+                        bounds[s], bounds[s + 1])
 
 
 @njit(cache=True, parallel=True)
 def boundary_slabs(seg, weight, res, vs, bounds, bkeys, bvals, bshift, bmask, bvox, nb, acc):
     # each slab walks every segment; voxels of other slabs are absent from its map, so they are skipped
     for s in prange(bounds.shape[0] - 1):
-        boundary_term(seg, weight, res, vs, bkeys[s], bvals[s], bshift, bmask, bvox[s], nb, acc[s], False)
-
-
-@njit(cache=True, parallel=True)
-def solve_slabs(acc, counts, reg_weight):
-    ns = counts.shape[0]
-    out = np.empty((ns, acc.shape[1], 3), dtype=np.float32)
-    for s in prange(ns):
-        _solve_range(acc[s], reg_weight, out[s], 0, counts[s])
-    return out
+        boundary_term(seg, weight, res, vs, bkeys[s], bvals[s], bshift, bmask, bvox[s], nb, acc[s])
 
 
 @njit(cache=True)
@@ -1015,7 +741,7 @@ def _energy_f32(q, p0, p1, p2):
 
 
 @njit(cache=True)
-def _solve_official_one(q, lo, hi, out, a, hc, perm, nd, nu, trans, rhs, c, x):
+def _solve_official_one(q, lo, hi, out, a, hc, perm, nd, nu, trans, rhs, c, x, pp):
     """Official dual vertex (world units relative to the aabb minimum) of the float32 quadric ``q`` (4×4,
     regularisation included) in the box [lo, hi]."""
     for r in range(3):
@@ -1031,7 +757,6 @@ def _solve_official_one(q, lo, hi, out, a, hc, perm, nd, nu, trans, rhs, c, x):
         out[2] = v2
         return
     best = np.float32(np.inf)
-    pp = np.empty(3, dtype=np.float32)
     for fa in range(3):          # one coordinate on a face of the box, the other two solved (2×2 QR)
         a1 = (fa + 1) % 3
         a2 = (fa + 2) % 3
@@ -1088,65 +813,135 @@ def _solve_official_one(q, lo, hi, out, a, hc, perm, nd, nu, trans, rhs, c, x):
                     out[2] = p2
 
 
+# Interior solutions closer than this (in voxels) to a face of the voxel go through the official float32
+# path in the default mode: there the official unconstrained solve may land on either side of the face.
+_FACE_MARGIN = 1e-3
+
+
+@njit(cache=True)
+def _solve_range(acc, keys, res, vs, reg_weight, exact, out, lo_i, hi_i):
+    """Dual vertices (voxel-local units) of voxels ``lo_i:hi_i``; see :func:`solve_dual_vertices`."""
+    q = np.empty((4, 4), dtype=np.float32)
+    a = np.empty((3, 3), dtype=np.float32)
+    hc = np.empty(3, dtype=np.float32)
+    perm = np.empty(3, dtype=np.int64)
+    trans = np.empty(3, dtype=np.int64)
+    nd = np.empty(3, dtype=np.float32)
+    nu = np.empty(3, dtype=np.float32)
+    rhs = np.empty(3, dtype=np.float32)
+    c = np.empty(3, dtype=np.float32)
+    x = np.empty(3, dtype=np.float32)
+    lo = np.empty(3, dtype=np.float32)
+    hi = np.empty(3, dtype=np.float32)
+    v = np.empty(3, dtype=np.float32)
+    pp = np.empty(3, dtype=np.float32)
+    coord = np.empty(3, dtype=np.int64)
+    rw = np.float32(reg_weight)
+    rr = np.int64(res) * np.int64(res)
+    vs_d = np.float64(vs)
+    for i in range(lo_i, hi_i):
+        q[0, 0] = acc[i, 0]
+        q[0, 1] = acc[i, 1]
+        q[0, 2] = acc[i, 2]
+        q[0, 3] = acc[i, 3]
+        q[1, 1] = acc[i, 4]
+        q[1, 2] = acc[i, 5]
+        q[1, 3] = acc[i, 6]
+        q[2, 2] = acc[i, 7]
+        q[2, 3] = acc[i, 8]
+        q[3, 3] = acc[i, 9]
+        if rw > np.float32(0.0):    # official: Q += (rw·cnt)·[[I, −m], [−mᵀ, mᵀm]], m = mean crossing point
+            cnt = acc[i, ACC_CNT]
+            m0 = acc[i, ACC_PSUM] / cnt
+            m1 = acc[i, ACC_PSUM + 1] / cnt
+            m2 = acc[i, ACC_PSUM + 2] / cnt
+            sw = rw * cnt
+            q[0, 0] = q[0, 0] + sw
+            q[1, 1] = q[1, 1] + sw
+            q[2, 2] = q[2, 2] + sw
+            q[0, 3] = q[0, 3] + sw * (-m0)
+            q[1, 3] = q[1, 3] + sw * (-m1)
+            q[2, 3] = q[2, 3] + sw * (-m2)
+            q[3, 3] = q[3, 3] + sw * (m0 * m0 + (m1 * m1 + m2 * m2))
+        for r in range(4):
+            for cc in range(r):
+                q[r, cc] = q[cc, r]
+        key = keys[i]
+        coord[0] = key // rr
+        coord[1] = (key // res) % res
+        coord[2] = key % res
+        for k in range(3):
+            lo[k] = np.float32(coord[k]) * vs
+            hi[k] = np.float32(coord[k] + 1) * vs
+        if not exact:
+            # the same quadric solved in float64 in the voxel's frame (x = lo + vs·u): A u = −(A lo + b) / vs
+            a00 = np.float64(q[0, 0])
+            a01 = np.float64(q[0, 1])
+            a02 = np.float64(q[0, 2])
+            a11 = np.float64(q[1, 1])
+            a12 = np.float64(q[1, 2])
+            a22 = np.float64(q[2, 2])
+            o0 = np.float64(lo[0])
+            o1 = np.float64(lo[1])
+            o2 = np.float64(lo[2])
+            b0 = -(a00 * o0 + a01 * o1 + a02 * o2 + np.float64(q[0, 3])) / vs_d
+            b1 = -(a01 * o0 + a11 * o1 + a12 * o2 + np.float64(q[1, 3])) / vs_d
+            b2 = -(a02 * o0 + a12 * o1 + a22 * o2 + np.float64(q[2, 3])) / vs_d
+            c00 = a11 * a22 - a12 * a12
+            c01 = a02 * a12 - a01 * a22
+            c02 = a01 * a12 - a02 * a11
+            det = a00 * c00 + a01 * c01 + a02 * c02
+            tr = a00 + a11 + a22
+            if tr > 0.0 and det > 1e-9 * tr * tr * tr:
+                c11 = a00 * a22 - a02 * a02
+                c12 = a01 * a02 - a00 * a12
+                c22 = a00 * a11 - a01 * a01
+                inv = 1.0 / det
+                u0 = (c00 * b0 + c01 * b1 + c02 * b2) * inv
+                u1 = (c01 * b0 + c11 * b1 + c12 * b2) * inv
+                u2 = (c02 * b0 + c12 * b1 + c22 * b2) * inv
+                lo_m = _FACE_MARGIN
+                hi_m = 1.0 - _FACE_MARGIN
+                if lo_m <= u0 <= hi_m and lo_m <= u1 <= hi_m and lo_m <= u2 <= hi_m:
+                    out[i, 0] = np.float32(u0)
+                    out[i, 1] = np.float32(u1)
+                    out[i, 2] = np.float32(u2)
+                    continue
+        _solve_official_one(q, lo, hi, v, a, hc, perm, nd, nu, trans, rhs, c, x, pp)
+        for k in range(3):
+            val = v[k] / vs - np.float32(coord[k])
+            if val < np.float32(0.0):
+                val = np.float32(0.0)
+            elif val > np.float32(1.0):
+                val = np.float32(1.0)
+            out[i, k] = val
+
+
 @njit(cache=True, parallel=True)
-def solve_official(acc, keys, res, vs, reg_weight):
-    """Dual vertices in voxel-local units of a float32 world-frame accumulator (``global_frame=True``),
-    solved with the official float32 arithmetic (:func:`_solve_official_one`)."""
+def solve_dual_vertices(acc, keys, res, vs, reg_weight, exact):
+    """Dual vertex of each voxel in voxel-local units [0, 1]³ (float32) from its float32 world-frame
+    accumulator (regularisation ``reg_weight``·cnt·|x − mean crossing|² added in float32, as the official
+    code does).
+
+    ``exact=True`` solves every voxel with the official float32 arithmetic (:func:`_solve_official_one`),
+    which reproduces the official output bit for bit from bit-identical sums. ``exact=False`` solves the
+    same quadric in float64 in the voxel's own frame and keeps that minimum when it lies inside the voxel,
+    at least ``_FACE_MARGIN`` voxel from its faces; the other voxels take the official float32 path, since
+    the official box-constrained choice there depends on float32 rounding (candidates whose energies differ
+    by less than the rounding of ``pᵀQp``).
+    """
     n = acc.shape[0]
     out = np.empty((n, 3), dtype=np.float32)
     nchunks = 64
-    rw = np.float32(reg_weight)
-    rr = np.int64(res) * np.int64(res)
     for ch in prange(nchunks):
-        q = np.empty((4, 4), dtype=np.float32)
-        a = np.empty((3, 3), dtype=np.float32)
-        hc = np.empty(3, dtype=np.float32)
-        perm = np.empty(3, dtype=np.int64)
-        trans = np.empty(3, dtype=np.int64)
-        nd = np.empty(3, dtype=np.float32)
-        nu = np.empty(3, dtype=np.float32)
-        rhs = np.empty(3, dtype=np.float32)
-        c = np.empty(3, dtype=np.float32)
-        x = np.empty(3, dtype=np.float32)
-        lo = np.empty(3, dtype=np.float32)
-        hi = np.empty(3, dtype=np.float32)
-        v = np.empty(3, dtype=np.float32)
-        coord = np.empty(3, dtype=np.int64)
-        for i in range((n * ch) // nchunks, (n * (ch + 1)) // nchunks):
-            q[0, 0] = acc[i, 0]
-            q[0, 1] = acc[i, 1]
-            q[0, 2] = acc[i, 2]
-            q[0, 3] = acc[i, 3]
-            q[1, 1] = acc[i, 4]
-            q[1, 2] = acc[i, 5]
-            q[1, 3] = acc[i, 6]
-            q[2, 2] = acc[i, 7]
-            q[2, 3] = acc[i, 8]
-            q[3, 3] = acc[i, 9]
-            if rw > np.float32(0.0):
-                cnt = acc[i, ACC_CNT]
-                m0 = acc[i, ACC_PSUM] / cnt
-                m1 = acc[i, ACC_PSUM + 1] / cnt
-                m2 = acc[i, ACC_PSUM + 2] / cnt
-                s = rw * cnt
-                q[0, 0] = q[0, 0] + s
-                q[1, 1] = q[1, 1] + s
-                q[2, 2] = q[2, 2] + s
-                q[0, 3] = q[0, 3] + s * (-m0)
-                q[1, 3] = q[1, 3] + s * (-m1)
-                q[2, 3] = q[2, 3] + s * (-m2)
-                q[3, 3] = q[3, 3] + s * (m0 * m0 + (m1 * m1 + m2 * m2))
-            for r in range(4):
-                for cc in range(r):
-                    q[r, cc] = q[cc, r]
-            key = keys[i]
-            coord[0] = key // rr
-            coord[1] = (key // res) % res
-            coord[2] = key % res
-            for k in range(3):
-                lo[k] = np.float32(coord[k]) * vs
-                hi[k] = np.float32(coord[k] + 1) * vs
-            _solve_official_one(q, lo, hi, v, a, hc, perm, nd, nu, trans, rhs, c, x)
-            for k in range(3):
-                out[i, k] = v[k] / vs - np.float32(coord[k])
+        _solve_range(acc, keys, res, vs, reg_weight, exact, out, (n * ch) // nchunks, (n * (ch + 1)) // nchunks)
+    return out
+
+
+@njit(cache=True, parallel=True)
+def solve_slabs(acc, keys, counts, res, vs, reg_weight, exact):
+    ns = counts.shape[0]
+    out = np.empty((ns, acc.shape[1], 3), dtype=np.float32)
+    for s in prange(ns):
+        _solve_range(acc[s], keys[s], res, vs, reg_weight, exact, out[s], 0, counts[s])
     return out

@@ -86,9 +86,10 @@ def _check_resolution(resolution: int) -> int:
     return r
 
 
-def _triangle_planes(tri: np.ndarray, vs: np.float32) -> tuple[np.ndarray, np.ndarray]:
-    """Unit normals rounded as the official converter does (float32, ``(v1−v0)×(v2−v1)``), and the planes
-    ``(n, d/vs)`` (F, 4) float64 with ``n·x + d = 0`` through the first vertex."""
+def _triangle_planes(tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit normals and planes rounded as the official converter does: float32 ``n = normalize((v1−v0)×(v2−v1))``
+    and ``d = −n·v0`` (Eigen's summation order), returned as ``n`` (F, 3) float32 and the planes ``(n, d)``
+    (F, 4) float64 with ``n·x + d = 0`` (world units relative to the aabb minimum)."""
     v0, v1, v2 = tri[:, 0], tri[:, 1], tri[:, 2]
     with np.errstate(over="ignore", invalid="ignore"):   # absurdly large inputs: treated as degenerate
         n = np.cross(v1 - v0, v2 - v1).astype(np.float32)
@@ -96,9 +97,8 @@ def _triangle_planes(tri: np.ndarray, vs: np.float32) -> tuple[np.ndarray, np.nd
         ok = (sq > 0) & np.isfinite(sq)
         n[ok] = n[ok] / np.sqrt(sq[ok])[:, None]
         n[~ok] = 0.0
-        n64 = n.astype(np.float64)
-        d = -(n64 * v0.astype(np.float64)).sum(axis=1)
-    planes = np.concatenate([n64, (d / np.float64(vs))[:, None]], axis=1)
+        d = -(n[:, 0] * v0[:, 0] + (n[:, 1] * v0[:, 1] + n[:, 2] * v0[:, 2]))
+    planes = np.concatenate([n.astype(np.float64), d[:, None].astype(np.float64)], axis=1)
     return n, np.ascontiguousarray(planes)
 
 
@@ -126,7 +126,7 @@ def _slab_bounds(res: int, weights, count: int) -> np.ndarray:
     return np.unique(np.concatenate([[0], cuts, [res]])).astype(np.int64)
 
 
-def _convert_serial(tri, normals, planes, local, faces, res, vs, vox_est, gf, face_weight, boundary_weight, rw):
+def _convert_serial(tri, normals, planes, local, faces, res, vs, vox_est, exact, face_weight, boundary_weight, rw):
     vox_cap = int(vox_est)
     brick_cap = int(min(vox_cap // 6 + 1024, ((res + 3) // 4) ** 3))
     while True:
@@ -137,7 +137,7 @@ def _convert_serial(tri, normals, planes, local, faces, res, vs, vox_est, gf, fa
         bkeys = np.zeros(bsize, dtype=np.int64)
         bvals = np.zeros(bsize, dtype=np.int32)
         bvox = np.zeros((brick_cap, K.BRICK_VOX), dtype=np.int32)
-        n, _ = K.scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox, gf)
+        n, _ = K.scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox)
         if n >= 0:
             break
         vox_cap *= 2  # estimate was short (rare): start over with larger buffers
@@ -150,26 +150,21 @@ def _convert_serial(tri, normals, planes, local, faces, res, vs, vox_est, gf, fa
             xs = np.sort(keys // (res * res))
             cuts = xs[(np.arange(1, 8) * n) // 8]
             slab_bounds = np.unique(np.concatenate([[0], cuts, [res]])).astype(np.int64)
-            K.face_term(tri, normals, planes, res, vs, *vmap, acc, slab_bounds, gf)
+            K.face_term(tri, normals, planes, res, vs, *vmap, acc, slab_bounds)
     t2 = time.perf_counter()
     if boundary_weight > 0 and n:
         be = boundary_edges(faces)
         if be.shape[0]:
             seg = np.ascontiguousarray(local[be])
-            K.boundary_term(seg, float(boundary_weight), res, vs, *vmap, acc, gf)
+            K.boundary_term(seg, float(boundary_weight), res, vs, *vmap, acc)
     t3 = time.perf_counter()
-    if gf:
-        with threads_for(n):
-            dv = K.solve_official(acc, keys, res, vs, rw)
-        dv = np.clip(dv, 0.0, 1.0)
-    else:
-        with threads_for(n):
-            dv = K.solve_dual_vertices(acc, rw)
+    with threads_for(n):
+        dv = K.solve_dual_vertices(acc, keys, res, vs, rw, exact)
     return keys, flags, dv, (t1, t2, t3)
 
 
-def _convert_by_slabs(tri, normals, planes, local, faces, res, vs, weights, nslabs, face_weight, boundary_weight,
-                      rw):
+def _convert_by_slabs(tri, normals, planes, local, faces, res, vs, weights, nslabs, exact, face_weight,
+                      boundary_weight, rw):
     """The same conversion with every phase run per x-slab in parallel; voxels are merged back into the
     serial first-touch order and every voxel's sums are those of the serial run (bitwise)."""
     t0 = time.perf_counter()
@@ -205,7 +200,7 @@ def _convert_by_slabs(tri, normals, planes, local, faces, res, vs, weights, nsla
             K.boundary_slabs(seg, float(boundary_weight), res, vs, bounds, bkeys, bvals, bshift, bmask, bvox, nb,
                              acc)
     t3 = time.perf_counter()
-    dv = K.solve_slabs(acc, counts, rw)
+    dv = K.solve_slabs(acc, keys, counts, res, vs, rw, exact)
     keys, flags, dv = K.merge_slabs(counts, stamps, keys, flags, dv)
     return keys, flags, dv, (t1 - t0, t2 - t0, t3 - t0)
 
@@ -227,7 +222,7 @@ def mesh_to_ovoxel(
     For each axis, the lattice lines parallel to it (interior lines only: the outer planes are never
     tested) are intersected with every triangle by scan-line; each crossing activates the 4 voxels around
     the crossed edge and flags the edge on the voxel whose max corner it passes through. Each voxel's
-    dual vertex minimises, inside the voxel (exact box-constrained minimum, not clamping), the quadric
+    dual vertex minimises, inside the voxel (box-constrained minimum, not clamping), the quadric
 
         Σ plane quadrics of the triangles crossing its 12 edges
         + Σ plane quadrics of the triangles overlapping it (if ``face_weight > 0``; the value itself is
@@ -240,9 +235,18 @@ def mesh_to_ovoxel(
     official first-touch voxel order (``OVoxel.sort()`` gives Morton order). If ``timings`` is a dict it
     receives the seconds spent per phase.
 
-    ``emulate_official_precision=True`` accumulates the quadrics in float32 world coordinates and solves
-    the unconstrained system in float32, as the official code does (slower and noisier; for measuring how
-    far the default, more accurate voxel-local accumulation is from official outputs).
+    The quadrics are float32 4×4 matrices accumulated in world units in the official order with the
+    official rounding. Where a voxel's unconstrained minimum lies outside it, the official converter picks
+    among 6 + 12 + 8 face/edge/corner candidates by their float32 energies, and many of those choices
+    are decided by rounding (candidates whose energies differ by less than the float32 error of ``pᵀQp``),
+    up to a whole voxel apart; such voxels are solved with the official float32 arithmetic.
+
+    ``emulate_official_precision=True`` reproduces the official output bit for bit: each face keeps its
+    given vertex order and every voxel is solved with the official float32 arithmetic (Eigen's
+    column-pivoting Householder QR and the candidate enumeration). By default each face's vertices are put
+    in a canonical (sorted index) order first, so that any winding or vertex rotation gives the
+    bit-identical O-Voxel, and voxels whose minimum lies inside (at least 0.001 voxel from its faces) are
+    solved in float64 in the voxel's frame.
     """
     t0 = time.perf_counter()
     v, f = check_mesh_arrays(vertices, faces)
@@ -264,13 +268,8 @@ def mesh_to_ovoxel(
         f = np.sort(f, axis=1)
     local = v.astype(np.float32) - box_np[0].astype(np.float32)
     tri = np.ascontiguousarray(local[f])
-    normals, planes = _triangle_planes(tri, vs)
-    gf = bool(emulate_official_precision)
-    if gf:  # official plane offsets: float32 d = -(n·v0), Eigen's summation order
-        v0 = tri[:, 0]
-        d32 = -(normals[:, 0] * v0[:, 0] + (normals[:, 1] * v0[:, 1] + normals[:, 2] * v0[:, 2]))
-        planes = np.ascontiguousarray(np.concatenate([normals.astype(np.float64), d32[:, None].astype(np.float64)],
-                                                     axis=1))
+    normals, planes = _triangle_planes(tri)
+    exact = bool(emulate_official_precision)
 
     # Buffer capacity: the voxel count is close to the L1 (sum of axis-projected) area in voxel units,
     # since each voxel carries about one crossing (geometry clipped to the box: outside it makes no voxels);
@@ -283,13 +282,13 @@ def mesh_to_ovoxel(
     t1 = time.perf_counter()
     threads = numba.get_num_threads()
     stamp_fits = tri.shape[0] * 6.0 * float(res) ** 2 * 4.0 < 2.0 ** 62
-    if not gf and threads > 1 and stamp_fits and vox_est >= 2 * MIN_WORK_PER_THREAD:
+    if threads > 1 and stamp_fits and vox_est >= 2 * MIN_WORK_PER_THREAD:
         keys, flags, dv, tm = _convert_by_slabs(tri, normals, planes, local, f, res, vs, area_l1_axis_x(tri, vs),
-                                                2 * threads, face_weight, boundary_weight,
+                                                2 * threads, exact, face_weight, boundary_weight,
                                                 float(regularization_weight))
         t2, t3, t4 = t1 + tm[0], t1 + tm[1], t1 + tm[2]
     else:
-        keys, flags, dv, (t2, t3, t4) = _convert_serial(tri, normals, planes, local, f, res, vs, vox_est, gf,
+        keys, flags, dv, (t2, t3, t4) = _convert_serial(tri, normals, planes, local, f, res, vs, vox_est, exact,
                                                          face_weight, boundary_weight,
                                                          float(regularization_weight))
     coords = np.stack([keys // (res * res), (keys // res) % res, keys % res], axis=1).astype(np.int32)
