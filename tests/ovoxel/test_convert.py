@@ -228,16 +228,16 @@ def test_bad_parameters():
         mesh_to_ovoxel(v, f, 32, boundary_weight=-1)
 
 
-@pytest.mark.parametrize("name", ["bunny", "Duck", "fandisk"])
+@pytest.mark.parametrize("name", ["bunny", "Duck", "fandisk", "soup"])
 def test_dual_vertices_agree_with_official_float32_precision(mesh_files, name):
-    # the default voxel-local accumulation vs an emulation of the official float32 world-frame
-    # accumulation and float32 solve: acceptance is 0.01 voxel mean, 0.05 voxel at the 99th percentile
+    # the default mode (canonical face vertex order, float64 interior solves) vs the bit-exact emulation
+    # of the official arithmetic: acceptance is 0.01 voxel at the 99th percentile (soup: unwelded triangles)
     asset = load_asset(mesh_files[name])
     ours = mesh_to_ovoxel(asset.vertices, asset.faces, 256)
     official = mesh_to_ovoxel(asset.vertices, asset.faces, 256, emulate_official_precision=True)
     assert torch.equal(ours.coords, official.coords) and torch.equal(ours.flags, official.flags)
     d = (ours.dual_vertices - official.dual_vertices).norm(dim=1)
-    assert float(d.mean()) <= 0.01 and float(d.quantile(0.99)) <= 0.05, (float(d.mean()), float(d.quantile(0.99)))
+    assert float(d.mean()) <= 0.005 and float(d.quantile(0.99)) <= 0.01, (float(d.mean()), float(d.quantile(0.99)))
 
 
 def test_slab_parallel_conversion_is_bitwise_the_serial_one(mesh_files):
