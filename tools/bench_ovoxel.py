@@ -1,7 +1,9 @@
 #!/usr/bin/env python
 """Benchmark the O-Voxel converter against the official reference figures.
 
-For every shared mesh: voxel counts at 64³ and 256³ (checked against the official converter's counts),
+First, voxel by voxel against the official converters' outputs (``design/official-outputs/``): voxel set,
+flags, dual-vertex distance (default mode and ``emulate_official_precision=True``) and material p95. Then,
+for every shared mesh: voxel counts at 64³ and 256³ (checked against the official converter's counts),
 mesh → O-Voxel time at 256³ (min of ``--repeats`` runs) next to the official single-thread C++ time with
 their ratio, and the round-trip surface distance (two-sided Hausdorff and mean, in voxels). Then 1024³ on
 bunny and Duck, and O-Voxel → mesh on a ≥ 4 M-voxel sphere. Prints Markdown tables.
@@ -54,6 +56,59 @@ def _best(fn, repeats: int):
     return min(walls), min(cpus), out
 
 
+def _keys(coords, res):
+    c = coords.astype("int64")
+    return (c[:, 0] * res + c[:, 1]) * res + c[:, 2]
+
+
+def official_output_tables(official_dir, files, emit, np, mesh_to_ovoxel, load_asset, attr_layout,
+                           voxelize_material) -> None:
+    """Per-mesh comparison with the official converters' per-voxel outputs."""
+    emit("| mesh @R | voxels | set | flags | dv default p50 / p99 / max (vox) | dv emulated p50 / p99 / max (vox) |")
+    emit("|---|---|---|---|---|---|")
+    for path in sorted(official_dir.glob("*.npz")):
+        if path.stem.endswith("_material"):
+            continue
+        ref = np.load(path)
+        for res in (64, 256):
+            ref_keys = _keys(ref[f"coords_{res}"], res)
+            ro = np.argsort(ref_keys)
+            cells, same_set, same_flags = [], True, True
+            for emulate in (False, True):
+                ov = mesh_to_ovoxel(ref["vertices"], ref["faces"], res, emulate_official_precision=emulate)
+                keys = _keys(ov.coords.numpy(), res)
+                o = np.argsort(keys)
+                same_set &= keys.shape == ref_keys.shape and bool(np.array_equal(keys[o], ref_keys[ro]))
+                if not same_set:
+                    cells.append("n/a")
+                    continue
+                same_flags &= bool(np.array_equal(ov.flags.numpy()[o], ref[f"flags_{res}"][ro]))
+                d = np.linalg.norm(ov.dual_vertices.numpy()[o] - ref[f"dual_local_{res}"][ro], axis=1)
+                cells.append(f"{np.median(d):.5f} / {np.quantile(d, 0.99):.5f} / {d.max():.4f}")
+            emit(f"| {path.stem} @{res} | {ref_keys.size} | {'identical' if same_set else 'DIFFERENT'} | "
+                 f"{'identical' if same_flags else 'DIFFERENT'} | {cells[0]} | {cells[1]} |")
+    emit()
+    emit("| material @R | common voxels (official) | " + " | ".join(f"{a} p95" for a, _ in attr_layout) + " |")
+    emit("|---|---|" + "---|" * len(attr_layout))
+    for path in sorted(official_dir.glob("*_material.npz")):
+        name = path.stem[: -len("_material")]
+        if name not in files:
+            continue
+        ref = np.load(path)
+        asset = load_asset(files[name], z_up=False)
+        for res in (64, 256):
+            ov = mesh_to_ovoxel(asset.vertices, asset.faces, res)
+            attrs = voxelize_material(asset, ov)
+            ref_keys = _keys(ref[f"coords_{res}"], res)
+            _, ours, theirs = np.intersect1d(_keys(ov.coords.numpy(), res), ref_keys, return_indices=True)
+            cells = []
+            for attr, _ in attr_layout:
+                diff = np.abs(attrs[attr].numpy()[ours].astype(int) - ref[f"{attr}_{res}"][theirs].astype(int))
+                cells.append(" / ".join(f"{x:g}" for x in np.quantile(diff, 0.95, axis=0)))
+            emit(f"| {name} @{res} | {ours.size} ({ref_keys.size}) | " + " | ".join(cells) + " |")
+    emit()
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--shared", default=str(Path(__file__).resolve().parents[2] / "shared"))
@@ -61,6 +116,7 @@ def main(argv=None) -> None:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--distance-samples", type=int, default=100_000)
     p.add_argument("--skip-1024", action="store_true")
+    p.add_argument("--skip-official-outputs", action="store_true")
     p.add_argument("--out", help="also write the tables to this Markdown file")
     args = p.parse_args(argv)
 
@@ -75,6 +131,7 @@ def main(argv=None) -> None:
     from trellis2.ovoxel import mesh_to_ovoxel, ovoxel_to_mesh
     from trellis2.ovoxel.asset import load_asset
     from trellis2.ovoxel.distance import mesh_distance
+    from trellis2.ovoxel.material import ATTR_LAYOUT, voxelize_material
 
     mesh_dir = Path(args.shared) / "assets" / "meshes"
     files = {f.stem: f for f in sorted(mesh_dir.iterdir()) if f.suffix.lower() in (".glb", ".obj", ".ply", ".stl")}
@@ -92,6 +149,11 @@ def main(argv=None) -> None:
     a0 = load_asset(files["tube"])
     mesh_to_ovoxel(a0.vertices, a0.faces, 32)
     ovoxel_to_mesh(mesh_to_ovoxel(a0.vertices, a0.faces, 32))
+
+    official_dir = Path(args.shared) / "design" / "official-outputs"
+    if official_dir.is_dir() and not args.skip_official_outputs:
+        official_output_tables(official_dir, files, emit, np, mesh_to_ovoxel, load_asset, ATTR_LAYOUT,
+                               voxelize_material)
 
     emit("| mesh | faces | voxels @64 (official) | voxels @256 (official) | match | ours s @256 | ours CPU s "
          "| official s @256 | speed-up | RT HD / mean @64 (vox) | RT HD / mean @256 (vox) | dv vs official-precision "
