@@ -598,7 +598,7 @@ def _sqnorm_fixed(a, k, n):
     return a[0, k] * a[0, k] + (a[1, k] * a[1, k] + a[2, k] * a[2, k])
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _cpqr_decompose(a, n, hc, perm, nd, nu, trans):
     """In-place ColPivHouseholderQR of the n×n (n <= 3) float32 block ``a`` as Eigen computes it (column
     norms, pivoting on the largest updated norm, Householder reflectors, norm downdating). Returns the
@@ -694,7 +694,7 @@ def _cpqr_decompose(a, n, hc, perm, nd, nu, trans):
     return nz
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _cpqr_solve(a, n, hc, perm, nz, rhs, c, x):
     """x = solve(rhs) with a decomposition from :func:`_cpqr_decompose` (Eigen's order of operations)."""
     zero = np.float32(0.0)
@@ -740,7 +740,7 @@ def _energy_f32(q, p0, p1, p2):
     return (r0 * p0 + r1 * p1) + (r2 * p2 + r3 * one)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _solve_official_one(q, lo, hi, out, a, hc, perm, nd, nu, trans, rhs, c, x, pp):
     """Official dual vertex (world units relative to the aabb minimum) of the float32 quadric ``q`` (4×4,
     regularisation included) in the box [lo, hi]."""
