@@ -19,7 +19,8 @@ Layout (tensors NCDHW = (B, C, X, Y, Z)), with the official parameter names:
   logits (occupied = ``logit > 0``).
 
 ResBlock: ``x + conv2(SiLU(LN(conv1(SiLU(LN(x))))))`` with ``conv2`` zero-initialised. The channel
-LayerNorms (eps 1e-5, affine) compute in fp32. The official ``use_fp16`` flag (fp16 weights in the
+LayerNorms (eps 1e-5, affine) compute in fp32. Activations are kept channels-last (NDHWC storage, the
+same NCDHW shapes): oneDNN's 3D convolutions are several times faster on CPUs in that layout. The official ``use_fp16`` flag (fp16 weights in the
 blocks) has no counterpart here: parameters stay fp32 and reduced precision comes from the trainer's
 autocast preset.
 """
@@ -59,6 +60,11 @@ def pixel_shuffle_3d(x: torch.Tensor, scale: int) -> torch.Tensor:
     out = x.reshape(b, c // s**3, s, s, s, nx, ny, nz)
     out = out.permute(0, 1, 5, 2, 6, 3, 7, 4)
     return out.reshape(b, c // s**3, nx * s, ny * s, nz * s)
+
+
+def _channels_last(x: torch.Tensor) -> torch.Tensor:
+    # NDHWC storage: several times faster 3D convolutions on CPUs (oneDNN), and the layout GPUs prefer
+    return x.contiguous(memory_format=torch.channels_last_3d)
 
 
 class ChannelLayerNorm3d(nn.LayerNorm):
@@ -109,7 +115,7 @@ class Upsample3d(nn.Module):
         self.conv = nn.Conv3d(in_channels, out_channels * 8, 3, padding=1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return pixel_shuffle_3d(self.conv(x), 2)
+        return _channels_last(pixel_shuffle_3d(self.conv(x), 2))
 
 
 def _run(block: nn.Module, x: torch.Tensor, use_checkpoint: bool) -> torch.Tensor:
@@ -184,12 +190,12 @@ class SSVAEEncoder(nn.Module):
         f = self.downsample_factor
         if any(s % f for s in x.shape[2:]):
             raise ValueError(f"the SS encoder needs grid sizes divisible by {f}, got {tuple(x.shape[2:])}")
-        h = self.input_layer(x.to(self.input_layer.weight.dtype))
+        h = self.input_layer(_channels_last(x.to(self.input_layer.weight.dtype)))
         for block in self.blocks:
             h = _run(block, h, self.use_checkpoint)
         for block in self.middle_block:
             h = _run(block, h, self.use_checkpoint)
-        mean, logvar = self.out_layer(h).float().chunk(2, dim=1)
+        mean, logvar = (t.contiguous() for t in self.out_layer(h).float().chunk(2, dim=1))
         if sample_posterior:
             noise = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
             latent = mean + torch.exp(0.5 * logvar) * noise
@@ -240,12 +246,12 @@ class SSVAEDecoder(nn.Module):
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         if z.dim() != 5 or z.shape[1] != self.latent_channels:
             raise ValueError(f"the SS decoder takes (B, {self.latent_channels}, X, Y, Z), got {tuple(z.shape)}")
-        h = self.input_layer(z.to(self.input_layer.weight.dtype))
+        h = self.input_layer(_channels_last(z.to(self.input_layer.weight.dtype)))
         for block in self.middle_block:
             h = _run(block, h, self.use_checkpoint)
         for block in self.blocks:
             h = _run(block, h, self.use_checkpoint)
-        return self.out_layer(h).float()
+        return self.out_layer(h).float().contiguous()
 
 
 # --------------------------------------------------------------------------------------------------

@@ -2,3 +2,4 @@
 
 from trellis2.systems import scvae  # noqa: F401  (shape_vae, material_vae)
 from trellis2.systems import toy_regression  # noqa: F401  (spine test fixture)
+from trellis2.systems import ss_vae  # noqa: F401  (ss_vae)
