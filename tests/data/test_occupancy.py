@@ -65,3 +65,8 @@ def test_datamodule_refuses_voxel_budgets_and_bad_grids(synthetic_shards):
         OccupancyDataModule(str(synthetic_shards), resolution=64, grid=64, batch_size=2, max_voxels=10)
     with pytest.raises(ValueError, match="must divide"):
         OccupancyDataModule(str(synthetic_shards), resolution=64, grid=48, batch_size=2)
+
+
+def test_batch_stats_read_sizes_only():
+    occ = torch.zeros(3, 1, 8, 8, 8)
+    assert OccupancyDataModule.batch_stats(None, {"occupancy": occ}) == {"samples": 3, "cells": 3 * 512}

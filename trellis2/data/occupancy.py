@@ -118,3 +118,8 @@ class OccupancyDataModule(ShardDataModule):
 
     def make_decoder(self, train: bool) -> OccupancyDecoder:
         return OccupancyDecoder(self.resolution, self.grid)
+
+    def batch_stats(self, batch: Mapping[str, Any]) -> dict[str, int]:
+        """Grids and grid cells per batch, for the throughput callback (sizes only: no device sync)."""
+        shape = batch["occupancy"].shape
+        return {"samples": int(shape[0]), "cells": int(shape[0] * shape[2] * shape[3] * shape[4])}
