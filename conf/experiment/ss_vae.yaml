@@ -47,5 +47,3 @@ debug_overrides:
     trainer:
       precision: 32-true
       plugins: null
-    system:
-      log_images: 1

@@ -11,4 +11,3 @@ seed: ${seed}
 loss:
   type: dice                   # dice | bce | l1 (official: dice, over the whole batch, smoothing 1)
   kl: 1.0e-3                   # official lambda_kl
-log_images: 4                  # validation image: inputs | reconstructions (depth-shaded projections)

@@ -78,9 +78,9 @@ def test_views_and_reconstruction_image():
     assert views[2, 8 + 7] == pytest.approx(1 - 0.75 * 5 / 7)        # along y: (x, z) = (2, 7) at depth 5
     assert views[6, 16 + 5] == pytest.approx(1 - 0.75 * 7 / 7)       # along z: (x, y) = (6, 5) at depth 7
     assert np.count_nonzero(views) == 1 + 2 + 2  # the two voxels overlap along x
-    system = SSVAESystem(_model(), loss=LOSS, log_images=2)
+    system = SSVAESystem(_model(), loss=LOSS)
     x = _grids(3)
-    img = system.reconstruction_image(x, system.reconstruct(x))
+    img = system.reconstruction_image(x, system.reconstruct(x), max_samples=2)
     assert img.shape == (2 * 16, 6 * 16, 3) and img.dtype == np.uint8
     assert np.array_equal(img[:16, :48, 0], (occupancy_views(x[0, 0] > 0.5) * 255).round().astype(np.uint8))
 

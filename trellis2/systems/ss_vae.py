@@ -19,8 +19,8 @@ are computed in fp32 whatever the autocast precision.
 
 Validation logs the losses on the posterior mean and ``val/iou``: the per-sample IoU of the decoded
 occupancy (``logit > 0``) with the input, averaged over samples (an empty union counts as IoU 1).
-On the first validation batch, rank 0 sends an image of the first ``log_images`` inputs and their
-reconstructions (depth-shaded projections along x, y and z) to every logger that takes images.
+:meth:`SSVAESystem.reconstruction_image` draws inputs and their reconstructions (depth-shaded
+projections along x, y and z) as one (H, W, 3) uint8 image, for an image logger.
 
 ``init_from`` takes a trellis2 checkpoint, ``{encoder: <file>, decoder: <file>}``, or the official
 per-network files (``ss_enc_conv3d_16l8_fp16.safetensors`` and ``ss_dec_...``) as one path or a list:
@@ -37,7 +37,6 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from trellis2.callbacks.image_log import log_image
 from trellis2.registry import SYSTEMS
 from trellis2.systems.base import TrainingSystem, _read_init_file
 from trellis2.utils.weights import LoadReport, load_state_dict_tolerant
@@ -94,13 +93,12 @@ class SSVAESystem(TrainingSystem):
     Args:
         model: ``{encoder: {name: ss_vae_encoder, ...}, decoder: {name: ss_vae_decoder, ...}}``.
         loss: ``{type: dice | bce | l1, kl: <weight>}``.
-        log_images: inputs/reconstructions in the validation image (0: none).
         Other arguments: see :class:`~trellis2.systems.base.TrainingSystem`.
     """
 
     def __init__(self, model: Mapping[str, Any], loss: Mapping[str, Any], optimizer: Optional[Mapping[str, Any]] = None,
                  scheduler: Optional[Mapping[str, Any]] = None, grad_checkpointing: Optional[bool] = None,
-                 seed: int = 0, log_images: int = 0):
+                 seed: int = 0):
         super().__init__(model, optimizer, scheduler, grad_checkpointing, seed)
         for part in ("encoder", "decoder"):
             if not isinstance(self.model_config.get(part), Mapping):
@@ -111,7 +109,6 @@ class SSVAESystem(TrainingSystem):
         if loss["type"] not in LOSS_TYPES:
             raise ValueError(f"ss_vae.loss.type: unknown {loss['type']!r}; known: {', '.join(LOSS_TYPES)}")
         self.loss_type, self.kl_weight = str(loss["type"]), float(loss["kl"])
-        self.log_images = int(log_images)
         self.encoder = self.build_model(self.model_config["encoder"])
         self.decoder = self.build_model(self.model_config["decoder"])
         if self.encoder.latent_channels != self.decoder.latent_channels:
@@ -197,8 +194,6 @@ class SSVAESystem(TrainingSystem):
             terms, logits = self._losses(x, train=False)
             terms["iou"] = occupancy_iou(logits > 0, x > 0.5).mean()
         self._log_terms("val", terms, x.shape[0], on_step=False)
-        if batch_idx == 0 and self.log_images and self._trainer is not None and self.trainer.is_global_zero:
-            log_image(self.trainer, "val/ss_reconstruction", self.reconstruction_image(x, logits > 0))
 
     # --- inspection -------------------------------------------------------------------------------
     @torch.no_grad()
@@ -207,9 +202,10 @@ class SSVAESystem(TrainingSystem):
         logits, _ = self(occupancy.float(), sample_posterior=False)
         return logits > 0
 
-    def reconstruction_image(self, x: torch.Tensor, recon: torch.Tensor) -> np.ndarray:
+    @staticmethod
+    def reconstruction_image(x: torch.Tensor, recon: torch.Tensor, max_samples: int = 4) -> np.ndarray:
         """(n·G, 6·G, 3) uint8: per row one sample, its input (left) and reconstruction (right) views."""
-        n = min(self.log_images, x.shape[0])
+        n = min(int(max_samples), x.shape[0])
         rows = [np.concatenate([occupancy_views(x[i, 0] > 0.5), occupancy_views(recon[i, 0])], 1) for i in range(n)]
         img = (np.concatenate(rows, 0) * 255).round().astype(np.uint8)
         return np.repeat(img[:, :, None], 3, axis=2)
