@@ -41,7 +41,7 @@ def test_latent_datamodule_batches_by_token_budget(tmp_path):
         assert int(b["num_tokens"].sum()) == lat.feats.shape[0]
         assert lat.feats.shape[0] <= 100 or len(b["keys"]) == 1
         assert b["ss"].shape == (len(b["keys"]), 8, 4, 4, 4)
-        assert b["image"].shape == (len(b["keys"]), 4, 16, 16)
+        assert b["image"].shape == (len(b["keys"]), 3, 16, 16)
         assert all(int(k[1:]) >= 2 for k in b["keys"])  # min_score filter
 
 

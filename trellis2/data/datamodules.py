@@ -24,6 +24,7 @@ from . import format as fmt
 from .filters import SampleFilter, voxel_count_key
 from .shards import list_shards, read_manifest
 from .stream import EpochLoader, ShardSource, ShardStream
+from .views import ViewSampler
 
 __all__ = [
     "DatasetSpec",
@@ -267,11 +268,14 @@ def _num_voxels(sample: dict) -> int:
 
 
 class LatentDecoder:
-    """Raw latent sample → ``{key, coords?, latent?, ss?, cond?, image?}`` (picklable).
+    """Raw latent sample → ``{key, coords?, latent?, ss?, cond?, image?, view?}`` (picklable).
 
     ``latent``: (L, C) features of ``latent_{latent}.npz`` at ``coords`` (L, 3); ``ss``: dense
-    ``ss_{ss}.npy`` tensor; ``cond``: precomputed prompt features ``cond_{cond}.npy``; ``image``: one
-    prompt view as float (4, S, S) RGBA in [0, 1] (a random view when ``random_view``, else view 0).
+    ``ss_{ss}.npy`` tensor; ``cond``: precomputed prompt features ``cond_{cond}.npy`` — per view (V, N, C)
+    arrays give the (N, C) features of the chosen view; ``image``: one prompt view, official crop
+    (:func:`trellis2.data.views.crop_view`: square bbox crop, LANCZOS resize, premultiplied RGB (3, S, S) in
+    [0, 1]). One view per sample — uniformly random when ``random_view``, else view 0 — shared by ``image``
+    and per-view ``cond``; its index is ``view``.
     """
 
     def __init__(self, latent: Optional[str] = None, ss: Optional[str] = None, cond: Optional[str] = None,
@@ -280,7 +284,7 @@ class LatentDecoder:
             raise ValueError("LatentDecoder needs latent and/or ss names")
         self.latent, self.ss, self.cond = latent, ss, cond
         self.image_size, self.random_view = image_size, random_view
-        self._rng = random.Random(seed)
+        self.views = ViewSampler(image_size or 1, random_view=random_view, seed=seed)
 
     def __call__(self, raw: Mapping[str, Any]) -> dict:
         out: dict[str, Any] = {"key": raw["__key__"]}
@@ -295,21 +299,19 @@ class LatentDecoder:
             out["coords"] = torch.from_numpy(coords.astype(np.int32))
         if self.ss:
             out["ss"] = torch.from_numpy(np.asarray(fmt.decode_npy(raw[fmt.ss_field(self.ss)]), dtype=np.float32))
-        if self.cond:
-            out["cond"] = torch.from_numpy(np.asarray(fmt.decode_npy(raw[fmt.cond_field(self.cond)]), dtype=np.float32))
+        view = None
         if self.image_size:
-            views = fmt.view_fields(raw)
-            if not views:
-                raise KeyError("sample has no prompt views")
-            name = self._rng.choice(views) if self.random_view else views[0]
-            img = fmt.decode_image(raw[name])
-            if img.shape[2] == 3:
-                img = np.concatenate([img, np.full(img.shape[:2] + (1,), 255, np.uint8)], axis=2)
-            t = torch.from_numpy(img).permute(2, 0, 1).float() / 255.0
-            if t.shape[1:] != (self.image_size, self.image_size):
-                t = torch.nn.functional.interpolate(t[None], size=(self.image_size,) * 2, mode="bilinear",
-                                                    antialias=True, align_corners=False)[0]
-            out["image"] = t
+            view, out["image"] = self.views(raw)
+        if self.cond:
+            cond = np.asarray(fmt.decode_npy(raw[fmt.cond_field(self.cond)]), dtype=np.float32)
+            if cond.ndim == 3:  # per view
+                view = self.views.pick(len(cond)) if view is None else view
+                if view >= len(cond):
+                    raise IndexError(f"cond {self.cond}: features of {len(cond)} views, view {view} chosen")
+                cond = cond[view]
+            out["cond"] = torch.from_numpy(np.ascontiguousarray(cond))
+        if view is not None:
+            out["view"] = view
         return out
 
 
@@ -321,6 +323,8 @@ def collate_latent(samples: list[dict]) -> dict:
     for k in ("ss", "cond", "image"):
         if k in samples[0]:
             batch[k] = torch.stack([s[k] for s in samples])
+    if "view" in samples[0]:
+        batch["views"] = torch.tensor([s["view"] for s in samples], dtype=torch.int64)
     return batch
 
 
