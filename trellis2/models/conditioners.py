@@ -25,9 +25,10 @@ augmentations in train mode); gradients never flow into it.
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
-from typing import Any, Optional, Sequence, Union
+from typing import Any, Mapping, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -48,6 +49,8 @@ __all__ = [
     "build_conditioner",
     "hf_cache_dir",
 ]
+
+log = logging.getLogger(__name__)
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -96,19 +99,33 @@ class ImageConditioner(nn.Module):
         image_size: side of the images :meth:`prepare_images` makes (tensors are taken at their own size).
         cache_dir: the Hugging Face cache to read (default: the standard cache).
         dtype: parameter dtype of the backbone (``"float32"``, ``"bfloat16"``, ``"float16"``).
+        random_init: instead of loading weights, a randomly initialised backbone (seed 0) of this
+            ``transformers`` config (e.g. ``{hidden_size: 32, num_hidden_layers: 2, ...}``): CPU smoke runs and
+            tests only — its tokens carry no image semantics. ``model`` must then be unset.
     """
 
     model_class: type = nn.Module  # the transformers class of the backbone
+    config_class: type = object  # its configuration class
     default_model: str = ""
     kind: str = "conditioner"
     final_norm: str = "norm"  # the backbone's output norm, replaced by a parameter-free layer norm
 
     def __init__(self, model: Optional[str] = None, image_size: int = 512, cache_dir: Optional[str] = None,
-                 dtype: str = "float32"):
+                 dtype: str = "float32", random_init: Optional[Mapping[str, Any]] = None):
         super().__init__()
-        self.source = str(model or self.default_model)
         self.image_size = int(image_size)
-        backbone = self._load(self.source, cache_dir, _dtype(dtype))
+        if random_init is not None:
+            if model is not None:
+                raise ValueError(f"{self.kind}: give either model (weights) or random_init (a config), not both")
+            self.source = "random_init"
+            log.warning("%s conditioner: randomly initialised backbone (random_init); its tokens carry no image "
+                        "semantics", self.kind)
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(0)
+                backbone = self.model_class(self.config_class(**dict(random_init))).to(_dtype(dtype))
+        else:
+            self.source = str(model or self.default_model)
+            backbone = self._load(self.source, cache_dir, _dtype(dtype))
         if not isinstance(getattr(backbone, self.final_norm, None), nn.LayerNorm):
             raise TypeError(f"{self.kind}: {self.source!r} loaded as {type(backbone).__name__} without a final "
                             f"LayerNorm {self.final_norm!r}; is it a {self.model_class.__name__} checkpoint?")
@@ -190,13 +207,14 @@ class DinoV3Conditioner(ImageConditioner):
     """DINOv3 ViT-L/16 (TRELLIS.2): 1029 tokens × 1024 at 512 px."""
 
     model_class = transformers.DINOv3ViTModel
+    config_class = transformers.DINOv3ViTConfig
     default_model = "facebook/dinov3-vitl16-pretrain-lvd1689m"
     kind = "DINOv3"
     final_norm = "norm"
 
     def __init__(self, model: Optional[str] = None, image_size: int = 512, cache_dir: Optional[str] = None,
-                 dtype: str = "float32"):
-        super().__init__(model, image_size, cache_dir, dtype)
+                 dtype: str = "float32", random_init: Optional[Mapping[str, Any]] = None):
+        super().__init__(model, image_size, cache_dir, dtype, random_init)
 
 
 @IMAGE_CONDITIONERS.register("dinov2")
@@ -204,13 +222,14 @@ class DinoV2Conditioner(ImageConditioner):
     """DINOv2 ViT-L/14 with registers (TRELLIS v1): 1374 tokens × 1024 at 518 px."""
 
     model_class = transformers.Dinov2WithRegistersModel
+    config_class = transformers.Dinov2WithRegistersConfig
     default_model = "facebook/dinov2-with-registers-large"
     kind = "DINOv2"
     final_norm = "layernorm"
 
     def __init__(self, model: Optional[str] = None, image_size: int = 518, cache_dir: Optional[str] = None,
-                 dtype: str = "float32"):
-        super().__init__(model, image_size, cache_dir, dtype)
+                 dtype: str = "float32", random_init: Optional[Mapping[str, Any]] = None):
+        super().__init__(model, image_size, cache_dir, dtype, random_init)
 
 
 def _dtype(name: str) -> torch.dtype:
@@ -224,7 +243,7 @@ def build_conditioner(spec: Any) -> ImageConditioner:
     """``{name: dinov3 | dinov2, model: <dir or repo id>, image_size, ...}`` → the registered conditioner."""
     if isinstance(spec, ImageConditioner):
         return spec
-    if not isinstance(spec, dict) or "name" not in spec:
+    if not isinstance(spec, Mapping) or "name" not in spec:
         raise ValueError(f"a conditioner config needs a 'name' (one of {IMAGE_CONDITIONERS.names()}), got {spec!r}")
     kwargs = {k: v for k, v in spec.items() if k != "name"}
     return IMAGE_CONDITIONERS.get(spec["name"])(**kwargs)

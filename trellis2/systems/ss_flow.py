@@ -1,0 +1,317 @@
+"""Image-conditioned sparse-structure flow ``ss_flow`` (official ``ss_flow_img_dit_1_3B_64_bf16``).
+
+Data: the SS latent of each asset — ``batch["ss"]`` (B, 8, 16, 16, 16), pre-encoded and stored un-normalised
+as the official ``ss_latents``, or ``batch["occupancy"]`` (B, 1, 64, 64, 64), encoded here with the frozen SS
+VAE encoder (posterior mean) — normalised per channel with ``latent_stats`` (``null``: the identity, as the
+official SS flow), and one prompt view per asset: ``batch["image"]`` (B, 3, S, S), the premultiplied training
+crop that the frozen image conditioner (DINOv3, 1029 tokens at 512 px) encodes on the fly, or pre-computed
+tokens ``batch["cond"]`` (B, N, C) (``tools/encode_views.py``).
+
+Training (official): ``t ~ logitNormal(1, 1)``, x_t = (1 − t)·x0 + (σ + (1 − σ)·t)·ε, the DiT predicts
+``v = (1 − σ)·ε − x0`` from (x_t, 1000·t, cond), MSE averaged over all elements; per sample, with probability
+0.1, the condition is replaced by zeros (CFG dropout). The loss is also logged in 10 t-bins. AdamW lr 1e-4,
+betas (0.9, 0.95), wd 0.01, EMA 0.9999 and adaptive clipping come from the config and the callbacks.
+
+Validation: the loss at fixed draws, and for the first ``val_samples`` samples of the first validation batch
+a generation with the official SS sampler (Euler, 12 steps, CFG w 7.5, rescale φ 0.7, interval [0.6, 1],
+``rescale_t`` 5) from noise and the sample's condition; the de-normalised latent goes through the frozen SS
+VAE decoder, ``logit > 0`` is the occupancy and ``val/iou`` its IoU with the true occupancy (the batch's
+``occupancy``, or the decoded true latent when the batch holds latents only). Rank 0 sends an image of the
+true and generated occupancies (depth-shaded x/y/z projections) to every logger that takes images.
+
+Frozen parts (conditioner, SS VAE) are not trainable, never in train mode and not in the checkpoints: they
+are rebuilt from their own weights (``ss_vae.encoder_weights`` / ``decoder_weights``: a safetensors file —
+the official ``ss_{enc,dec}_conv3d_16l8_fp16.safetensors`` or an exported module — and the conditioner's
+model directory). Only ``self.model`` (the DiT) is trained, averaged by the EMA and exported; ``init_from``
+takes the official ``ss_flow_img_dit_1_3B_64_bf16.safetensors`` directly (same key names).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any, Mapping, Optional, Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from trellis2.callbacks.image_log import log_image
+from trellis2.flow import (
+    TIME_SCALE,
+    build_flow_sampler,
+    build_timestep_sampler,
+    cfg_dropout,
+    diffuse,
+    null_condition_like,
+    timestep_bins,
+    velocity_target,
+)
+from trellis2.models.conditioners import build_conditioner
+from trellis2.registry import SYSTEMS
+from trellis2.systems.base import TrainingSystem
+from trellis2.systems.ss_vae import occupancy_iou, occupancy_views
+from trellis2.utils.weights import read_state_dict
+
+__all__ = ["SSFlowSystem", "LatentNormalization"]
+
+log = logging.getLogger(__name__)
+
+class LatentNormalization(nn.Module):
+    """Per-channel ``(z − mean) / std`` of dense latents (B, C, ...); ``None`` stats are the identity."""
+
+    def __init__(self, channels: int, mean: Optional[Sequence[float]] = None, std: Optional[Sequence[float]] = None):
+        super().__init__()
+        mean = torch.zeros(channels) if mean is None else torch.as_tensor(mean, dtype=torch.float32).flatten()
+        std = torch.ones(channels) if std is None else torch.as_tensor(std, dtype=torch.float32).flatten()
+        if mean.numel() == 1:
+            mean = mean.expand(channels).clone()
+        if std.numel() == 1:
+            std = std.expand(channels).clone()
+        if mean.numel() != channels or std.numel() != channels:
+            raise ValueError(f"latent_stats: mean/std need 1 or {channels} values, got {mean.numel()} / {std.numel()}")
+        if not bool((std > 0).all()):
+            raise ValueError("latent_stats: std must be > 0")
+        self.register_buffer("mean", mean, persistent=False)
+        self.register_buffer("std", std, persistent=False)
+
+    def _shape(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        view = (1, -1) + (1,) * (z.dim() - 2)
+        return self.mean.view(view).to(z.dtype), self.std.view(view).to(z.dtype)
+
+    def normalize(self, z: torch.Tensor) -> torch.Tensor:
+        mean, std = self._shape(z)
+        return (z - mean) / std
+
+    def denormalize(self, z: torch.Tensor) -> torch.Tensor:
+        mean, std = self._shape(z)
+        return z * std + mean
+
+
+class _Frozen:
+    """Frozen helper modules kept out of the system's module tree (so out of its state dict, optimizer and
+    EMA); :meth:`SSFlowSystem._apply` moves them with the system."""
+
+    def __init__(self, **modules: Optional[nn.Module]):
+        self.modules = {k: m for k, m in modules.items() if m is not None}
+        for m in self.modules.values():
+            m.requires_grad_(False)
+            m.eval()
+
+    def get(self, name: str) -> Optional[nn.Module]:
+        return self.modules.get(name)
+
+
+def _load_frozen(spec: Optional[Mapping[str, Any]], weights: Optional[str], what: str) -> Optional[nn.Module]:
+    if spec is None:
+        return None
+    module = TrainingSystem.build_model(spec)
+    if weights:
+        path = Path(weights)
+        if not path.is_file():
+            raise FileNotFoundError(f"ss_flow: {what} weights not found: {path}")
+        state = read_state_dict(path)
+        own = module.state_dict()
+        missing = sorted(set(own) - set(state))
+        if missing:
+            raise KeyError(f"ss_flow: {path} lacks {len(missing)} {what} keys, e.g. {missing[:3]}")
+        module.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items() if k in own})
+    else:
+        log.warning("ss_flow: no %s weights given; the frozen %s keeps its random initialisation", what, what)
+    return module
+
+
+@SYSTEMS.register("ss_flow")
+class SSFlowSystem(TrainingSystem):
+    """Image-conditioned SS flow. See the module docstring.
+
+    Args:
+        model: the DiT config (``{name: ss_flow, ...}``).
+        conditioner: ``{name: dinov3 | dinov2, model: <dir or repo id>, image_size}`` or ``None`` when the
+            data carries pre-computed ``cond`` tokens.
+        ss_vae: ``{encoder: <MODELS config> | None, decoder: <MODELS config> | None, encoder_weights,
+            decoder_weights}`` (files; the encoder is needed for ``occupancy`` batches, the decoder for the
+            validation IoU).
+        latent_stats: ``{mean, std}`` per latent channel (or one number each), or ``None`` (official).
+        timestep_sampler: training t distribution (official ``{name: logit_normal, mean: 1, std: 1}``).
+        p_uncond: CFG dropout probability (official 0.1).
+        sampler: validation sampler ``{name, sigma_min, steps, guidance_strength, guidance_rescale,
+            guidance_interval, rescale_t}`` (official SS defaults).
+        val_samples: samples of the first validation batch generated for ``val/iou``.
+        log_images: of those, how many go into the validation image (0: none).
+    """
+
+    def __init__(self, model: Mapping[str, Any], *, timestep_sampler: Any, p_uncond: float, sampler: Mapping[str, Any],
+                 conditioner: Optional[Mapping[str, Any]] = None, ss_vae: Optional[Mapping[str, Any]] = None,
+                 latent_stats: Optional[Mapping[str, Any]] = None, val_samples: int = 0, log_images: int = 0,
+                 optimizer: Optional[Mapping[str, Any]] = None,
+                 scheduler: Optional[Mapping[str, Any]] = None, grad_checkpointing: Optional[bool] = None,
+                 seed: int = 0):
+        super().__init__(model, optimizer, scheduler, grad_checkpointing, seed)
+        self.model = self.build_model(self.model_config)
+        ss_vae = dict(ss_vae or {})
+        unknown = set(ss_vae) - {"encoder", "decoder", "encoder_weights", "decoder_weights"}
+        if unknown:
+            raise ValueError(f"ss_flow.ss_vae: unknown keys {sorted(unknown)}; known: encoder, decoder, "
+                             "encoder_weights, decoder_weights")
+        self.frozen = _Frozen(
+            conditioner=None if conditioner is None else build_conditioner(dict(conditioner)),
+            encoder=_load_frozen(ss_vae.get("encoder"), ss_vae.get("encoder_weights"), "SS VAE encoder"),
+            decoder=_load_frozen(ss_vae.get("decoder"), ss_vae.get("decoder_weights"), "SS VAE decoder"),
+        )
+        stats = dict(latent_stats or {})
+        if set(stats) - {"mean", "std"}:
+            raise ValueError(f"ss_flow.latent_stats takes mean and std, got {sorted(stats)}")
+        self.normalization = LatentNormalization(self.model.in_channels, stats.get("mean"), stats.get("std"))
+        self.timesteps = build_timestep_sampler(timestep_sampler)
+        if not 0.0 <= float(p_uncond) <= 1.0:
+            raise ValueError(f"ss_flow.p_uncond must be in [0, 1], got {p_uncond}")
+        self.p_uncond = float(p_uncond)
+        sampler = dict(sampler)
+        if "name" not in sampler or "sigma_min" not in sampler:
+            raise ValueError(f"ss_flow.sampler needs name and sigma_min (and the sampling parameters), got {sorted(sampler)}")
+        self.sampler = build_flow_sampler(sampler.pop("name"), float(sampler.pop("sigma_min")))
+        self.sampler_params = sampler
+        self.val_samples, self.log_images = int(val_samples), int(log_images)
+        self._val_batch_done = False
+
+    # --- frozen helpers follow the system across devices/dtypes -------------------------------------
+    def _apply(self, fn, *args, **kwargs):
+        super()._apply(fn, *args, **kwargs)
+        for m in self.frozen.modules.values():
+            m._apply(fn, *args, **kwargs)
+        return self
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        for m in self.frozen.modules.values():
+            m.eval()
+        return self
+
+    # --- inputs ---------------------------------------------------------------------------------------
+    def latents(self, batch: Mapping[str, Any]) -> torch.Tensor:
+        """Normalised SS latents x0 (B, C, r, r, r) of a batch (``ss`` latents or encoded ``occupancy``)."""
+        if "ss" in batch:
+            z = batch["ss"].float()
+        elif "occupancy" in batch:
+            encoder = self.frozen.get("encoder")
+            if encoder is None:
+                raise ValueError("ss_flow: the batch holds `occupancy` but no ss_vae.encoder is configured")
+            with torch.no_grad():
+                z = encoder(batch["occupancy"].float(), sample_posterior=False).mean.float()
+        else:
+            raise KeyError(f"ss_flow: a batch needs `ss` latents or an `occupancy` grid, got {sorted(batch)}")
+        expected = (self.model.in_channels,) + (self.model.resolution,) * 3
+        if tuple(z.shape[1:]) != expected:
+            raise ValueError(f"ss_flow: latents of shape {tuple(z.shape[1:])}, the model takes {expected}")
+        return self.normalization.normalize(z)
+
+    def condition(self, batch: Mapping[str, Any]) -> torch.Tensor:
+        """Conditioner tokens (B, N, C): pre-computed ``cond`` or the conditioner on ``image``."""
+        if "cond" in batch:
+            cond = batch["cond"]
+        elif "image" in batch:
+            conditioner = self.frozen.get("conditioner")
+            if conditioner is None:
+                raise ValueError("ss_flow: the batch holds `image` but no conditioner is configured")
+            cond = conditioner(batch["image"])
+        else:
+            raise KeyError(f"ss_flow: a batch needs an `image` or pre-computed `cond`, got {sorted(batch)}")
+        return cond.float()
+
+    # --- training -------------------------------------------------------------------------------------
+    def flow_loss(self, x0: torch.Tensor, cond: torch.Tensor, generator: torch.Generator,
+                  dropout: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(loss, per-sample mse, t)`` of one flow-matching step (official: mean over all elements)."""
+        b = x0.shape[0]
+        t = self.timesteps(b, generator=generator, device=x0.device)
+        noise = torch.randn(x0.shape, generator=generator, device=generator.device).to(x0)
+        if dropout and self.p_uncond > 0:
+            cond, _ = cfg_dropout(cond, self.p_uncond, generator=generator)
+        x_t = diffuse(x0, t, noise, self.sampler.sigma_min)
+        pred = self.model(x_t, TIME_SCALE * t, cond).float()
+        per_sample = (pred - velocity_target(x0, noise, self.sampler.sigma_min)).square().flatten(1).mean(1)
+        return per_sample.mean(), per_sample, t
+
+    def _log_bins(self, prefix: str, t: torch.Tensor, per_sample: torch.Tensor, on_step: bool) -> None:
+        means, counts = timestep_bins(t, per_sample.detach())
+        for k in range(len(means)):
+            if counts[k] > 0:
+                self.log(f"{prefix}/loss_bin{k}", means[k], on_step=on_step, on_epoch=not on_step,
+                         batch_size=int(counts[k]), sync_dist=not on_step)
+
+    def training_step(self, batch, batch_idx):
+        x0 = self.latents(batch)
+        cond = self.condition(batch)
+        loss, per_sample, t = self.flow_loss(x0, cond, self.step_generator(x0.device))
+        self.log("train/loss", loss, on_step=True, prog_bar=True, batch_size=x0.shape[0])
+        self._log_bins("train", t, per_sample, on_step=True)
+        return loss
+
+    def on_validation_epoch_start(self) -> None:
+        self._val_batch_done = False
+
+    def validation_step(self, batch, batch_idx):
+        if batch.get("is_padding"):
+            return
+        x0 = self.latents(batch)
+        cond = self.condition(batch)
+        gen = torch.Generator(device=x0.device).manual_seed(self.seed * 7919 + batch_idx)
+        with torch.no_grad():
+            loss, per_sample, t = self.flow_loss(x0, cond, gen, dropout=False)
+        self.log("val/loss", loss, on_epoch=True, batch_size=x0.shape[0], sync_dist=True)
+        if self._val_batch_done or self.val_samples < 1 or self.frozen.get("decoder") is None:
+            return
+        self._val_batch_done = True
+        n = min(self.val_samples, x0.shape[0])
+        generated = self.generate(cond[:n], generator=torch.Generator(device=x0.device).manual_seed(self.seed))
+        truth = self.true_occupancy(batch, x0)[:n]
+        iou = occupancy_iou(generated, truth)
+        self.log("val/iou", iou.mean(), on_epoch=True, batch_size=n, sync_dist=True)
+        if self.log_images and self._trainer is not None and self.trainer.is_global_zero:
+            log_image(self.trainer, "val/ss_generated", self.occupancy_image(truth, generated))
+
+    # --- generation -----------------------------------------------------------------------------------
+    @torch.no_grad()
+    def sample_latents(self, cond: torch.Tensor, generator: Optional[torch.Generator] = None,
+                       **overrides: Any) -> torch.Tensor:
+        """De-normalised SS latents (B, C, r, r, r) sampled for ``cond`` with the configured sampler
+        (``overrides`` replace its parameters, e.g. ``steps=50``); the null condition is zeros."""
+        r, c = self.model.resolution, self.model.in_channels
+        device = cond.device
+        noise = torch.randn((cond.shape[0], c, r, r, r), generator=generator,
+                            device=generator.device if generator is not None else device).to(device)
+        params = dict(self.sampler_params, **overrides)
+        params["guidance_interval"] = tuple(params.get("guidance_interval", (0.0, 1.0)))
+        out = self.sampler.sample(self.model, noise, cond, null_condition_like(cond), **params)
+        return self.normalization.denormalize(out.samples.float())
+
+    @torch.no_grad()
+    def decode_occupancy(self, latents: torch.Tensor) -> torch.Tensor:
+        """Boolean occupancy (B, 1, G, G, G) = SS decoder logits > 0."""
+        decoder = self.frozen.get("decoder")
+        if decoder is None:
+            raise ValueError("ss_flow: decoding occupancies needs ss_vae.decoder")
+        return decoder(latents) > 0
+
+    @torch.no_grad()
+    def generate(self, cond: torch.Tensor, generator: Optional[torch.Generator] = None, **overrides: Any) -> torch.Tensor:
+        """Occupancies generated for ``cond`` (sampler → de-normalise → SS decoder → logit > 0)."""
+        was_training = self.model.training
+        self.model.eval()
+        try:
+            return self.decode_occupancy(self.sample_latents(cond, generator, **overrides))
+        finally:
+            self.model.train(was_training)
+
+    def true_occupancy(self, batch: Mapping[str, Any], x0: torch.Tensor) -> torch.Tensor:
+        if "occupancy" in batch:
+            return batch["occupancy"] > 0.5
+        return self.decode_occupancy(self.normalization.denormalize(x0))
+
+    def occupancy_image(self, truth: torch.Tensor, generated: torch.Tensor) -> np.ndarray:
+        """(n·G, 6·G, 3) uint8: per row a sample, its true (left) and generated (right) occupancy views."""
+        n = min(self.log_images, truth.shape[0])
+        rows = [np.concatenate([occupancy_views(truth[i, 0]), occupancy_views(generated[i, 0])], 1) for i in range(n)]
+        img = (np.concatenate(rows, 0) * 255).round().astype(np.uint8)
+        return np.repeat(img[:, :, None], 3, axis=2)
