@@ -41,9 +41,9 @@ from tqdm.auto import tqdm
 
 from trellis2.flow.cfg import batch_cat
 from trellis2.flow.path import SIGMA_MIN, model_time, shift_time, velocity_from_x0, x0_from_velocity
-from trellis2.flow.state import StateOps, ops_for
+from trellis2.flow.state import SPARSE_OPS, StateOps, ops_for
 from trellis2.registry import FLOW_SAMPLERS
-from trellis2.sparse import SparseTensor, sparse_cat
+from trellis2.sparse import SparseTensor
 
 __all__ = ["FlowSampler", "EulerSampler", "HeunSampler", "SampleOutput", "time_grid", "build_flow_sampler"]
 
@@ -94,7 +94,7 @@ class _Context:
 def _duplicate_input(v: Any) -> Any:
     """A model input for the 2B-sample batched forward: tensors, SparseTensors and dicts are doubled."""
     if isinstance(v, SparseTensor):
-        return sparse_cat([v, v], dim=0)
+        return SPARSE_OPS.duplicate(v)
     if isinstance(v, torch.Tensor):
         return torch.cat([v, v], 0)
     if isinstance(v, Mapping):
@@ -120,6 +120,11 @@ class FlowSampler:
         g = ctx.guidance
         if not g.active(t):
             return self._call(ctx, x, t, ctx.cond, ctx.kwargs)
+        if ctx.neg_cond is None:
+            raise ValueError(
+                f"guidance_strength={g.strength} at t={t:.4f} needs neg_cond (the unconditional input, e.g. "
+                "trellis2.flow.null_condition_like(cond))"
+            )
         if g.strength == 0.0:
             return self._call(ctx, x, t, ctx.neg_cond, ctx.kwargs)
         if g.batched:
@@ -171,11 +176,6 @@ class FlowSampler:
             raise ValueError(f"guidance_rescale must be in [0, 1], got {guidance_rescale}")
         guidance = _Guidance(float(guidance_strength), float(guidance_rescale), (lo, hi), bool(batched_cfg))
         grid = time_grid(steps, rescale_t)
-        if neg_cond is None and any(guidance.active(t) for t in grid[:-1]):
-            raise ValueError(
-                f"guidance_strength={guidance_strength} needs neg_cond (the unconditional input, e.g. "
-                "trellis2.flow.null_condition_like(cond))"
-            )
         ctx = _Context(model_fn, cond, neg_cond, dict(model_kwargs or {}), ops or ops_for(noise), guidance)
         x = noise
         x0_preds: Optional[list[Any]] = [] if return_x0 else None
