@@ -108,6 +108,7 @@ def ovoxel_to_glb(
     simplify_to: Optional[int] = 50_000,
     z_up: bool = True,
     alpha_mode: str = "OPAQUE",
+    mesh: Optional[tuple] = None,
 ) -> dict:
     """Export an O-Voxel with material attributes as a textured PBR GLB.
 
@@ -119,7 +120,8 @@ def ovoxel_to_glb(
     toolkit's) and is written as glTF Y-up, ``(x, y, z) → (x, z, −y)``, as the official export does, so
     ``load_asset`` of the file (which turns glTF Y-up into Z-up) lands back on the O-Voxel's voxels.
     ``z_up=False`` writes the O-Voxel's axes unchanged (for O-Voxels made with ``load_asset(...,
-    z_up=False)``).
+    z_up=False)``). ``mesh``: ``(vertices (V, 3), faces (F, 3))`` in world units to export instead of the
+    O-Voxel's own dual mesh (e.g. after hole filling); its texels still sample the O-Voxel's attributes.
     """
     import trimesh
     import xatlas
@@ -130,9 +132,9 @@ def ovoxel_to_glb(
     if alpha_mode not in ("OPAQUE", "MASK", "BLEND"):
         raise ValueError(f"alpha_mode must be OPAQUE, MASK or BLEND, got {alpha_mode!r}")
     ov = ov.cpu()
-    verts, faces = ovoxel_to_mesh(ov, oriented=True)
-    v = verts.detach().numpy().astype(np.float64)
-    f = faces.numpy()
+    verts, faces = ovoxel_to_mesh(ov, oriented=True) if mesh is None else mesh
+    v = np.asarray(verts.detach().cpu().numpy() if isinstance(verts, torch.Tensor) else verts, dtype=np.float64)
+    f = np.asarray(faces.cpu().numpy() if isinstance(faces, torch.Tensor) else faces, dtype=np.int64).reshape(-1, 3)
     if f.shape[0] == 0:
         raise ValueError("O-Voxel produces no faces; nothing to export")
     used, inv = np.unique(f.reshape(-1), return_inverse=True)

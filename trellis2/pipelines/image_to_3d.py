@@ -1,0 +1,394 @@
+"""Image → textured 3D asset: the TRELLIS.2 image-to-3D pipeline.
+
+Stages (the official ``Trellis2ImageTo3DPipeline.run``):
+
+1. **preprocess** — keep a real alpha, otherwise remove the background; square crop around ``alpha > 0.8``;
+   premultiply (:func:`~trellis2.pipelines.preprocess.preprocess_image`).
+2. **condition** — image tokens at the conditioner's ``image_size`` (512 for the release) and at twice that
+   (1024) for the 1024-grid models; the null condition is ``zeros_like``.
+3. **sparse_structure** — SS flow from noise [1, 8, 16³], SS decoder → 64³ occupancy ``logit > 0``; the ``512``
+   and cascade types max-pool it to 32³ (``max_pool3d(2) > 0.5``), ``1024`` keeps 64³. With random weights the
+   occupancy can be empty: then the ``ss_fallback_topk`` largest logits are kept instead (reported in
+   ``info["fallbacks"]``), so every stage gets at least one token.
+4. **shape** — the shape flow (512 model; the 1024 model for type ``1024``) on those coords, denormalised.
+5. **cascade** (``1024_cascade``, ``1536_cascade``) — the shape decoder's subdivisions of that latent (all its
+   up blocks: ×16, 512³ for the release) are re-quantised to the R/16 grid with ``((c + 0.5) / 512 · R/16)``
+   and made unique; for 1536 the resolution is lowered by 128 while the tokens are ≥ ``max_num_tokens``
+   (49,152), down to 1024. Fresh noise, the 1024 shape model and the 1024 condition (1536 reuses those
+   weights through RoPE).
+6. **shape_decode** — the shape decoder at R → O-Voxel (dual vertices, flags, split weights) and the
+   subdivision guide.
+7. **material** — the texture flow (512 model for ``512``, else 1024) with the *normalised* shape latent as
+   ``concat_cond``, denormalised; **material_decode** — the material decoder guided by the shape
+   subdivisions, ``·0.5 + 0.5`` → base colour, metallic, roughness, alpha on the O-Voxel.
+8. **mesh** — the oriented dual mesh with small holes filled (:func:`~trellis2.pipelines.mesh.fill_holes`);
+   :meth:`ImageTo3DPipeline.export_glb` simplifies to a face budget and bakes PBR textures
+   (:func:`trellis2.ovoxel.ovoxel_to_glb`).
+
+Every noise tensor is drawn from one CPU generator seeded with ``seed``, so a run is reproducible. With
+``low_vram`` on CUDA each model is moved to the GPU for its own stage only. Each stage shows a tqdm bar
+and is timed (``info["timings_s"]``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Mapping, Optional, Union
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from PIL import Image
+from torch import nn
+from tqdm.auto import tqdm
+
+from trellis2.models.conditioners import ImageConditioner
+from trellis2.models.scvae import decode_material_features
+from trellis2.models.scvae.mesh import decoded_ovoxels
+from trellis2.ovoxel import OVoxel, ovoxel_to_glb, ovoxel_to_mesh
+from trellis2.pipelines.background import BackgroundRemover
+from trellis2.pipelines.mesh import DEFAULT_MAX_HOLE_PERIMETER, fill_holes
+from trellis2.pipelines.preprocess import preprocess_image, read_image
+from trellis2.pipelines.release import CASCADE_STEP, MAX_NUM_TOKENS, MODEL_KEYS, PIPELINE_TYPES, STAGES
+from trellis2.pipelines.spec import PipelineSpec, SamplerSpec, load_pipeline_models, read_pipeline_spec
+from trellis2.sparse import SparseTensor
+
+__all__ = ["GenerationError", "GenerationResult", "ImageTo3DPipeline", "requantize_coords", "DEFAULT_SS_FALLBACK_TOPK"]
+
+DEFAULT_SS_FALLBACK_TOPK = 64
+
+
+class GenerationError(RuntimeError):
+    """A generation could not finish (e.g. the decoded shape has no faces)."""
+
+
+@dataclass
+class GenerationResult:
+    """``ovoxel``: the textured O-Voxel; ``vertices``/``faces``: its hole-filled mesh (world units, Z-up);
+    ``image``: the preprocessed conditioning image; ``info``: types, seed, samplers, token counts, timings."""
+
+    ovoxel: OVoxel
+    vertices: torch.Tensor
+    faces: torch.Tensor
+    image: Image.Image
+    info: dict = field(default_factory=dict)
+
+
+def requantize_coords(coords: torch.Tensor, fine_resolution: int, grid: int) -> torch.Tensor:
+    """Unique cells of the ``grid``³ lattice holding voxels ``coords`` (N, 3) of a ``fine_resolution``³ grid:
+    ``((c + 0.5) / fine_resolution · grid).int()`` (the official cascade quantisation)."""
+    q = ((coords.to(torch.float32) + 0.5) / float(fine_resolution) * float(grid)).to(torch.int32)
+    return torch.unique(q, dim=0)
+
+
+class _StageClock:
+    """Wall time and a tqdm bar per stage."""
+
+    def __init__(self, device: torch.device, progress: bool):
+        self.device, self.progress, self.timings = device, progress, {}
+
+    @contextlib.contextmanager
+    def stage(self, name: str, total: int = 1) -> Iterator[tqdm]:
+        bar = tqdm(total=total, desc=name, disable=not self.progress, leave=False)
+        t0 = time.perf_counter()
+        try:
+            yield bar
+        finally:
+            if self.device.type == "cuda":
+                torch.cuda.synchronize(self.device)
+            self.timings[name] = round(time.perf_counter() - t0, 4)
+            bar.update(bar.total - bar.n)
+            bar.close()
+
+
+class ImageTo3DPipeline:
+    """The image-to-3D pipeline over the eight models of :data:`~trellis2.pipelines.release.MODEL_KEYS`.
+
+    Args:
+        models: ``{key: module}`` for every key of ``MODEL_KEYS`` (the two 512/1024 texture/shape flows may
+            be the same module).
+        samplers: ``{stage: SamplerSpec}`` for the stages ``sparse_structure``, ``shape_slat``, ``tex_slat``.
+        normalization: ``{"shape": (mean, std), "tex": (mean, std)}`` of the latents (32 values each).
+        conditioner: the image conditioner (DINOv3 for the release).
+        background_remover: used for images without a real alpha.
+        default_pipeline_type: one of ``512``, ``1024``, ``1024_cascade``, ``1536_cascade``.
+        low_vram: on CUDA, keep models on the CPU and move each to the GPU for its stage only.
+        device: where to run.
+        max_num_tokens: the 1536 cascade's token cap.
+        ss_fallback_topk: occupancy cells kept (largest logits) when none is > 0.
+        max_decoded_voxels: optional voxel budget of the unguided shape decode (raises when exceeded).
+        precision: ``fp32`` or ``bf16`` (autocast on CUDA; the release runs its flows in bf16 autocast).
+    """
+
+    def __init__(self, models: Mapping[str, nn.Module], samplers: Mapping[str, SamplerSpec],
+                 normalization: Mapping[str, tuple], conditioner: ImageConditioner,
+                 background_remover: BackgroundRemover, *, default_pipeline_type: str = "1024_cascade",
+                 low_vram: bool = True, device: Union[str, torch.device] = "cpu",
+                 max_num_tokens: int = MAX_NUM_TOKENS, ss_fallback_topk: int = DEFAULT_SS_FALLBACK_TOPK,
+                 max_decoded_voxels: Optional[int] = None, precision: str = "fp32",
+                 max_hole_perimeter: float = DEFAULT_MAX_HOLE_PERIMETER):
+        missing = [k for k in MODEL_KEYS if k not in models]
+        if missing:
+            raise ValueError(f"ImageTo3DPipeline: models lacks {missing}")
+        missing = [s for s in STAGES if s not in samplers]
+        if missing:
+            raise ValueError(f"ImageTo3DPipeline: samplers lacks {missing}")
+        for key in ("shape", "tex"):
+            if normalization.get(key) is None:
+                raise ValueError(f"ImageTo3DPipeline: normalization lacks {key!r} (mean, std)")
+        if default_pipeline_type not in PIPELINE_TYPES:
+            raise ValueError(f"pipeline type {default_pipeline_type!r} is not one of {list(PIPELINE_TYPES)}")
+        if precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be fp32 or bf16, got {precision!r}")
+        self.device = torch.device(device)
+        self.models = {k: models[k].eval() for k in MODEL_KEYS}
+        self.samplers = dict(samplers)
+        self.normalization = {k: (torch.tensor(v[0], dtype=torch.float32), torch.tensor(v[1], dtype=torch.float32))
+                              for k, v in normalization.items() if v is not None}
+        self.conditioner = conditioner.eval()
+        self.background_remover = background_remover
+        self.default_pipeline_type = default_pipeline_type
+        self.low_vram = bool(low_vram) and self.device.type == "cuda"
+        self.max_num_tokens = int(max_num_tokens)
+        self.ss_fallback_topk = max(1, int(ss_fallback_topk))
+        self.max_decoded_voxels = max_decoded_voxels
+        self.precision = precision
+        self.max_hole_perimeter = float(max_hole_perimeter)
+        home = torch.device("cpu") if self.low_vram else self.device
+        for m in (*self.models.values(), self.conditioner):
+            m.to(home)
+
+    # -- loading -------------------------------------------------------------------------------------
+    @classmethod
+    def from_spec(cls, spec: PipelineSpec, *, device: Union[str, torch.device] = "cpu",
+                  background_remover: Any = None, low_vram: Optional[bool] = None, **kwargs: Any) -> "ImageTo3DPipeline":
+        """Load every model, the conditioner and the background remover of a parsed pipeline folder."""
+        models = load_pipeline_models(spec)
+        conditioner = spec.build_conditioner()
+        remover = spec.build_remover(background_remover)
+        return cls(models, spec.samplers, spec.normalization, conditioner, remover,
+                   default_pipeline_type=spec.default_pipeline_type,
+                   low_vram=spec.low_vram if low_vram is None else low_vram, device=device, **kwargs)
+
+    @classmethod
+    def from_pretrained(cls, path: Union[str, Path], **kwargs: Any) -> "ImageTo3DPipeline":
+        """A pipeline folder in the official layout (``pipeline.json`` + ``ckpts/``), trellis2's own
+        (``pipeline.yaml`` + exported modules) or a mix (see :mod:`trellis2.pipelines.spec`)."""
+        return cls.from_spec(read_pipeline_spec(path), **kwargs)
+
+    # -- helpers -------------------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def _on_device(self, module: nn.Module) -> Iterator[nn.Module]:
+        if not self.low_vram:
+            yield module
+            return
+        module.to(self.device)
+        try:
+            yield module
+        finally:
+            module.to("cpu")
+            torch.cuda.empty_cache()
+
+    def _autocast(self):
+        return torch.autocast(self.device.type, dtype=torch.bfloat16,
+                              enabled=self.precision == "bf16" and self.device.type == "cuda")
+
+    def sampler_for(self, stage: str, overrides: Optional[Mapping[str, Any]] = None) -> SamplerSpec:
+        return self.samplers[stage].with_overrides(overrides, where=f"{stage} sampler override")
+
+    def _sample(self, spec: SamplerSpec, model: nn.Module, noise: Any, cond: torch.Tensor, bar: tqdm,
+                **model_kwargs: Any) -> Any:
+        last = {"t": None}
+
+        def model_fn(x, t, c, **kw):
+            tv = float(t.reshape(-1)[0])
+            if last["t"] != tv:
+                last["t"] = tv
+                if bar.n < bar.total:
+                    bar.update(1)
+            with self._autocast():
+                out = model(x, t, c, **kw)
+            return out.float() if isinstance(out, torch.Tensor) else out.replace(out.feats.float())
+
+        out = spec.build().sample(model_fn, noise, cond, torch.zeros_like(cond), model_kwargs=model_kwargs,
+                                  **spec.params)
+        return out.samples
+
+    def _denormalize(self, x: SparseTensor, key: str) -> SparseTensor:
+        mean, std = (t.to(x.device) for t in self.normalization[key])
+        return x.replace(x.feats * std + mean)
+
+    def _normalize(self, x: SparseTensor, key: str) -> SparseTensor:
+        mean, std = (t.to(x.device) for t in self.normalization[key])
+        return x.replace((x.feats - mean) / std)
+
+    def _condition(self, image: Image.Image, size: int) -> torch.Tensor:
+        img = image.convert("RGB").resize((size, size), Image.Resampling.LANCZOS)
+        x = torch.from_numpy(np.asarray(img, dtype=np.float32) / 255.0).permute(2, 0, 1)[None]
+        with self._on_device(self.conditioner):
+            return self.conditioner(x.to(self.device)).float()
+
+    def _noise(self, gen: torch.Generator, *shape: int) -> torch.Tensor:
+        return torch.randn(*shape, generator=gen).to(self.device)
+
+    # -- the run -------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def run(self, image: Union[Image.Image, str, Path], *, pipeline_type: Optional[str] = None, seed: int = 0,
+            sampler_params: Optional[Mapping[str, Mapping[str, Any]]] = None, preprocess: bool = True,
+            max_num_tokens: Optional[int] = None, progress: bool = True) -> GenerationResult:
+        """Generate the textured O-Voxel of ``image`` (a PIL image or a file path).
+
+        ``sampler_params``: per-stage overrides ``{stage: {steps, guidance_strength, ...}}`` of the pipeline's
+        samplers; ``preprocess=False`` takes ``image`` as the finished conditioning image.
+        """
+        ptype = pipeline_type or self.default_pipeline_type
+        if ptype not in PIPELINE_TYPES:
+            raise ValueError(f"pipeline type {ptype!r} is not one of {list(PIPELINE_TYPES)}")
+        sampler_params = dict(sampler_params or {})
+        unknown = sorted(set(sampler_params) - set(STAGES))
+        if unknown:
+            raise ValueError(f"sampler_params: unknown stage(s) {unknown}; known: {list(STAGES)}")
+        specs = {s: self.sampler_for(s, sampler_params.get(s)) for s in STAGES}
+        cap = self.max_num_tokens if max_num_tokens is None else int(max_num_tokens)
+        clock = _StageClock(self.device, progress)
+        tokens: dict[str, int] = {}
+        fallbacks: dict[str, Any] = {}
+        gen = torch.Generator("cpu").manual_seed(int(seed))
+        cascade = ptype.endswith("_cascade")
+
+        with clock.stage("preprocess"):
+            if isinstance(image, (str, Path)):
+                image = read_image(image)
+            cond_image = preprocess_image(image, self.background_remover) if preprocess else image.convert("RGB")
+        with clock.stage("condition", total=2):
+            size = self.conditioner.image_size
+            cond_512 = self._condition(cond_image, size)
+            cond_1024 = self._condition(cond_image, 2 * size) if ptype != "512" else None
+        tokens["cond_512"] = int(cond_512.shape[1])
+        if cond_1024 is not None:
+            tokens["cond_1024"] = int(cond_1024.shape[1])
+
+        # sparse structure
+        flow = self.models["sparse_structure_flow_model"]
+        spec = specs["sparse_structure"]
+        with clock.stage("sparse_structure", total=int(spec.params["steps"]) + 1) as bar:
+            R = flow.resolution
+            noise = self._noise(gen, 1, flow.in_channels, R, R, R)
+            with self._on_device(flow):
+                z = self._sample(spec, flow, noise, cond_512, bar)
+            with self._on_device(self.models["sparse_structure_decoder"]) as dec, self._autocast():
+                logits = dec(z).float()[0, 0]
+            bar.update(1)
+            occ = logits > 0
+            tokens["ss_occupied"] = int(occ.sum())
+            if not bool(occ.any()):
+                k = min(self.ss_fallback_topk, occ.numel())
+                flat = torch.zeros(occ.numel(), dtype=torch.bool, device=occ.device)
+                flat[logits.flatten().topk(k).indices] = True
+                occ = flat.view_as(occ)
+                fallbacks["ss_topk"] = k
+            if ptype != "1024":
+                occ = F.max_pool3d(occ[None, None].float(), 2)[0, 0] > 0.5
+            grid = int(occ.shape[-1])
+            coords = torch.nonzero(occ).to(torch.int32)
+        tokens["ss_tokens"] = int(coords.shape[0])
+
+        # shape at the SS grid
+        key = "shape_slat_flow_model_1024" if ptype == "1024" else "shape_slat_flow_model_512"
+        cond = cond_1024 if ptype == "1024" else cond_512
+        slat = self._shape_flow(key, coords, cond, specs["shape_slat"], gen, clock, "shape")
+
+        decoder = self.models["shape_slat_decoder"]
+        levels = decoder.num_levels
+        resolution = grid * 2 ** levels
+        if cascade:
+            with clock.stage("cascade"), self._on_device(decoder), self._autocast():
+                up = decoder(slat)
+                fine = up.structures[-1].coords[:, 1:]
+                fine_res = grid * 2 ** len(up.subdivisions)
+                if fine.shape[0] == 0:
+                    fine, fine_res = coords.to(self.device), grid
+                    fallbacks["cascade_empty_subdivision"] = True
+                target = 1024 if ptype == "1024_cascade" else 1536
+                lowered = []
+                while True:
+                    g = target // 16
+                    q = requantize_coords(fine, fine_res, g)
+                    if q.shape[0] < cap or target <= 1024:
+                        break
+                    lowered.append((target, int(q.shape[0])))
+                    target -= CASCADE_STEP
+            tokens["cascade_tokens"] = int(q.shape[0])
+            fallbacks["cascade_lowered"] = [{"resolution": r, "tokens": n} for r, n in lowered]
+            slat = self._shape_flow("shape_slat_flow_model_1024", q, cond_1024, specs["shape_slat"], gen, clock,
+                                    "shape_cascade")
+            resolution = g * 2 ** levels
+
+        with clock.stage("shape_decode"), self._on_device(decoder), self._autocast():
+            out = decoder(slat, max_voxels=self.max_decoded_voxels)
+            heads = decoder.heads(out.out)
+            ov = decoded_ovoxels(out.out, heads, resolution)[0]
+            guide = out.guide
+        tokens["decoded_voxels"] = ov.num_voxels
+
+        # material
+        key = "tex_slat_flow_model_512" if ptype == "512" else "tex_slat_flow_model_1024"
+        cond = cond_512 if ptype == "512" else cond_1024
+        flow = self.models[key]
+        spec = specs["tex_slat"]
+        with clock.stage("material", total=int(spec.params["steps"])) as bar:
+            noise = slat.replace(self._noise(gen, slat.num_voxels, flow.out_channels))
+            with self._on_device(flow):
+                tex = self._sample(spec, flow, noise, cond, bar, concat_cond=self._normalize(slat, "shape"))
+            tex = self._denormalize(tex, "tex")
+        with clock.stage("material_decode"), self._on_device(self.models["tex_slat_decoder"]) as tdec, \
+                self._autocast():
+            tout = tdec(tex, guide=guide)
+            if not torch.equal(tout.out.coords, out.out.coords):
+                raise GenerationError("the material decoder did not land on the shape decoder's voxels")
+            attrs = decode_material_features(tout.out.feats)
+            u8 = (attrs * 255.0).round().to(torch.uint8).cpu()
+            ov.attrs = {"base_color": u8[:, 0:3], "metallic": u8[:, 3:4], "roughness": u8[:, 4:5], "alpha": u8[:, 5:6]}
+
+        with clock.stage("mesh"):
+            ov = ov.cpu()
+            verts, faces = ovoxel_to_mesh(ov, oriented=True)
+            if faces.shape[0] == 0:
+                raise GenerationError(f"the decoded shape ({ov.num_voxels} voxels at {resolution}³) has no faces")
+            verts, faces, holes = fill_holes(verts.detach(), faces, self.max_hole_perimeter)
+        info = {
+            "pipeline_type": ptype, "seed": int(seed), "resolution": int(resolution),
+            "samplers": {s: {"name": sp.name, "sigma_min": sp.sigma_min, "params": dict(sp.params)}
+                         for s, sp in specs.items()},
+            "max_num_tokens": cap, "tokens": tokens, "fallbacks": fallbacks,
+            "mesh": {"vertices": int(verts.shape[0]), "faces": int(faces.shape[0]), "holes_filled": holes},
+            "timings_s": clock.timings, "device": str(self.device), "precision": self.precision,
+        }
+        return GenerationResult(ov, verts, faces, cond_image, info)
+
+    def _shape_flow(self, key: str, coords: torch.Tensor, cond: torch.Tensor, spec: SamplerSpec,
+                    gen: torch.Generator, clock: _StageClock, stage: str) -> SparseTensor:
+        flow = self.models[key]
+        with clock.stage(stage, total=int(spec.params["steps"])) as bar:
+            c = torch.cat([torch.zeros_like(coords[:, :1]), coords], 1).to(self.device)
+            noise = SparseTensor(self._noise(gen, coords.shape[0], flow.in_channels), c)
+            with self._on_device(flow):
+                slat = self._sample(spec, flow, noise, cond, bar)
+            return self._denormalize(slat, "shape")
+
+    # -- export --------------------------------------------------------------------------------------
+    def export_glb(self, result: GenerationResult, path: Union[str, Path], *, decimation_target: int = 1_000_000,
+                   texture_size: int = 4096) -> dict:
+        """Write ``result`` as a GLB with baked PBR textures; returns the export summary (also stored in
+        ``result.info["glb"]``, with the time in ``result.info["timings_s"]["glb"]``)."""
+        t0 = time.perf_counter()
+        with tqdm(total=1, desc="glb", leave=False, disable=False) as bar:
+            summary = ovoxel_to_glb(result.ovoxel, path, texture_size=int(texture_size),
+                                    simplify_to=int(decimation_target), mesh=(result.vertices, result.faces))
+            bar.update(1)
+        result.info["glb"] = summary
+        result.info["timings_s"]["glb"] = round(time.perf_counter() - t0, 4)
+        return summary

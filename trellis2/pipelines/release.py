@@ -1,0 +1,126 @@
+"""Facts of the official TRELLIS.2 image-to-3D release (``microsoft/TRELLIS.2-4B``).
+
+* :data:`MODEL_KEYS` — the eight model entries of ``pipeline.json`` (``args.models``).
+* :data:`STAGES` / :data:`OFFICIAL_SAMPLER_PARAMS` — the three sampler blocks and their released
+  ``params`` (Euler with a guidance interval, σ = 1e-5). These are the pipeline's defaults: a pipeline
+  file's own ``params`` replace them, per-call overrides replace those.
+* :data:`PIPELINE_TYPES`, :data:`DEFAULT_PIPELINE_TYPE`, :data:`MAX_NUM_TOKENS` (the 1536 cascade cap).
+* :data:`PAPER_MODEL_CONFIGS` — each released checkpoint's ``ckpts/<x>.json`` (``{name, args}``), so a
+  paper-size pipeline can be built (e.g. on the meta device) without the weights. The two ``*_1024`` flows
+  share the architecture of the ``*_512`` ones (only their weights differ).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = [
+    "MODEL_KEYS",
+    "STAGES",
+    "OFFICIAL_SAMPLER_NAMES",
+    "OFFICIAL_SAMPLER_PARAMS",
+    "OFFICIAL_SIGMA_MIN",
+    "PIPELINE_TYPES",
+    "DEFAULT_PIPELINE_TYPE",
+    "MAX_NUM_TOKENS",
+    "CASCADE_STEP",
+    "PAPER_MODEL_FILES",
+    "PAPER_MODEL_CONFIGS",
+    "paper_pipeline_args",
+]
+
+MODEL_KEYS = (
+    "sparse_structure_flow_model",
+    "sparse_structure_decoder",
+    "shape_slat_flow_model_512",
+    "shape_slat_flow_model_1024",
+    "shape_slat_decoder",
+    "tex_slat_flow_model_512",
+    "tex_slat_flow_model_1024",
+    "tex_slat_decoder",
+)
+
+STAGES = ("sparse_structure", "shape_slat", "tex_slat")
+"""Sampler blocks: ``pipeline.json`` keys ``<stage>_sampler``."""
+
+OFFICIAL_SIGMA_MIN = 1e-5
+
+OFFICIAL_SAMPLER_NAMES = {
+    "FlowEulerSampler": "euler",
+    "FlowEulerCfgSampler": "euler",
+    "FlowEulerGuidanceIntervalSampler": "euler",
+}
+"""Official sampler class → ``FLOW_SAMPLERS`` name (one Euler implementation covers all three)."""
+
+OFFICIAL_SAMPLER_PARAMS: dict[str, dict[str, Any]] = {
+    "sparse_structure": {"steps": 12, "guidance_strength": 7.5, "guidance_rescale": 0.7,
+                         "guidance_interval": [0.6, 1.0], "rescale_t": 5.0},
+    "shape_slat": {"steps": 12, "guidance_strength": 7.5, "guidance_rescale": 0.5,
+                   "guidance_interval": [0.6, 1.0], "rescale_t": 3.0},
+    "tex_slat": {"steps": 12, "guidance_strength": 1.0, "guidance_rescale": 0.0,
+                 "guidance_interval": [0.6, 0.9], "rescale_t": 3.0},
+}
+
+PIPELINE_TYPES = ("512", "1024", "1024_cascade", "1536_cascade")
+DEFAULT_PIPELINE_TYPE = "1024_cascade"
+MAX_NUM_TOKENS = 49152
+CASCADE_STEP = 128  # the 1536 cascade lowers its resolution by this much while the cap is exceeded
+
+# Released checkpoint names (``ckpts/<name>``); the SS decoder comes from the TRELLIS v1 release.
+PAPER_MODEL_FILES = {
+    "sparse_structure_flow_model": "ckpts/ss_flow_img_dit_1_3B_64_bf16",
+    "sparse_structure_decoder": "ckpts/ss_dec_conv3d_16l8_fp16",
+    "shape_slat_flow_model_512": "ckpts/slat_flow_img2shape_dit_1_3B_512_bf16",
+    "shape_slat_flow_model_1024": "ckpts/slat_flow_img2shape_dit_1_3B_1024_bf16",
+    "shape_slat_decoder": "ckpts/shape_dec_next_dc_f16c32_fp16",
+    "tex_slat_flow_model_512": "ckpts/slat_flow_imgshape2tex_dit_1_3B_512_bf16",
+    "tex_slat_flow_model_1024": "ckpts/slat_flow_imgshape2tex_dit_1_3B_1024_bf16",
+    "tex_slat_decoder": "ckpts/tex_dec_next_dc_f16c32_fp16",
+}
+
+
+def _flow_args(**extra: Any) -> dict[str, Any]:
+    return {"model_channels": 1536, "cond_channels": 1024, "num_blocks": 30, "num_heads": 12, "mlp_ratio": 5.3334,
+            "pe_mode": "rope", "share_mod": True, "initialization": "scaled", "qk_rms_norm": True,
+            "qk_rms_norm_cross": True, "use_fp16": True, **extra}
+
+
+_CNX = ["SparseConvNeXtBlock3d"] * 5
+_SC_DEC = {"model_channels": [1024, 512, 256, 128, 64], "latent_channels": 32, "num_blocks": [4, 16, 8, 4, 0],
+           "block_type": _CNX, "up_block_type": ["SparseResBlockC2S3d"] * 4,
+           "block_args": [{"use_checkpoint": False}] * 3 + [{"use_checkpoint": True}] * 2, "use_fp16": True}
+
+PAPER_MODEL_CONFIGS: dict[str, dict[str, Any]] = {
+    "sparse_structure_flow_model": {"name": "SparseStructureFlowModel", "args": _flow_args(
+        resolution=16, in_channels=8, out_channels=8)},
+    "sparse_structure_decoder": {"name": "SparseStructureDecoder", "args": {
+        "out_channels": 1, "latent_channels": 8, "num_res_blocks": 2, "num_res_blocks_middle": 2,
+        "channels": [512, 128, 32], "use_fp16": True}},
+    "shape_slat_flow_model_512": {"name": "ElasticSLatFlowModel", "args": _flow_args(
+        resolution=32, in_channels=32, out_channels=32)},
+    "shape_slat_flow_model_1024": {"name": "ElasticSLatFlowModel", "args": _flow_args(
+        resolution=64, in_channels=32, out_channels=32)},
+    "shape_slat_decoder": {"name": "FlexiDualGridVaeDecoder", "args": {"resolution": 256, **_SC_DEC}},
+    "tex_slat_flow_model_512": {"name": "ElasticSLatFlowModel", "args": _flow_args(
+        resolution=32, in_channels=64, out_channels=32)},
+    "tex_slat_flow_model_1024": {"name": "ElasticSLatFlowModel", "args": _flow_args(
+        resolution=64, in_channels=64, out_channels=32)},
+    "tex_slat_decoder": {"name": "SparseUnetVaeDecoder", "args": {"out_channels": 6, "pred_subdiv": False,
+                                                                  **_SC_DEC}},
+}
+
+
+def paper_pipeline_args() -> dict[str, Any]:
+    """The ``args`` block of the released ``pipeline.json`` without the two normalisation blocks (whose 32
+    values per vector ship with the release only): models, samplers, conditioner, background remover."""
+    samplers = {f"{s}_sampler": {"name": "FlowEulerGuidanceIntervalSampler", "args": {"sigma_min": OFFICIAL_SIGMA_MIN},
+                                 "params": dict(OFFICIAL_SAMPLER_PARAMS[s])} for s in STAGES}
+    return {
+        "models": dict(PAPER_MODEL_FILES),
+        **samplers,
+        "image_cond_model": {"name": "DinoV3FeatureExtractor",
+                             "args": {"model_name": "facebook/dinov3-vitl16-pretrain-lvd1689m", "image_size": 512}},
+        "rembg_model": {"name": "BiRefNet", "args": {"model_name": "briaai/RMBG-2.0"}},
+        "default_pipeline_type": DEFAULT_PIPELINE_TYPE,
+        "low_vram": True,
+    }

@@ -1,0 +1,273 @@
+"""Pipeline folders: the official release layout, trellis2's own layout, and mixes of the two.
+
+Official (``microsoft/TRELLIS.2-4B``): ``pipeline.json`` = ``{"name": "Trellis2ImageTo3DPipeline", "args":
+{...}}`` whose ``models`` map the eight keys of :data:`~trellis2.pipelines.release.MODEL_KEYS` to
+``ckpts/<x>`` (``<x>.json`` ``{name, args}`` + ``<x>.safetensors``, loaded non-strictly), with the sampler
+blocks ``<stage>_sampler`` = ``{name, args: {sigma_min}, params: {...}}``, ``shape_slat_normalization`` /
+``tex_slat_normalization`` = ``{mean[32], std[32]}``, ``image_cond_model`` = ``{name:
+DinoV3FeatureExtractor, args: {model_name, image_size}}``, ``rembg_model`` = ``{name: BiRefNet, args:
+{model_name}}``, ``default_pipeline_type`` and ``low_vram``.
+
+trellis2's own: ``pipeline.yaml`` with the same keys (the ``args`` block at the top level, or under
+``args``). Each ``models`` entry may be an official checkpoint (``<x>.json`` is ``{name, args}``) or a module
+exported by ``tools/export_weights.py`` (``<x>.json`` has ``format: trellis2.weights/1``), so any mix works.
+Sampler names may be official class names or ``FLOW_SAMPLERS`` names; ``image_cond_model`` /
+``rembg_model`` names may be official classes or registry names (``dinov3``, ``birefnet``, ``rembg``,
+``none``). Relative paths are taken from the pipeline folder; a model entry with a Hugging Face repo prefix
+(``microsoft/TRELLIS-image-large/ckpts/ss_dec_conv3d_16l8_fp16``, as the release's SS decoder) falls back to
+``ckpts/<file name>`` of the folder.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Optional, Union
+
+import torch
+from omegaconf import OmegaConf
+from torch import nn
+
+from trellis2.flow import build_flow_sampler
+from trellis2.flow.samplers import FlowSampler
+from trellis2.models import build_official
+from trellis2.models.conditioners import ImageConditioner, build_conditioner
+from trellis2.models.official import read_official_config
+from trellis2.pipelines.background import BackgroundRemover, ModelFileNotFoundError, build_background_remover
+from trellis2.pipelines.release import (DEFAULT_PIPELINE_TYPE, MODEL_KEYS, OFFICIAL_SAMPLER_NAMES,
+                                        OFFICIAL_SAMPLER_PARAMS, OFFICIAL_SIGMA_MIN, PIPELINE_TYPES, STAGES)
+from trellis2.registry import MODELS
+from trellis2.utils.weights import EXPORT_FORMAT, read_state_dict
+
+__all__ = ["PipelineConfigError", "SamplerSpec", "PipelineSpec", "read_pipeline_spec", "load_pipeline_model",
+           "build_pipeline_model", "PIPELINE_FILES"]
+
+PIPELINE_FILES = ("pipeline.yaml", "pipeline.json")
+_CONDITIONER_NAMES = {"DinoV3FeatureExtractor": "dinov3", "DinoV2FeatureExtractor": "dinov2"}
+_REMOVER_NAMES = {"BiRefNet": "birefnet"}
+_SAMPLER_PARAM_KEYS = {"steps", "guidance_strength", "guidance_rescale", "guidance_interval", "rescale_t"}
+
+
+class PipelineConfigError(ValueError):
+    """A pipeline file is malformed; the message names the file and the key."""
+
+
+@dataclass(frozen=True)
+class SamplerSpec:
+    """One stage's sampler: ``FLOW_SAMPLERS`` name, ``sigma_min`` and its ``sample`` parameters."""
+
+    name: str
+    sigma_min: float
+    params: dict
+
+    def build(self) -> FlowSampler:
+        return build_flow_sampler(self.name, self.sigma_min)
+
+    def with_overrides(self, overrides: Optional[Mapping[str, Any]], where: str = "sampler") -> "SamplerSpec":
+        if not overrides:
+            return self
+        overrides = dict(overrides)
+        name = overrides.pop("name", self.name)
+        sigma_min = float(overrides.pop("sigma_min", self.sigma_min))
+        _check_params(overrides, where)
+        return SamplerSpec(OFFICIAL_SAMPLER_NAMES.get(name, name), sigma_min, {**self.params, **overrides})
+
+
+def _check_params(params: Mapping[str, Any], where: str) -> None:
+    unknown = sorted(set(params) - _SAMPLER_PARAM_KEYS)
+    if unknown:
+        raise PipelineConfigError(f"{where}: unknown sampler parameter(s) {unknown}; known: {sorted(_SAMPLER_PARAM_KEYS)}")
+
+
+@dataclass
+class PipelineSpec:
+    """A parsed pipeline folder (nothing loaded yet)."""
+
+    root: Optional[Path]
+    source: str
+    models: dict[str, str]
+    samplers: dict[str, SamplerSpec]
+    normalization: dict[str, Optional[tuple[list[float], list[float]]]]
+    image_cond_model: Optional[dict]
+    rembg_model: Optional[dict]
+    default_pipeline_type: str = DEFAULT_PIPELINE_TYPE
+    low_vram: bool = True
+    extra: dict = field(default_factory=dict)
+
+    # -- resolving ---------------------------------------------------------------------------------
+    def model_path(self, key: str) -> Path:
+        """``<x>`` (without suffix) of model ``key``: relative to the folder, with the repo-prefix fallback."""
+        if key not in self.models:
+            raise PipelineConfigError(f"{self.source}: models has no entry {key!r} (has {sorted(self.models)})")
+        value = Path(self.models[key])
+        base = value if value.is_absolute() or self.root is None else self.root / value
+        if self.root is not None and not base.with_suffix(".json").is_file():
+            fallback = self.root / "ckpts" / value.name
+            if fallback.with_suffix(".json").is_file():
+                return fallback
+        return base
+
+    def local_path(self, value: str) -> str:
+        """A conditioner / remover ``model`` entry: a folder-relative path if it exists there, else as is."""
+        if self.root is not None and not Path(value).is_absolute() and (self.root / value).exists():
+            return str(self.root / value)
+        return value
+
+    def conditioner_spec(self) -> dict:
+        if self.image_cond_model is None:
+            raise PipelineConfigError(f"{self.source}: no image_cond_model")
+        name = str(self.image_cond_model.get("name", ""))
+        args = dict(self.image_cond_model.get("args", {}))
+        spec: dict[str, Any] = {"name": _CONDITIONER_NAMES.get(name, name)}
+        model = args.pop("model_name", args.pop("model", None))
+        if model is not None:
+            spec["model"] = self.local_path(str(model))
+        spec.update(args)
+        return spec
+
+    def remover_spec(self) -> dict:
+        if self.rembg_model is None:
+            return {"name": "none"}
+        name = str(self.rembg_model.get("name", "none"))
+        args = dict(self.rembg_model.get("args", {}))
+        spec: dict[str, Any] = {"name": _REMOVER_NAMES.get(name, name)}
+        model = args.pop("model_name", args.pop("model", None))
+        if model is not None:
+            spec["model"] = self.local_path(str(model))
+        spec.update(args)
+        return spec
+
+    def build_conditioner(self) -> ImageConditioner:
+        return build_conditioner(self.conditioner_spec())
+
+    def build_remover(self, override: Any = None) -> BackgroundRemover:
+        return build_background_remover(override if override is not None else self.remover_spec())
+
+
+def _read_args(path: Path) -> dict[str, Any]:
+    try:
+        if path.suffix == ".json":
+            data = json.loads(path.read_text())
+        else:
+            data = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+    except (OSError, ValueError) as exc:
+        raise PipelineConfigError(f"{path}: unreadable pipeline file ({exc})") from exc
+    if not isinstance(data, dict):
+        raise PipelineConfigError(f"{path}: a pipeline file is a mapping")
+    args = data.get("args", data) if ("args" in data or path.suffix == ".json") else data
+    if not isinstance(args, dict):
+        raise PipelineConfigError(f"{path}: 'args' must be a mapping")
+    return args
+
+
+def _sampler(args: Mapping[str, Any], stage: str, source: str) -> SamplerSpec:
+    block = args.get(f"{stage}_sampler") or {}
+    if not isinstance(block, Mapping):
+        raise PipelineConfigError(f"{source}: {stage}_sampler must be a mapping")
+    name = str(block.get("name", "euler"))
+    sigma_min = float((block.get("args") or {}).get("sigma_min", OFFICIAL_SIGMA_MIN))
+    params = dict(block.get("params") or {})
+    _check_params(params, f"{source}: {stage}_sampler.params")
+    return SamplerSpec(OFFICIAL_SAMPLER_NAMES.get(name, name), sigma_min, {**OFFICIAL_SAMPLER_PARAMS[stage], **params})
+
+
+def _normalization(args: Mapping[str, Any], key: str, source: str) -> Optional[tuple[list[float], list[float]]]:
+    block = args.get(key)
+    if block is None:
+        return None
+    try:
+        mean, std = [float(v) for v in block["mean"]], [float(v) for v in block["std"]]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise PipelineConfigError(f"{source}: {key} needs numeric 'mean' and 'std' lists ({exc})") from exc
+    if len(mean) != len(std) or not all(s > 0 for s in std):
+        raise PipelineConfigError(f"{source}: {key}: mean and std need equal lengths and std > 0")
+    return mean, std
+
+
+def spec_from_args(args: Mapping[str, Any], root: Optional[Path] = None, source: str = "<args>") -> PipelineSpec:
+    """A :class:`PipelineSpec` from an ``args`` block (official or own)."""
+    models = args.get("models")
+    if not isinstance(models, Mapping):
+        raise PipelineConfigError(f"{source}: 'models' must map the model keys {list(MODEL_KEYS)} to checkpoint paths")
+    missing = [k for k in MODEL_KEYS if k not in models]
+    if missing:
+        raise PipelineConfigError(f"{source}: models lacks {missing}")
+    ptype = str(args.get("default_pipeline_type", DEFAULT_PIPELINE_TYPE))
+    if ptype not in PIPELINE_TYPES:
+        raise PipelineConfigError(f"{source}: default_pipeline_type {ptype!r} is not one of {list(PIPELINE_TYPES)}")
+    known = {"models", "default_pipeline_type", "low_vram", "image_cond_model", "rembg_model",
+             "shape_slat_normalization", "tex_slat_normalization", *(f"{s}_sampler" for s in STAGES)}
+    return PipelineSpec(
+        root=root, source=source, models={k: str(v) for k, v in models.items()},
+        samplers={s: _sampler(args, s, source) for s in STAGES},
+        normalization={"shape": _normalization(args, "shape_slat_normalization", source),
+                       "tex": _normalization(args, "tex_slat_normalization", source)},
+        image_cond_model=dict(args["image_cond_model"]) if args.get("image_cond_model") else None,
+        rembg_model=dict(args["rembg_model"]) if args.get("rembg_model") else None,
+        default_pipeline_type=ptype, low_vram=bool(args.get("low_vram", True)),
+        extra={k: v for k, v in args.items() if k not in known})
+
+
+def read_pipeline_spec(path: Union[str, Path]) -> PipelineSpec:
+    """Parse a pipeline folder (``pipeline.yaml`` preferred over ``pipeline.json``) or one of those files."""
+    path = Path(path)
+    if path.is_file():
+        file, root = path, path.parent
+    elif path.is_dir():
+        found = [path / n for n in PIPELINE_FILES if (path / n).is_file()]
+        if not found:
+            raise FileNotFoundError(f"{path}: no pipeline file ({' or '.join(PIPELINE_FILES)}) in the folder")
+        file, root = found[0], path
+    else:
+        raise FileNotFoundError(f"pipeline folder not found: {path}")
+    return spec_from_args(_read_args(file), root=root, source=str(file))
+
+
+def build_pipeline_model(name: str, args: Mapping[str, Any]) -> nn.Module:
+    """The module of an official checkpoint config (no weights; e.g. under ``torch.device("meta")``)."""
+    return build_official(name, args)
+
+
+def load_pipeline_model(spec: PipelineSpec, key: str) -> nn.Module:
+    """Build and load model ``key`` of a pipeline folder (official checkpoint or trellis2 export)."""
+    base = spec.model_path(key)
+    config, weights = base.with_suffix(".json"), base.with_suffix(".safetensors")
+    hint = (f"put the checkpoint's {config.name} and {weights.name} in {config.parent} (the release's "
+            f"ckpts/ files, or a module written by tools/export_weights.py)")
+    if not config.is_file():
+        raise ModelFileNotFoundError(f"model {key!r}: {config} not found; {hint}")
+    if not weights.is_file():
+        raise ModelFileNotFoundError(f"model {key!r}: weights {weights} not found; {hint}")
+    meta = json.loads(config.read_text())
+    if isinstance(meta, dict) and meta.get("format") == EXPORT_FORMAT:
+        model_spec = dict(meta["model"])
+        model = MODELS.get(model_spec.pop("name"))(**model_spec)
+        strict = True
+    else:
+        name, args = read_official_config(config)
+        model = build_pipeline_model(name, args)
+        strict = False  # the official loader: non-strict (e.g. persistent RoPE buffers)
+    state = read_state_dict(weights)
+    own = model.state_dict()
+    params = {n for n, _ in model.named_parameters()}
+    missing = sorted(params - set(state))
+    if missing:
+        raise ModelFileNotFoundError(f"model {key!r}: {weights} lacks {len(missing)} parameters, e.g. {missing[:3]}; "
+                                     f"is it the checkpoint of {config.name}?")
+    bad = [k for k in state if k in own and tuple(state[k].shape) != tuple(own[k].shape)]
+    if bad:
+        raise PipelineConfigError(f"model {key!r}: {weights} has wrong shapes for {bad[:3]} "
+                                  f"(e.g. {tuple(state[bad[0]].shape)} vs {tuple(own[bad[0]].shape)})")
+    model.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items() if k in own}, strict=strict)
+    return model.eval().requires_grad_(False)
+
+
+def load_pipeline_models(spec: PipelineSpec, keys=MODEL_KEYS) -> dict[str, nn.Module]:
+    return {k: load_pipeline_model(spec, k) for k in keys}
+
+
+def paper_models_on_meta(configs: Mapping[str, Mapping[str, Any]]) -> dict[str, nn.Module]:
+    """Every model of ``{key: {name, args}}`` built on the meta device (no memory, no weights)."""
+    with torch.device("meta"):
+        return {k: build_pipeline_model(c["name"], c["args"]) for k, c in configs.items()}

@@ -1,0 +1,155 @@
+"""A complete random-weight image-to-3D pipeline in the official release layout, at CPU size (tests, demos).
+
+:func:`make_tiny_pipeline` writes ``pipeline.json`` (official keys and sampler blocks), ``ckpts/<x>.json`` +
+``ckpts/<x>.safetensors`` for the eight models (official class names and argument names, tiny sizes) and a
+tiny random DINOv3 ViT (``save_pretrained``) as the conditioner. Its outputs carry no meaning; it exercises
+every stage end to end.
+
+The random weights are shaped so the stages stay small and non-degenerate (documented, not hidden):
+
+* weights that the official init zeroes (the flows' output and AdaLN layers, the decoders' second convs)
+  get small random values, so every model depends on its inputs (a fresh flow predicts exactly 0, a fresh
+  SC-VAE decoder outputs constants);
+* the SS decoder's last bias is set so a fraction ``ss_occupancy`` of the 64³ cells of a decoded N(0, 1)
+  latent is occupied;
+* each up block's subdivision bias of the shape decoder is set so a fraction ``subdivision_keep`` of the
+  children is kept at every ×2 level (16× voxels over the 4 levels at the default 0.5), and its edge-flag
+  biases so that half of the edges are crossed.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Union
+
+import torch
+import transformers
+from safetensors.torch import save_file
+from torch import nn
+
+from trellis2.pipelines.release import MODEL_KEYS, OFFICIAL_SAMPLER_PARAMS, OFFICIAL_SIGMA_MIN, STAGES
+from trellis2.pipelines.spec import build_pipeline_model
+from trellis2.sparse import SparseTensor
+
+__all__ = ["TINY_MODEL_CONFIGS", "TINY_CONDITIONER", "make_tiny_pipeline"]
+
+_COND = 64  # conditioner width = the flows' cond_channels
+
+
+def _flow(**extra: Any) -> dict[str, Any]:
+    return {"model_channels": 64, "cond_channels": _COND, "num_blocks": 2, "num_heads": 2, "mlp_ratio": 2.0,
+            "pe_mode": "rope", "share_mod": True, "initialization": "scaled", "qk_rms_norm": True,
+            "qk_rms_norm_cross": True, **extra}
+
+
+_SC = {"model_channels": [64, 32, 16, 8, 8], "latent_channels": 32, "num_blocks": [1, 1, 1, 1, 0],
+       "block_type": ["SparseConvNeXtBlock3d"] * 5, "up_block_type": ["SparseResBlockC2S3d"] * 4}
+
+TINY_MODEL_CONFIGS: dict[str, dict[str, Any]] = {
+    "sparse_structure_flow_model": {"name": "SparseStructureFlowModel", "args": _flow(
+        resolution=16, in_channels=8, out_channels=8)},
+    "sparse_structure_decoder": {"name": "SparseStructureDecoder", "args": {
+        "out_channels": 1, "latent_channels": 8, "num_res_blocks": 1, "num_res_blocks_middle": 1,
+        "channels": [32, 16, 8]}},
+    "shape_slat_flow_model_512": {"name": "ElasticSLatFlowModel", "args": _flow(
+        resolution=32, in_channels=32, out_channels=32)},
+    "shape_slat_flow_model_1024": {"name": "ElasticSLatFlowModel", "args": _flow(
+        resolution=64, in_channels=32, out_channels=32)},
+    "shape_slat_decoder": {"name": "FlexiDualGridVaeDecoder", "args": {"resolution": 256, **_SC}},
+    "tex_slat_flow_model_512": {"name": "ElasticSLatFlowModel", "args": _flow(
+        resolution=32, in_channels=64, out_channels=32)},
+    "tex_slat_flow_model_1024": {"name": "ElasticSLatFlowModel", "args": _flow(
+        resolution=64, in_channels=64, out_channels=32)},
+    "tex_slat_decoder": {"name": "SparseUnetVaeDecoder", "args": {"out_channels": 6, "pred_subdiv": False, **_SC}},
+}
+
+TINY_CONDITIONER = {"hidden_size": _COND, "num_hidden_layers": 2, "num_attention_heads": 2, "intermediate_size": 128,
+                    "patch_size": 16, "num_register_tokens": 4, "image_size": 64}
+
+
+def _fill_zero_weights(model: nn.Module, gen: torch.Generator, std: float = 0.02) -> None:
+    """Small random values for the weight matrices / kernels that the official init zeroes."""
+    for p in model.parameters():
+        if p.dim() >= 2 and not bool(p.any()):
+            p.copy_(torch.randn(p.shape, generator=gen) * std)
+
+
+def _randomize_flow(model: nn.Module, gen: torch.Generator, std: float = 0.02) -> None:
+    _fill_zero_weights(model, gen, std)
+    model.out_layer.bias.copy_(torch.randn(model.out_layer.bias.shape, generator=gen) * std)
+
+
+def _calibrate_ss_decoder(dec: nn.Module, gen: torch.Generator, occupancy: float) -> None:
+    z = torch.randn(2, dec.latent_channels, 16, 16, 16, generator=gen)
+    logits = dec(z).flatten()
+    conv = dec.out_layer[-1]
+    conv.bias.sub_(torch.quantile(logits, 1.0 - occupancy))
+
+
+def _calibrate_shape_decoder(dec: nn.Module, gen: torch.Generator, keep: float, num_latents: int = 40) -> None:
+    cells = torch.randperm(32 ** 3, generator=gen)[:num_latents]
+    coords = torch.stack([cells // 1024, (cells // 32) % 32, cells % 32], 1)
+    z = SparseTensor(torch.randn(num_latents, dec.latent_channels, generator=gen),
+                     torch.cat([torch.zeros(num_latents, 1, dtype=torch.int64), coords], 1).int())
+    ups = [b for stage in dec.blocks for b in stage if getattr(b, "to_subdiv", None) is not None]
+    for level, block in enumerate(ups):
+        logits = dec(z, num_levels=level + 1).subdivision_logits[level].flatten()
+        block.to_subdiv.bias.sub_(torch.quantile(logits, 1.0 - keep))
+    flags = dec(z).out.feats[:, 3:6]  # the edge-flag logits: half of the edges crossed
+    dec.output_layer.bias[3:6] -= flags.median(dim=0).values
+
+
+def _save(model: nn.Module, config: dict, base: Path) -> None:
+    base.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.contiguous() for k, v in model.state_dict().items() if not v.is_complex()}
+    save_file(state, str(base.with_suffix(".safetensors")))
+    base.with_suffix(".json").write_text(json.dumps(config, indent=2) + "\n")
+
+
+@torch.no_grad()
+def make_tiny_pipeline(out_dir: Union[str, Path], *, seed: int = 0, ss_occupancy: float = 0.0004,
+                       subdivision_keep: float = 0.5, steps: int = 12) -> Path:
+    """Write the tiny random pipeline to ``out_dir`` (official layout); returns the folder.
+
+    ``steps``: sampling steps of every stage (the other sampler parameters are the official ones). The
+    complex RoPE buffer of the SS flow is not stored (it is recomputed; loading is non-strict, as official).
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    gen = torch.Generator().manual_seed(int(seed))
+    models: dict[str, str] = {}
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(seed))
+        for key in MODEL_KEYS:
+            cfg = TINY_MODEL_CONFIGS[key]
+            model = build_pipeline_model(cfg["name"], cfg["args"]).eval()
+            if "flow" in key:
+                _randomize_flow(model, gen)
+            else:
+                _fill_zero_weights(model, gen)
+            if key == "sparse_structure_decoder":
+                _calibrate_ss_decoder(model, gen, ss_occupancy)
+            elif key == "shape_slat_decoder":
+                _calibrate_shape_decoder(model, gen, subdivision_keep)
+            name = f"ckpts/{key}_tiny"
+            _save(model, cfg, out / name)
+            models[key] = name
+        vit = transformers.DINOv3ViTModel(transformers.DINOv3ViTConfig(**TINY_CONDITIONER)).eval()
+    vit.save_pretrained(str(out / "ckpts" / "dinov3_tiny"))
+    norm = {k: {"mean": (torch.randn(32, generator=gen) * 0.1).tolist(),
+                "std": (0.75 + 0.5 * torch.rand(32, generator=gen)).tolist()} for k in ("shape", "tex")}
+    args = {
+        "models": models,
+        **{f"{s}_sampler": {"name": "FlowEulerGuidanceIntervalSampler", "args": {"sigma_min": OFFICIAL_SIGMA_MIN},
+                            "params": {**OFFICIAL_SAMPLER_PARAMS[s], "steps": int(steps)}} for s in STAGES},
+        "shape_slat_normalization": norm["shape"],
+        "tex_slat_normalization": norm["tex"],
+        "image_cond_model": {"name": "DinoV3FeatureExtractor",
+                             "args": {"model_name": "ckpts/dinov3_tiny", "image_size": TINY_CONDITIONER["image_size"]}},
+        "rembg_model": {"name": "none", "args": {}},
+        "default_pipeline_type": "1024_cascade",
+        "low_vram": True,
+    }
+    (out / "pipeline.json").write_text(json.dumps({"name": "Trellis2ImageTo3DPipeline", "args": args}, indent=2) + "\n")
+    return out
