@@ -243,11 +243,9 @@ def load_pipeline_model(spec: PipelineSpec, key: str) -> nn.Module:
     if isinstance(meta, dict) and meta.get("format") == EXPORT_FORMAT:
         model_spec = dict(meta["model"])
         model = MODELS.get(model_spec.pop("name"))(**model_spec)
-        strict = True
     else:
         name, args = read_official_config(config)
         model = build_pipeline_model(name, args)
-        strict = False  # the official loader: non-strict (e.g. persistent RoPE buffers)
     state = read_state_dict(weights)
     own = model.state_dict()
     params = {n for n, _ in model.named_parameters()}
@@ -259,7 +257,9 @@ def load_pipeline_model(spec: PipelineSpec, key: str) -> nn.Module:
     if bad:
         raise PipelineConfigError(f"model {key!r}: {weights} has wrong shapes for {bad[:3]} "
                                   f"(e.g. {tuple(state[bad[0]].shape)} vs {tuple(own[bad[0]].shape)})")
-    model.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items() if k in own}, strict=strict)
+    # non-strict as the official loader (derived buffers such as the SS flow's RoPE phases may be absent);
+    # every parameter was checked above
+    model.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items() if k in own}, strict=False)
     return model.eval().requires_grad_(False)
 
 

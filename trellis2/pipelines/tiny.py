@@ -81,7 +81,7 @@ def _randomize_flow(model: nn.Module, gen: torch.Generator, std: float = 0.02) -
 
 
 def _calibrate_ss_decoder(dec: nn.Module, gen: torch.Generator, occupancy: float) -> None:
-    z = torch.randn(2, dec.latent_channels, 16, 16, 16, generator=gen)
+    z = torch.randn(1, dec.latent_channels, 16, 16, 16, generator=gen)
     logits = dec(z).flatten()
     conv = dec.out_layer[-1]
     conv.bias.sub_(torch.quantile(logits, 1.0 - occupancy))

@@ -1,0 +1,42 @@
+# python -m trellis2.generate image=PATH|DIR pipeline=DIR output=DIR [key=value ...]
+# Image → textured 3D: writes <name>.glb, <name>.png (4 views, shaded and normals) and <name>.json per image.
+# `null` means: the pipeline folder's own value (pipeline.json / pipeline.yaml), else the code's default
+# (the official release values, trellis2/pipelines/release.py).
+image: ???                 # an image file or a folder of images (png, jpg, jpeg, webp, bmp, tif, tiff)
+pipeline: ???              # a pipeline folder: official layout (pipeline.json + ckpts/) or trellis2's own
+output: outputs/generate   # the output folder
+type: null                 # 512 | 1024 | 1024_cascade | 1536_cascade (null: the pipeline's default_pipeline_type)
+seed: 0
+device: auto               # auto (cuda when available) | cpu | cuda | cuda:N
+low_vram: null             # on CUDA: each model on the GPU only for its stage (null: the pipeline's low_vram)
+precision: fp32            # fp32 | bf16 (autocast on CUDA)
+background_remover: null   # null: the pipeline's rembg_model; none | rembg | birefnet, or {name: ..., model: PATH}
+samplers:                  # per-stage overrides of the sampler (null: the pipeline's, else the official value)
+  sparse_structure: &sampler
+    name: null             # a FLOW_SAMPLERS name (euler, heun) or an official sampler class
+    sigma_min: null
+    steps: null
+    guidance_strength: null
+    guidance_rescale: null
+    guidance_interval: null
+    rescale_t: null
+  shape_slat: *sampler
+  tex_slat: *sampler
+max_num_tokens: null       # the 1536 cascade's token cap (null: 49152)
+ss_fallback_topk: null     # occupancy cells kept when none is > 0 (null: 64)
+decimation_target: null    # GLB face budget (null: 1,000,000)
+texture_size: null         # baked texture side, a power of two (null: 4096)
+preview: true              # write <name>.png
+preview_resolution: 512    # side of each of the 8 preview tiles
+threads: null              # torch CPU threads (null: torch's default)
+progress: true
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null
+  job:
+    chdir: false
+  job_logging:
+    root:
+      level: WARNING

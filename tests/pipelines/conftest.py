@@ -1,0 +1,48 @@
+"""Fixtures of the pipeline tests: one tiny random pipeline (official layout) per session, built and run
+with one torch thread (the sparse convolutions' scatter steps are much faster single-threaded on a busy
+CPU, see tests/conftest.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from trellis2.pipelines.tiny import make_tiny_pipeline
+
+FAST_STEPS = 2  # sampling steps of the tiny test pipeline (the other sampler parameters are official)
+
+
+@pytest.fixture(scope="session")
+def tiny_pipeline_dir(tmp_path_factory):
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return make_tiny_pipeline(tmp_path_factory.mktemp("tiny_pipeline"), seed=0, steps=FAST_STEPS)
+    finally:
+        torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="session")
+def tiny_pipeline(tiny_pipeline_dir):
+    from trellis2.pipelines import ImageTo3DPipeline
+
+    return ImageTo3DPipeline.from_pretrained(tiny_pipeline_dir)
+
+
+def synthetic_rgba(size: int = 96, seed: int = 0) -> Image.Image:
+    """A generated RGBA image: a coloured disc with a soft edge on a transparent background."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[:size, :size]
+    r = np.hypot(xx - size * 0.55, yy - size * 0.45)
+    alpha = np.clip((size * 0.3 - r) / 3.0, 0, 1)
+    rgb = np.stack([xx / size, yy / size, 0.5 + 0.5 * np.sin(xx / 7.0)], -1) * 255
+    rgb = rgb + rng.normal(0, 8, rgb.shape)
+    arr = np.concatenate([np.clip(rgb, 0, 255), alpha[..., None] * 255], -1).astype(np.uint8)
+    return Image.fromarray(arr, "RGBA")
+
+
+@pytest.fixture
+def generated_image():
+    return synthetic_rgba()

@@ -1,0 +1,80 @@
+"""``python -m trellis2.generate`` with the tiny random pipeline: outputs, folders with a corrupt image,
+configuration errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import trimesh
+from PIL import Image
+
+from tests.pipelines.conftest import synthetic_rgba
+
+PREVIEW = 48
+
+
+def _generate(repo_root, *args, timeout=600):
+    env = {**os.environ, "PYTHONPATH": str(repo_root) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    cmd = [sys.executable, "-m", "trellis2.generate", "threads=1", "texture_size=128", "decimation_target=20000",
+           f"preview_resolution={PREVIEW}", "progress=false", *args]
+    return subprocess.run(cmd, cwd=repo_root, env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def _check_outputs(out, name):
+    glb, png, info = out / f"{name}.glb", out / f"{name}.png", out / f"{name}.json"
+    mesh = trimesh.load(glb, force="mesh")
+    mat = mesh.visual.material
+    assert len(mesh.faces) > 0
+    assert isinstance(mat, trimesh.visual.material.PBRMaterial)
+    assert mat.baseColorTexture is not None and mat.metallicRoughnessTexture is not None
+    assert Image.open(png).size == (4 * PREVIEW, 2 * PREVIEW)
+    record = json.loads(info.read_text())
+    assert record["status"] == "ok"
+    assert {"sparse_structure", "shape", "shape_decode", "material", "material_decode", "mesh", "glb",
+            "preview"} <= set(record["timings_s"])
+    assert record["tokens"]["ss_tokens"] >= 1 and record["glb"]["faces"] == len(mesh.faces)
+    print(f"{name}: {len(mesh.faces)} faces, tokens {record['tokens']}, timings {record['timings_s']}")
+    return record
+
+
+@pytest.mark.slow
+def test_generate_on_the_shared_prompt_image(shared_dir, tiny_pipeline_dir, tmp_path, repo_root):
+    image = shared_dir / "assets" / "images" / "prompt_a.webp"
+    if not image.is_file():
+        pytest.skip(f"{image} not found")
+    out = tmp_path / "out"
+    proc = _generate(repo_root, f"image={image}", f"pipeline={tiny_pipeline_dir}", f"output={out}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    record = _check_outputs(out, "prompt_a")
+    assert record["pipeline_type"] == "1024_cascade" and record["resolution"] == 1024  # the default type
+
+
+def test_folder_with_a_corrupt_image_finishes_the_others(tiny_pipeline_dir, tmp_path, repo_root):
+    images = tmp_path / "images"
+    images.mkdir()
+    synthetic_rgba(seed=1).save(images / "good.png")
+    (images / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n not really a png")
+    out = tmp_path / "out"
+    proc = _generate(repo_root, f"image={images}", f"pipeline={tiny_pipeline_dir}", f"output={out}", "type=512",
+                     "seed=5", "samplers.tex_slat.steps=1")
+    print(proc.stdout[-500:], proc.stderr[-500:])
+    assert proc.returncode == 1  # one failed
+    record = _check_outputs(out, "good")
+    assert record["seed"] == 5 and record["samplers"]["tex_slat"]["params"]["steps"] == 1
+    broken = json.loads((out / "broken.json").read_text())
+    assert broken["status"] == "failed" and "broken.png" in broken["error"]
+    assert not (out / "broken.glb").exists()
+    assert "broken.png" in proc.stderr
+
+
+def test_configuration_errors_exit_2(tiny_pipeline_dir, tmp_path, repo_root):
+    synthetic_rgba().save(tmp_path / "a.png")
+    proc = _generate(repo_root, f"image={tmp_path / 'a.png'}", f"pipeline={tmp_path / 'nowhere'}", f"output={tmp_path}")
+    assert proc.returncode == 2 and "pipeline folder not found" in proc.stderr
+    proc = _generate(repo_root, f"image={tmp_path / 'a.png'}", f"pipeline={tiny_pipeline_dir}", f"output={tmp_path}",
+                     "type=2048")
+    assert proc.returncode == 2 and "2048" in proc.stderr

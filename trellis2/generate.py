@@ -1,0 +1,137 @@
+"""``python -m trellis2.generate image=PATH|DIR pipeline=DIR output=DIR [type=1024_cascade seed=0 ...]``.
+
+Composes ``conf/generate.yaml`` (shipped inside the package as ``trellis2/conf``) with Hydra, loads the
+pipeline folder once (:meth:`trellis2.pipelines.ImageTo3DPipeline.from_pretrained`) and generates every
+image: ``<output>/<name>.glb`` (textured PBR), ``<name>.png`` (4 views: shaded and normals) and
+``<name>.json`` (parameters, token counts, timings per stage). An unreadable image or a failed generation
+is reported for that image (``<name>.json`` with ``"status": "failed"`` and the error) and the others
+still run.
+
+Exit status: 0 all images done; 1 at least one image failed; 2 bad configuration or pipeline (a missing
+model file names the file and where to put it).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import Any, Optional
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from trellis2.pipelines import PIPELINE_TYPES, ImageTo3DPipeline, PipelineConfigError, read_pipeline_spec
+from trellis2.pipelines.preview import render_preview
+from trellis2.registry import UnknownPluginError
+
+__all__ = ["IMAGE_SUFFIXES", "list_images", "generate", "main"]
+
+log = logging.getLogger("trellis2.generate")
+
+CONFIG_DIR = Path(__file__).resolve().parent / "conf"
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff")
+EXIT_FAILED, EXIT_CONFIG_ERROR = 1, 2
+
+
+def list_images(path: Path) -> list[Path]:
+    """``path`` itself, or the image files of the folder ``path`` (sorted by name)."""
+    if path.is_dir():
+        return sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    if path.is_file():
+        return [path]
+    raise FileNotFoundError(f"image: {path} is neither a file nor a folder")
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def _drop_none(d: dict) -> dict:
+    return {k: v for k, v in d.items() if v is not None}
+
+
+def generate(cfg: DictConfig) -> int:
+    """Run the configured generation; returns the exit status."""
+    if cfg.get("threads"):
+        torch.set_num_threads(int(cfg.threads))
+    try:
+        ptype = None if cfg.type is None else str(cfg.type)
+        if ptype is not None and ptype not in PIPELINE_TYPES:
+            raise ValueError(f"type: {ptype!r} is not one of {list(PIPELINE_TYPES)}")
+        images = list_images(Path(str(cfg.image)))
+        if not images:
+            raise FileNotFoundError(f"image: no image files ({', '.join(IMAGE_SUFFIXES)}) in {cfg.image}")
+        spec = read_pipeline_spec(str(cfg.pipeline))
+        samplers = {k: _drop_none(dict(v)) for k, v in OmegaConf.to_container(cfg.samplers, resolve=True).items()}
+        for stage, params in samplers.items():
+            spec.samplers[stage] = spec.samplers[stage].with_overrides(params, where=f"samplers.{stage}")
+        remover = OmegaConf.to_container(cfg.background_remover, resolve=True) \
+            if isinstance(cfg.background_remover, DictConfig) else cfg.background_remover
+        pipe = ImageTo3DPipeline.from_spec(
+            spec, device=_device(str(cfg.device)), background_remover=remover, low_vram=cfg.low_vram,
+            precision=str(cfg.precision),
+            **_drop_none({"max_num_tokens": cfg.max_num_tokens, "ss_fallback_topk": cfg.ss_fallback_topk}))
+    except (FileNotFoundError, PipelineConfigError, UnknownPluginError, ImportError, ValueError, KeyError) as exc:
+        print(f"trellis2.generate: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_CONFIG_ERROR
+    out_dir = Path(str(cfg.output))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    export = _drop_none({"decimation_target": cfg.decimation_target, "texture_size": cfg.texture_size})
+    failed = 0
+    for path in images:
+        record: dict[str, Any] = {"image": str(path), "pipeline": str(cfg.pipeline)}
+        t0 = time.perf_counter()
+        try:
+            result = pipe.run(path, pipeline_type=ptype, seed=int(cfg.seed), progress=bool(cfg.progress))
+            glb = out_dir / f"{path.stem}.glb"
+            pipe.export_glb(result, glb, **export)
+            record.update(result.info)
+            record["outputs"] = {"glb": glb.name}
+            if cfg.preview:
+                t1 = time.perf_counter()
+                render_preview(glb, out_dir / f"{path.stem}.png", int(cfg.preview_resolution))
+                record["timings_s"]["preview"] = round(time.perf_counter() - t1, 4)
+                record["outputs"]["preview"] = f"{path.stem}.png"
+            record["status"] = "ok"
+        except Exception as exc:  # noqa: BLE001 - one image's failure is reported, the others still run
+            failed += 1
+            record.update({"status": "failed", "error": f"{type(exc).__name__}: {exc}"})
+            log.debug("%s failed:\n%s", path, traceback.format_exc())
+            print(f"trellis2.generate: {path}: {type(exc).__name__}: {exc}", file=sys.stderr)
+        record["total_s"] = round(time.perf_counter() - t0, 4)
+        (out_dir / f"{path.stem}.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
+        print(f"{path.name}: {record['status']} ({record['total_s']:.1f} s)")
+    if failed:
+        print(f"trellis2.generate: {failed} of {len(images)} image(s) failed", file=sys.stderr)
+    return EXIT_FAILED if failed else 0
+
+
+def run(cfg: DictConfig) -> int:
+    try:
+        return generate(cfg)
+    except OmegaConfBaseException as exc:
+        print(f"trellis2.generate: configuration error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG_ERROR
+
+
+@hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="generate")
+def _hydra_main(cfg: DictConfig) -> None:
+    code = run(cfg)
+    if code:
+        sys.exit(code)
+
+
+def main() -> None:
+    _hydra_main()
+
+
+if __name__ == "__main__":
+    main()
