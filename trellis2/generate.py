@@ -92,7 +92,7 @@ def generate(cfg: DictConfig) -> int:
         try:
             result = pipe.run(path, pipeline_type=ptype, seed=int(cfg.seed), progress=bool(cfg.progress))
             glb = out_dir / f"{path.stem}.glb"
-            pipe.export_glb(result, glb, **export)
+            pipe.export_glb(result, glb, progress=bool(cfg.progress), **export)
             record.update(result.info)
             record["outputs"] = {"glb": glb.name}
             if cfg.preview:

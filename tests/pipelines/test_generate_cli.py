@@ -71,10 +71,26 @@ def test_folder_with_a_corrupt_image_finishes_the_others(tiny_pipeline_dir, tmp_
     assert "broken.png" in proc.stderr
 
 
-def test_configuration_errors_exit_2(tiny_pipeline_dir, tmp_path, repo_root):
+def _compose(*overrides):
+    from hydra import compose, initialize_config_dir
+
+    from trellis2.generate import CONFIG_DIR
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        return compose(config_name="generate", overrides=list(overrides))
+
+
+def test_configuration_errors_exit_2(tiny_pipeline_dir, tmp_path, capsys):
+    from trellis2.generate import run
+
     synthetic_rgba().save(tmp_path / "a.png")
-    proc = _generate(repo_root, f"image={tmp_path / 'a.png'}", f"pipeline={tmp_path / 'nowhere'}", f"output={tmp_path}")
-    assert proc.returncode == 2 and "pipeline folder not found" in proc.stderr
-    proc = _generate(repo_root, f"image={tmp_path / 'a.png'}", f"pipeline={tiny_pipeline_dir}", f"output={tmp_path}",
-                     "type=2048")
-    assert proc.returncode == 2 and "2048" in proc.stderr
+    assert run(_compose(f"image={tmp_path / 'a.png'}", f"pipeline={tmp_path / 'nowhere'}", f"output={tmp_path}")) == 2
+    assert "pipeline folder not found" in capsys.readouterr().err
+    assert run(_compose(f"image={tmp_path / 'a.png'}", f"pipeline={tiny_pipeline_dir}", f"output={tmp_path}",
+                        "type=2048")) == 2
+    assert "2048" in capsys.readouterr().err
+    assert run(_compose(f"image={tmp_path / 'none'}", f"pipeline={tiny_pipeline_dir}", f"output={tmp_path}")) == 2
+    assert "neither a file nor a folder" in capsys.readouterr().err
+    assert run(_compose(f"image={tmp_path / 'a.png'}", f"pipeline={tiny_pipeline_dir}", f"output={tmp_path}",
+                        "samplers.tex_slat.name=nope")) == 2
+    assert "nope" in capsys.readouterr().err

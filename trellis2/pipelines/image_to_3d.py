@@ -381,11 +381,11 @@ class ImageTo3DPipeline:
 
     # -- export --------------------------------------------------------------------------------------
     def export_glb(self, result: GenerationResult, path: Union[str, Path], *, decimation_target: int = 1_000_000,
-                   texture_size: int = 4096) -> dict:
+                   texture_size: int = 4096, progress: bool = True) -> dict:
         """Write ``result`` as a GLB with baked PBR textures; returns the export summary (also stored in
         ``result.info["glb"]``, with the time in ``result.info["timings_s"]["glb"]``)."""
         t0 = time.perf_counter()
-        with tqdm(total=1, desc="glb", leave=False, disable=False) as bar:
+        with tqdm(total=1, desc="glb", leave=False, disable=not progress) as bar:
             summary = ovoxel_to_glb(result.ovoxel, path, texture_size=int(texture_size),
                                     simplify_to=int(decimation_target), mesh=(result.vertices, result.faces))
             bar.update(1)

@@ -37,7 +37,7 @@ from trellis2.models.official import read_official_config
 from trellis2.pipelines.background import BackgroundRemover, ModelFileNotFoundError, build_background_remover
 from trellis2.pipelines.release import (DEFAULT_PIPELINE_TYPE, MODEL_KEYS, OFFICIAL_SAMPLER_NAMES,
                                         OFFICIAL_SAMPLER_PARAMS, OFFICIAL_SIGMA_MIN, PIPELINE_TYPES, STAGES)
-from trellis2.registry import MODELS
+from trellis2.registry import FLOW_SAMPLERS, MODELS
 from trellis2.utils.weights import EXPORT_FORMAT, read_state_dict
 
 __all__ = ["PipelineConfigError", "SamplerSpec", "PipelineSpec", "read_pipeline_spec", "load_pipeline_model",
@@ -60,6 +60,9 @@ class SamplerSpec:
     name: str
     sigma_min: float
     params: dict
+
+    def __post_init__(self):
+        FLOW_SAMPLERS.get(self.name)  # an unknown name fails here, listing the known ones
 
     def build(self) -> FlowSampler:
         return build_flow_sampler(self.name, self.sigma_min)
