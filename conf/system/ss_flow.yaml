@@ -35,9 +35,12 @@ timestep_sampler:
   mean: 1.0
   std: 1.0
 p_uncond: 0.1                  # CFG dropout: the condition becomes zeros for 10% of the samples
+null_condition: zeros          # official: zeros_like(cond), not a learned token
+cond_shape: null
+sigma_min: 1.0e-5
+loss_bins: 10                  # train/loss_bin_k, val/loss_bin_k over k/10 <= t < (k+1)/10
 sampler:                       # validation generation: the official SS sampler (pipeline.json)
   name: euler
-  sigma_min: 1.0e-5
   steps: 12
   guidance_strength: 7.5
   guidance_rescale: 0.7

@@ -9,13 +9,14 @@ from safetensors.torch import load_file, save_file
 
 from trellis2.models.build import preset_kwargs
 from trellis2.registry import SYSTEMS
+from trellis2.systems.flow import FlowInputs
 from trellis2.systems.ss_flow import LatentNormalization, SSFlowSystem
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 TINY_DINO = {"hidden_size": 16, "intermediate_size": 32, "num_hidden_layers": 1, "num_attention_heads": 2,
              "num_register_tokens": 4, "patch_size": 16, "image_size": 32}
-SAMPLER = {"name": "euler", "sigma_min": 1e-5, "steps": 2, "guidance_strength": 7.5, "guidance_rescale": 0.7,
+SAMPLER = {"name": "euler", "steps": 2, "guidance_strength": 7.5, "guidance_rescale": 0.7,
            "guidance_interval": [0.6, 1.0], "rescale_t": 5.0}
 
 
@@ -77,7 +78,8 @@ def test_flow_loss_matches_the_official_objective():
     system.model.forward = spy
     x0 = torch.randn(3, 8, 4, 4, 4)
     cond = torch.randn(3, 5, 16)
-    loss, per_sample, t = system.flow_loss(x0, cond, torch.Generator().manual_seed(3))
+    terms = system.flow_loss(FlowInputs(x0, cond), torch.Generator().manual_seed(3), train=True)
+    loss, per_sample, t = terms["loss"], terms["per_sample"], terms["t"]
     g = torch.Generator().manual_seed(3)
     t_ref = torch.sigmoid(torch.randn(3, generator=g, dtype=torch.float64) + 1.0).float()
     noise = torch.randn(x0.shape, generator=g)

@@ -37,19 +37,10 @@ import torch
 from torch import nn
 
 from trellis2.callbacks.image_log import log_image
-from trellis2.flow import (
-    TIME_SCALE,
-    build_flow_sampler,
-    build_timestep_sampler,
-    cfg_dropout,
-    diffuse,
-    null_condition_like,
-    timestep_bins,
-    velocity_target,
-)
 from trellis2.models.conditioners import build_conditioner
 from trellis2.registry import SYSTEMS
 from trellis2.systems.base import TrainingSystem
+from trellis2.systems.flow import FlowInputs, FlowMatchingSystem
 from trellis2.systems.ss_vae import occupancy_iou, occupancy_views
 from trellis2.utils.weights import read_state_dict
 
@@ -122,33 +113,28 @@ def _load_frozen(spec: Optional[Mapping[str, Any]], weights: Optional[str], what
 
 
 @SYSTEMS.register("ss_flow")
-class SSFlowSystem(TrainingSystem):
-    """Image-conditioned SS flow. See the module docstring.
+class SSFlowSystem(FlowMatchingSystem):
+    """Image-conditioned SS flow: :class:`~trellis2.systems.flow.FlowMatchingSystem` (t sampler, CFG dropout,
+    velocity MSE with per-t-bin logs, the sampler) on SS latents and conditioner tokens. See the module docstring.
 
     Args:
         model: the DiT config (``{name: ss_flow, ...}``).
-        conditioner: ``{name: dinov3 | dinov2, model: <dir or repo id>, image_size}`` or ``None`` when the
+        conditioner: ``{name: dinov3 | dinov2, model: <dir or repo id>, image_size, ...}`` or ``None`` when the
             data carries pre-computed ``cond`` tokens.
         ss_vae: ``{encoder: <MODELS config> | None, decoder: <MODELS config> | None, encoder_weights,
             decoder_weights}`` (files; the encoder is needed for ``occupancy`` batches, the decoder for the
             validation IoU).
         latent_stats: ``{mean, std}`` per latent channel (or one number each), or ``None`` (official).
-        timestep_sampler: training t distribution (official ``{name: logit_normal, mean: 1, std: 1}``).
-        p_uncond: CFG dropout probability (official 0.1).
-        sampler: validation sampler ``{name, sigma_min, steps, guidance_strength, guidance_rescale,
-            guidance_interval, rescale_t}`` (official SS defaults).
-        val_samples: samples of the first validation batch generated for ``val/iou``.
+        val_samples: samples of the first validation batch generated for ``val/iou`` (0: none).
         log_images: of those, how many go into the validation image (0: none).
+        Other arguments (``timestep_sampler``, ``p_uncond``, ``sampler``, ``sigma_min``, ...): see
+        :class:`~trellis2.systems.flow.FlowMatchingSystem`.
     """
 
-    def __init__(self, model: Mapping[str, Any], *, timestep_sampler: Any, p_uncond: float, sampler: Mapping[str, Any],
-                 conditioner: Optional[Mapping[str, Any]] = None, ss_vae: Optional[Mapping[str, Any]] = None,
-                 latent_stats: Optional[Mapping[str, Any]] = None, val_samples: int = 0, log_images: int = 0,
-                 optimizer: Optional[Mapping[str, Any]] = None,
-                 scheduler: Optional[Mapping[str, Any]] = None, grad_checkpointing: Optional[bool] = None,
-                 seed: int = 0):
-        super().__init__(model, optimizer, scheduler, grad_checkpointing, seed)
-        self.model = self.build_model(self.model_config)
+    def __init__(self, model: Mapping[str, Any], conditioner: Optional[Mapping[str, Any]] = None,
+                 ss_vae: Optional[Mapping[str, Any]] = None, latent_stats: Optional[Mapping[str, Any]] = None,
+                 val_samples: int = 0, log_images: int = 0, **flow: Any):
+        super().__init__(model, **flow)
         ss_vae = dict(ss_vae or {})
         unknown = set(ss_vae) - {"encoder", "decoder", "encoder_weights", "decoder_weights"}
         if unknown:
@@ -163,15 +149,6 @@ class SSFlowSystem(TrainingSystem):
         if set(stats) - {"mean", "std"}:
             raise ValueError(f"ss_flow.latent_stats takes mean and std, got {sorted(stats)}")
         self.normalization = LatentNormalization(self.model.in_channels, stats.get("mean"), stats.get("std"))
-        self.timesteps = build_timestep_sampler(timestep_sampler)
-        if not 0.0 <= float(p_uncond) <= 1.0:
-            raise ValueError(f"ss_flow.p_uncond must be in [0, 1], got {p_uncond}")
-        self.p_uncond = float(p_uncond)
-        sampler = dict(sampler)
-        if "name" not in sampler or "sigma_min" not in sampler:
-            raise ValueError(f"ss_flow.sampler needs name and sigma_min (and the sampling parameters), got {sorted(sampler)}")
-        self.sampler = build_flow_sampler(sampler.pop("name"), float(sampler.pop("sigma_min")))
-        self.sampler_params = sampler
         self.val_samples, self.log_images = int(val_samples), int(log_images)
         self._val_batch_done = False
 
@@ -219,55 +196,26 @@ class SSFlowSystem(TrainingSystem):
             raise KeyError(f"ss_flow: a batch needs an `image` or pre-computed `cond`, got {sorted(batch)}")
         return cond.float()
 
-    # --- training -------------------------------------------------------------------------------------
-    def flow_loss(self, x0: torch.Tensor, cond: torch.Tensor, generator: torch.Generator,
-                  dropout: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(loss, per-sample mse, t)`` of one flow-matching step (official: mean over all elements)."""
-        b = x0.shape[0]
-        t = self.timesteps(b, generator=generator, device=x0.device)
-        noise = torch.randn(x0.shape, generator=generator, device=generator.device).to(x0)
-        if dropout and self.p_uncond > 0:
-            cond, _ = cfg_dropout(cond, self.p_uncond, generator=generator)
-        x_t = diffuse(x0, t, noise, self.sampler.sigma_min)
-        pred = self.model(x_t, TIME_SCALE * t, cond).float()
-        per_sample = (pred - velocity_target(x0, noise, self.sampler.sigma_min)).square().flatten(1).mean(1)
-        return per_sample.mean(), per_sample, t
+    def flow_inputs(self, batch: Mapping[str, Any]) -> FlowInputs:
+        return FlowInputs(self.latents(batch), self.condition(batch))
 
-    def _log_bins(self, prefix: str, t: torch.Tensor, per_sample: torch.Tensor, on_step: bool) -> None:
-        means, counts = timestep_bins(t, per_sample.detach())
-        for k in range(len(means)):
-            if counts[k] > 0:
-                self.log(f"{prefix}/loss_bin{k}", means[k], on_step=on_step, on_epoch=not on_step,
-                         batch_size=int(counts[k]), sync_dist=not on_step)
-
-    def training_step(self, batch, batch_idx):
-        x0 = self.latents(batch)
-        cond = self.condition(batch)
-        loss, per_sample, t = self.flow_loss(x0, cond, self.step_generator(x0.device))
-        self.log("train/loss", loss, on_step=True, prog_bar=True, batch_size=x0.shape[0])
-        self._log_bins("train", t, per_sample, on_step=True)
-        return loss
-
+    # --- validation -----------------------------------------------------------------------------------
     def on_validation_epoch_start(self) -> None:
         self._val_batch_done = False
 
     def validation_step(self, batch, batch_idx):
         if batch.get("is_padding"):
             return
-        x0 = self.latents(batch)
-        cond = self.condition(batch)
-        gen = torch.Generator(device=x0.device).manual_seed(self.seed * 7919 + batch_idx)
-        with torch.no_grad():
-            loss, per_sample, t = self.flow_loss(x0, cond, gen, dropout=False)
-        self.log("val/loss", loss, on_epoch=True, batch_size=x0.shape[0], sync_dist=True)
+        super().validation_step(batch, batch_idx)
         if self._val_batch_done or self.val_samples < 1 or self.frozen.get("decoder") is None:
             return
         self._val_batch_done = True
-        n = min(self.val_samples, x0.shape[0])
-        generated = self.generate(cond[:n], generator=torch.Generator(device=x0.device).manual_seed(self.seed))
-        truth = self.true_occupancy(batch, x0)[:n]
-        iou = occupancy_iou(generated, truth)
-        self.log("val/iou", iou.mean(), on_epoch=True, batch_size=n, sync_dist=True)
+        inputs = self.flow_inputs(batch)  # again, on the first batch only (the loss step does not return it)
+        n = min(self.val_samples, inputs.x0.shape[0])
+        gen = torch.Generator(device=inputs.x0.device).manual_seed(self.seed)
+        generated = self.generate(inputs.cond[:n], generator=gen)
+        truth = self.true_occupancy(batch, inputs.x0)[:n]
+        self.log("val/iou", occupancy_iou(generated, truth).mean(), on_epoch=True, batch_size=n, sync_dist=True)
         if self.log_images and self._trainer is not None and self.trainer.is_global_zero:
             log_image(self.trainer, "val/ss_generated", self.occupancy_image(truth, generated))
 
@@ -278,12 +226,14 @@ class SSFlowSystem(TrainingSystem):
         """De-normalised SS latents (B, C, r, r, r) sampled for ``cond`` with the configured sampler
         (``overrides`` replace its parameters, e.g. ``steps=50``); the null condition is zeros."""
         r, c = self.model.resolution, self.model.in_channels
-        device = cond.device
         noise = torch.randn((cond.shape[0], c, r, r, r), generator=generator,
-                            device=generator.device if generator is not None else device).to(device)
-        params = dict(self.sampler_params, **overrides)
-        params["guidance_interval"] = tuple(params.get("guidance_interval", (0.0, 1.0)))
-        out = self.sampler.sample(self.model, noise, cond, null_condition_like(cond), **params)
+                            device=generator.device if generator is not None else cond.device).to(cond.device)
+        was_training = self.model.training
+        self.model.eval()
+        try:
+            out = self.sample(noise, cond, **overrides)
+        finally:
+            self.model.train(was_training)
         return self.normalization.denormalize(out.samples.float())
 
     @torch.no_grad()
@@ -297,12 +247,7 @@ class SSFlowSystem(TrainingSystem):
     @torch.no_grad()
     def generate(self, cond: torch.Tensor, generator: Optional[torch.Generator] = None, **overrides: Any) -> torch.Tensor:
         """Occupancies generated for ``cond`` (sampler → de-normalise → SS decoder → logit > 0)."""
-        was_training = self.model.training
-        self.model.eval()
-        try:
-            return self.decode_occupancy(self.sample_latents(cond, generator, **overrides))
-        finally:
-            self.model.train(was_training)
+        return self.decode_occupancy(self.sample_latents(cond, generator, **overrides))
 
     def true_occupancy(self, batch: Mapping[str, Any], x0: torch.Tensor) -> torch.Tensor:
         if "occupancy" in batch:
