@@ -22,8 +22,9 @@ LAYERS = {
     "train": 4, "pipelines": 4, "generate": 4, "app": 4,
 }
 # Edges inside a layer, all one way (documented there): metrics → render → ovoxel, metrics → ovoxel;
-# utils → registry.
-SAME_LAYER_EDGES = {("metrics", "render"), ("metrics", "ovoxel"), ("render", "ovoxel"), ("utils", "registry")}
+# utils → registry; generate → pipelines.
+SAME_LAYER_EDGES = {("metrics", "render"), ("metrics", "ovoxel"), ("render", "ovoxel"), ("utils", "registry"),
+                    ("generate", "pipelines")}
 
 
 def _module_name(path: Path) -> str:
