@@ -80,3 +80,17 @@ def test_fill_holes_closes_small_holes_only():
     assert len({tuple(x) for x in e.tolist()}) == len(e)
     _, _, n = fill_holes(v, open_f, max_perimeter=0.03)
     assert n == 0  # the hole is larger than the limit
+
+
+def test_rembg_without_the_package_or_model_is_a_clear_error(tmp_path, monkeypatch):
+    import importlib.util
+
+    from trellis2.pipelines import ModelFileNotFoundError, RembgRemover
+
+    if importlib.util.find_spec("rembg") is None:
+        with pytest.raises(ImportError, match="pip install rembg"):
+            RembgRemover()
+    else:
+        monkeypatch.setenv("U2NET_HOME", str(tmp_path))
+        with pytest.raises(ModelFileNotFoundError, match=str(tmp_path / "u2net.onnx")):
+            RembgRemover("u2net")
