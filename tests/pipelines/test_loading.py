@@ -149,3 +149,23 @@ def test_missing_dinov3_and_rmbg_weights_are_clear_errors(tiny_pipeline_dir, tmp
     assert "config.json" in str(err.value) and "gated" in str(err.value)
     with pytest.raises(ModelFileNotFoundError, match=str(tmp_path / "rmbg")):
         BiRefNetRemover(str(tmp_path / "rmbg"))
+
+
+def test_tiny_pipeline_under_the_release_file_names_loads(tiny_pipeline_dir, tmp_path):
+    """The released pipeline.json's own paths (the SS decoder with its TRELLIS v1 repo prefix) resolve."""
+    from trellis2.pipelines.release import PAPER_MODEL_FILES
+
+    root = _copy(tiny_pipeline_dir, tmp_path / "release_names")
+    cfg = json.loads((root / "pipeline.json").read_text())
+    for key, ours in cfg["args"]["models"].items():
+        release = PAPER_MODEL_FILES[key]
+        for suffix in (".json", ".safetensors"):
+            (root / (ours + suffix)).rename(root / (release + suffix))
+        cfg["args"]["models"][key] = release
+    cfg["args"]["models"]["sparse_structure_decoder"] = "microsoft/TRELLIS-image-large/ckpts/ss_dec_conv3d_16l8_fp16"
+    (root / "pipeline.json").write_text(json.dumps(cfg))
+    pipe = ImageTo3DPipeline.from_pretrained(root)
+    for key in MODEL_KEYS:
+        saved = load_file(str(root / (PAPER_MODEL_FILES[key] + ".safetensors")))
+        own = pipe.models[key].state_dict()
+        assert all(torch.equal(own[k], v) for k, v in saved.items()), key
