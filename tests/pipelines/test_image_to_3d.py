@@ -117,3 +117,16 @@ def test_requantize_is_the_official_cascade_quantisation():
     q96 = requantize_coords(c, 512, 96)
     assert int(q96.max()) < 96 and int(q96.min()) >= 0
     assert torch.equal(q96, torch.unique(((c.float() + 0.5) / 512 * 96).int(), dim=0))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.gpu
+def test_low_vram_on_cuda_keeps_models_on_the_cpu_between_stages(tiny_pipeline_dir, generated_image):
+    pipe = ImageTo3DPipeline.from_pretrained(tiny_pipeline_dir, device="cuda", low_vram=True)
+    r = _run(pipe, generated_image, pipeline_type="1024_cascade", seed=0)
+    assert all(next(m.parameters()).device.type == "cpu" for m in pipe.models.values())
+    assert r.faces.shape[0] > 0 and r.info["device"] == "cuda"
+    eager = ImageTo3DPipeline.from_pretrained(tiny_pipeline_dir, device="cuda", low_vram=False)
+    assert all(next(m.parameters()).device.type == "cuda" for m in eager.models.values())
+    r2 = _run(eager, generated_image, pipeline_type="1024_cascade", seed=0)
+    assert r2.info["tokens"] == r.info["tokens"]  # same seed, same stages: only the placement differs
