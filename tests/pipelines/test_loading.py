@@ -42,8 +42,7 @@ def test_paper_size_pipeline_on_meta_has_the_official_parameter_counts(design_di
     spec = spec_from_args(paper_pipeline_args(), source="paper")
     assert spec.default_pipeline_type == "1024_cascade" and spec.low_vram
     assert spec.samplers["sparse_structure"].params == OFFICIAL_SAMPLER_PARAMS["sparse_structure"]
-    assert spec.conditioner_spec() == {"name": "dinov3", "model": "facebook/dinov3-vitl16-pretrain-lvd1689m",
-                                       "image_size": 512}
+    assert spec.conditioner_spec() == {"name": "dinov3", "model": "facebook/dinov3-vitl16-pretrain-lvd1689m"}
     assert spec.remover_spec() == {"name": "birefnet", "model": "briaai/RMBG-2.0"}
     models = paper_models_on_meta(PAPER_MODEL_CONFIGS)
     assert set(models) == set(MODEL_KEYS)

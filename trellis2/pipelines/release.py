@@ -119,7 +119,7 @@ def paper_pipeline_args() -> dict[str, Any]:
         "models": dict(PAPER_MODEL_FILES),
         **samplers,
         "image_cond_model": {"name": "DinoV3FeatureExtractor",
-                             "args": {"model_name": "facebook/dinov3-vitl16-pretrain-lvd1689m", "image_size": 512}},
+                             "args": {"model_name": "facebook/dinov3-vitl16-pretrain-lvd1689m"}},  # 512 px: the default
         "rembg_model": {"name": "BiRefNet", "args": {"model_name": "briaai/RMBG-2.0"}},
         "default_pipeline_type": DEFAULT_PIPELINE_TYPE,
         "low_vram": True,
