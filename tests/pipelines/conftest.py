@@ -46,3 +46,9 @@ def synthetic_rgba(size: int = 96, seed: int = 0) -> Image.Image:
 @pytest.fixture
 def generated_image():
     return synthetic_rgba()
+
+
+@pytest.fixture
+def make_image():
+    """``make_image(size=96, seed=0)`` → a generated RGBA image (for tests that need several)."""
+    return synthetic_rgba

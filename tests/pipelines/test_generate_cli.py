@@ -12,8 +12,6 @@ import pytest
 import trimesh
 from PIL import Image
 
-from tests.pipelines.conftest import synthetic_rgba
-
 PREVIEW = 48
 
 
@@ -53,10 +51,10 @@ def test_generate_on_the_shared_prompt_image(shared_dir, tiny_pipeline_dir, tmp_
     assert record["pipeline_type"] == "1024_cascade" and record["resolution"] == 1024  # the default type
 
 
-def test_folder_with_a_corrupt_image_finishes_the_others(tiny_pipeline_dir, tmp_path, repo_root):
+def test_folder_with_a_corrupt_image_finishes_the_others(tiny_pipeline_dir, tmp_path, repo_root, make_image):
     images = tmp_path / "images"
     images.mkdir()
-    synthetic_rgba(seed=1).save(images / "good.png")
+    make_image(seed=1).save(images / "good.png")
     (images / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n not really a png")
     out = tmp_path / "out"
     proc = _generate(repo_root, f"image={images}", f"pipeline={tiny_pipeline_dir}", f"output={out}", "type=512",
@@ -80,10 +78,10 @@ def _compose(*overrides):
         return compose(config_name="generate", overrides=list(overrides))
 
 
-def test_configuration_errors_exit_2(tiny_pipeline_dir, tmp_path, capsys):
+def test_configuration_errors_exit_2(tiny_pipeline_dir, tmp_path, capsys, make_image):
     from trellis2.generate import run
 
-    synthetic_rgba().save(tmp_path / "a.png")
+    make_image().save(tmp_path / "a.png")
     assert run(_compose(f"image={tmp_path / 'a.png'}", f"pipeline={tmp_path / 'nowhere'}", f"output={tmp_path}")) == 2
     assert "pipeline folder not found" in capsys.readouterr().err
     assert run(_compose(f"image={tmp_path / 'a.png'}", f"pipeline={tiny_pipeline_dir}", f"output={tmp_path}",
