@@ -12,7 +12,11 @@ defaults:
   - logger: csv
   - callbacks: default
   - paths: default
-  - debug: null          # fast | overfit | profile: a patch applied last (over experiment and CLI)
+  - experiment: null     # `+experiment=NAME` (or `experiment=NAME`): a recipe, # @package _global_
+  - debug: null          # fast | overfit | profile: a preset applied after the experiment
+  # the experiment's own part of a debug preset: conf/debug_setup/<preset>/<experiment>.yaml (optional);
+  # the command line is applied after all of these, so it always wins
+  - optional debug_setup@_global_: ${debug}/${experiment}
 
 task_name: train         # output goes to ${paths.log_dir}/${task_name}/runs/<run id>
 seed: 0
@@ -26,9 +30,15 @@ init_from_ema: true      # take the EMA weights of a trellis2 checkpoint when it
 float32_matmul_precision: null   # highest | high | medium (TF32 on Ampere+ with `high`)
 print_config: false
 tags: []
-# Experiments may add `debug_overrides: {fast: {...}}`: merged after the `fast` debug preset, to
-# shrink what the generic preset cannot (model width, voxel resolution) so `debug=fast` runs on a CPU.
-debug_overrides: {}
+# Kernels, checked against their registries at start-up (an unknown name lists the known ones) and
+# recorded in the run's config.yaml. Per model: `+sparse.per_model.decoder=triton` (export names).
+sparse:
+  backend: null          # torch | triton | a plugin; null: $TRELLIS2_SPARSE_BACKEND, else torch
+  per_model: {}
+attention:
+  backend: null          # an ATTENTION_BACKENDS name given to models taking `attn_backend`; null: theirs
+  per_model: {}
+debug_preset: null       # set by the debug preset files (conf/debug/*.yaml) to their name
 
 hydra:
   run:

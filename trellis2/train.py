@@ -1,9 +1,12 @@
 """``python -m trellis2.train +experiment=NAME [overrides...]``: the training entry point.
 
-Composes the Hydra config (``conf/``, shipped inside the package as ``trellis2/conf``), applies the
-debug preset, checks every plugin name before anything is built, seeds, builds the data module,
-system, callbacks, loggers and Lightning trainer, writes the resolved config next to the checkpoints
-(rank 0 only), resumes (``ckpt_path=auto``) or initialises weights (``init_from``), and trains.
+Composes the Hydra config (``conf/``, shipped inside the package as ``trellis2/conf``; the debug
+presets are part of the composition, so the command line wins over them and ``--cfg job`` shows what
+runs), checks the whole configuration before any work (keys, plugin names, backends, data paths,
+weights files), seeds, builds the data module, system, callbacks, loggers and Lightning trainer, writes
+the resolved config next to the checkpoints (rank 0 only), resumes (``ckpt_path=auto``; with the
+default timestamped run directory the same command finds the preempted run of the same task and
+config) or initialises weights (``init_from``), trains, and prints one summary line.
 
 Exit status: 0 finished; 2 bad configuration (the message names the key and, for an unknown plugin,
 lists the known names); ``128 + signal`` when preempted by SIGTERM/SIGUSR1 after writing
@@ -12,12 +15,15 @@ lists the known names); ``128 + signal`` when preempted by SIGTERM/SIGUSR1 after
 
 from __future__ import annotations
 
+import difflib
 import hashlib
 import inspect
 import json
 import logging
 import os
+import shlex
 import sys
+import warnings
 from pathlib import Path
 from typing import Any, Mapping, Optional, Sequence
 
@@ -26,7 +32,20 @@ import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from trellis2.registry import CALLBACKS, DATAMODULES, MODELS, SYSTEMS, UnknownPluginError
+from trellis2.models.build import preset_kwargs
+from trellis2.registry import (
+    ATTENTION_BACKENDS,
+    CALLBACKS,
+    DATAMODULES,
+    MODELS,
+    SPARSE_CONV_BACKENDS,
+    SYSTEMS,
+    UnknownPluginError,
+)
+from trellis2.render.losses import _candidate_paths as lpips_weight_paths
+from trellis2.sparse.backends import DEFAULT_BACKEND as DEFAULT_SPARSE_BACKEND
+from trellis2.sparse.backends import ENV_VAR as SPARSE_BACKEND_ENV_VAR
+from trellis2.utils.cpu import cpu_model, matmul_gflops
 from trellis2.utils.launch_env import (
     MultiProcessRunIdError,
     env_devices_per_node,
@@ -93,6 +112,8 @@ _RESOLVERS = {
     "trellis2.devices_per_node": lambda default="auto": env_devices_per_node(default=default),
     "trellis2.amp_device": _amp_device,
     "trellis2.stable_id": _stable_id,
+    # one value of a model preset file (conf/model_preset/<name>/<preset>.yaml), e.g. for a debug setup
+    "trellis2.model_preset": lambda name, preset, key: preset_kwargs(str(name), str(preset))[str(key)],
 }
 for _name, _fn in _RESOLVERS.items():
     if not OmegaConf.has_resolver(_name):
@@ -100,6 +121,13 @@ for _name, _fn in _RESOLVERS.items():
 
 
 # --- composition ---------------------------------------------------------------------------------
+def normalize_overrides(overrides: Sequence[str]) -> list[str]:
+    """``+experiment=NAME`` → ``experiment=NAME``: ``train.yaml`` lists the ``experiment`` group before
+    ``debug`` (so a debug preset is applied after the recipe), and Hydra refuses to append a group that
+    is already in the defaults list. Both spellings select the same recipe."""
+    return [f"experiment={o[len('+experiment='):]}" if o.startswith("+experiment=") else o for o in overrides]
+
+
 def compose_config(
     overrides: Sequence[str] = (),
     *,
@@ -109,46 +137,55 @@ def compose_config(
     """Compose ``train.yaml`` with ``overrides`` outside a Hydra run (tests, notebooks, tools).
 
     ``paths.output_dir`` normally comes from Hydra's run directory; pass ``output_dir`` here instead.
-    The debug preset is applied (:func:`finalize_config`).
+    Raises :class:`ConfigError` naming the key for an override Hydra cannot apply.
     """
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import HydraException
 
-    overrides = list(overrides)
+    overrides = normalize_overrides(overrides)
     if output_dir is not None:
         overrides.append(f"paths.output_dir={Path(output_dir).resolve()}")
     directory = Path(config_dir or CONFIG_DIR).resolve()
     if GlobalHydra.instance().is_initialized():
         GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(directory), version_base="1.3", job_name="trellis2_train"):
-        cfg = compose(config_name=CONFIG_NAME, overrides=overrides)
+    try:
+        with initialize_config_dir(config_dir=str(directory), version_base="1.3", job_name="trellis2_train"):
+            cfg = compose(config_name=CONFIG_NAME, overrides=overrides)
+    except (HydraException, OmegaConfBaseException) as exc:
+        raise ConfigError(_composition_message(exc)) from None
     return finalize_config(cfg)
 
 
-def finalize_config(cfg: DictConfig) -> DictConfig:
-    """Apply the debug preset (``cfg.debug``) and the experiment's ``debug_overrides.<preset>``.
+def _composition_message(exc: BaseException) -> str:
+    text = str(exc).strip()
+    cause = exc.__cause__ or exc.__context__
+    if cause is not None and str(cause).strip() and str(cause).strip() not in text:
+        text += f" ({str(cause).strip().splitlines()[0]})"
+    return text
 
-    Idempotent: the applied preset's name is kept in ``debug_applied``.
+
+def finalize_config(cfg: DictConfig) -> DictConfig:
+    """Drop what a debug preset patched into callbacks or loggers the run does not have.
+
+    A preset (``conf/debug/*.yaml``) tunes e.g. ``callbacks.model_checkpoint.every_n_train_steps``; when
+    the run disabled that callback (``callbacks.model_checkpoint=null`` or ``callbacks=none``) the patch
+    is a bare fragment (no ``name``/``_target_``) and must not revive it. Idempotent.
     """
     cfg = cfg.copy()
-    preset = cfg.get("debug")
-    overrides_by_preset = cfg.get("debug_overrides") or {}
+    if not cfg.get("debug_preset"):
+        return cfg
     with _open_struct(cfg):
-        cfg.pop("debug", None)
-        cfg.pop("debug_overrides", None)
-        if preset:
-            preset = OmegaConf.to_container(preset, resolve=False)
-            name = preset.pop("name", None)
-            # tune only the callbacks/loggers the run has: a patch must not revive a disabled one
-            for group in ("callbacks", "logger"):
-                present = cfg.get(group) or {}
-                if isinstance(preset.get(group), dict):
-                    preset[group] = {k: v for k, v in preset[group].items() if present.get(k) is not None}
-            cfg = OmegaConf.merge(cfg, preset)
-            extra = overrides_by_preset.get(name) if name else None
-            if extra:
-                cfg = OmegaConf.merge(cfg, extra)
-            cfg.debug_applied = name
+        for group in ("callbacks", "logger"):
+            node = cfg.get(group)
+            if not isinstance(node, DictConfig):
+                continue
+            for key in list(node.keys()):
+                spec = node.get(key)
+                if isinstance(spec, DictConfig) and "name" not in spec and "_target_" not in spec:
+                    log.info("debug=%s: %s.%s is not part of this run; the preset's patch is dropped",
+                             cfg.debug_preset, group, key)
+                    node.pop(key)
     return cfg
 
 
@@ -204,7 +241,148 @@ def _model_names(model_cfg: Mapping[str, Any]) -> list[tuple[str, str]]:
     return [(f"model.{k}.name", v["name"]) for k, v in model_cfg.items() if isinstance(v, Mapping) and "name" in v]
 
 
+_GLOBAL_GROUPS = ("experiment", "debug", "debug_setup")  # `# @package _global_` groups: no key of their own
+MANIFEST_NAMES = ("manifest.parquet", "manifest.json")
+
+
+def known_top_level_keys(config_dir: Optional[Path] = None) -> list[str]:
+    """Top-level keys a run may have: those of ``train.yaml`` and its config groups (an experiment or
+    preset adds values under these; a new top-level key must be declared in ``train.yaml``)."""
+    raw = OmegaConf.load(Path(config_dir or CONFIG_DIR) / f"{CONFIG_NAME}.yaml")
+    keys = {str(k) for k in raw.keys() if k not in ("defaults", "hydra")}
+    for entry in raw.get("defaults") or []:
+        if not isinstance(entry, (dict, DictConfig)):
+            continue
+        for item in entry:
+            words = str(item).split()
+            group = words[-1].split("@")[0].split("/")[0]
+            if group not in _GLOBAL_GROUPS and "@_global_" not in str(item):
+                keys.add(group)
+    return sorted(keys)
+
+
+def _check_top_level_keys(cfg: DictConfig) -> None:
+    known = set(known_top_level_keys())
+    for key in cfg.keys():
+        if key == "hydra" or key in known:
+            continue
+        close = difflib.get_close_matches(str(key).replace("_", "."), known, n=1, cutoff=0.5)
+        close = close or difflib.get_close_matches(str(key).split("_")[0], known, n=1, cutoff=0.6)
+        hint = f"; did you mean `{close[0]}`?" if close else ""
+        raise ConfigError(
+            f"unknown top-level key `{key}`{hint} Known keys: {', '.join(sorted(known))} "
+            "(a new key must be declared in conf/train.yaml)"
+        )
+
+
+def _lightning_class(key: str, spec: Mapping[str, Any]):
+    try:
+        return hydra.utils.get_class(str(spec["_target_"]))
+    except Exception as exc:  # noqa: BLE001 - a bad class path is a configuration error
+        raise ConfigError(f"{key}._target_={spec['_target_']!r}: cannot import it ({exc})") from None
+
+
+def _check_lightning_kwargs(key: str, spec: Mapping[str, Any], extra: Sequence[str] = ()) -> None:
+    cls = _lightning_class(key, spec)
+    kwargs = {k: v for k, v in spec.items() if not k.startswith("_")}
+    kwargs.update({name: None for name in extra})
+    try:
+        inspect.signature(cls).bind(**kwargs)
+    except TypeError as exc:
+        params = [n for n in inspect.signature(cls).parameters if n not in ("self", "args", "kwargs")]
+        unknown = [k for k in kwargs if k not in params]
+        hint = ""
+        if unknown:
+            close = difflib.get_close_matches(unknown[0], params, n=1)
+            hint = f"; did you mean `{key}.{close[0]}`?" if close else ""
+        raise ConfigError(f"{key}: {exc}{hint}") from None
+
+
+def _check_data_paths(data: Mapping[str, Any]) -> None:
+    """A data module reading prepared shards (`path`/`datasets`) needs them before anything starts."""
+    if data.get("synthetic"):
+        return  # made on first use (prepare_data)
+    entries = []
+    if data.get("path") is not None:
+        entries.append(("data.path", data["path"]))
+    for i, spec in enumerate(data.get("datasets") or []):
+        entries.append((f"data.datasets[{i}].path", spec.get("path") if isinstance(spec, Mapping) else spec))
+    for key, value in entries:
+        path = Path(str(value))
+        manifest = path if path.is_file() else next((path / n for n in MANIFEST_NAMES if (path / n).is_file()), None)
+        if not path.exists():
+            raise ConfigError(
+                f"{key}={value}: no such directory. Point {key} at prepared shards, or make them with "
+                f"`python -m trellis2.data.prepare inputs=[<meshes>] output={value}`"
+            )
+        if manifest is None:
+            raise ConfigError(
+                f"{key}={value}: not a prepared dataset (no {' or '.join(MANIFEST_NAMES)} in it); make it with "
+                f"`python -m trellis2.data.prepare inputs=[<meshes>] output={value}`"
+            )
+
+
+def _check_lpips_weights(system: Mapping[str, Any]) -> None:
+    render = system.get("render")
+    if not isinstance(render, Mapping) or not render.get("lpips") or not render.get("lpips_pretrained"):
+        return
+    tried = lpips_weight_paths(render.get("lpips_path"))
+    if not any(path.is_file() for path in tried):
+        raise ConfigError(
+            "system.render.lpips_pretrained=true: the LPIPS loss needs the VGG16 trunk weights "
+            f"({tried[-1].name}), not found at: {', '.join(str(p) for p in tried)}. Put the file at one of "
+            "these paths or set system.render.lpips_path=FILE; for a smoke run without them set "
+            "system.render.lpips_pretrained=false (random trunk)"
+        )
+
+
+def resolve_backends(cfg: DictConfig) -> DictConfig:
+    """Check ``sparse.backend`` / ``attention.backend`` (and their per-model entries) against the
+    registries and write the names the run uses into the config (so ``config.yaml`` records them).
+
+    ``sparse.backend: null`` falls back to the environment variable ``TRELLIS2_SPARSE_BACKEND``, then to
+    ``torch``; ``attention.backend: null`` leaves every model its own default.
+    """
+    cfg = cfg.copy()
+    sparse = cfg.get("sparse") or {}
+    attention = cfg.get("attention") or {}
+    model_parts = {key.split(".")[1] if key.count(".") == 2 else "model" for key, _ in _model_names(_plain(cfg.model) or {})}
+    checks = [("sparse", SPARSE_CONV_BACKENDS, sparse), ("attention", ATTENTION_BACKENDS, attention)]
+    resolved: dict[str, Any] = {}
+    for group, registry, node in checks:
+        default = node.get("backend")
+        if group == "sparse" and default is None:
+            default = os.environ.get(SPARSE_BACKEND_ENV_VAR) or DEFAULT_SPARSE_BACKEND
+        per_model = dict(_plain(node.get("per_model")) or {})
+        for key, name in [(f"{group}.backend", default)] + [(f"{group}.per_model.{k}", v) for k, v in per_model.items()]:
+            if name is None:
+                continue
+            try:
+                registry.get(str(name))
+            except UnknownPluginError as exc:
+                raise ConfigError(f"{key}={name}: {exc}") from None
+        unknown = [k for k in per_model if k not in model_parts]
+        if unknown:
+            raise ConfigError(
+                f"{group}.per_model.{unknown[0]}: this run has no model `{unknown[0]}`; its models: {', '.join(sorted(model_parts))}"
+            )
+        resolved[group] = {"backend": default, "per_model": per_model}
+    with _open_struct(cfg):
+        cfg.sparse = resolved["sparse"]
+        cfg.attention = resolved["attention"]
+        if resolved["attention"]["backend"] is not None or resolved["attention"]["per_model"]:
+            model = cfg.model
+            parts = [("model", model)] if "name" in model else [(k, model[k]) for k in model if isinstance(model[k], DictConfig) and "name" in model[k]]
+            for part, spec in parts:
+                name = resolved["attention"]["per_model"].get(part, resolved["attention"]["backend"])
+                accepts = "attn_backend" in inspect.signature(MODELS.get(spec.name)).parameters
+                if name is not None and accepts and spec.get("attn_backend") is None:
+                    spec.attn_backend = name
+    return cfg
+
+
 def _validate(cfg: DictConfig) -> None:
+    _check_top_level_keys(cfg)
     try:
         OmegaConf.to_container(cfg.paths, resolve=True)
     except OmegaConfBaseException as exc:
@@ -229,13 +407,17 @@ def _validate(cfg: DictConfig) -> None:
             continue
         if "_target_" in spec:
             _check_target(f"callbacks.{key}", spec)
+            _check_lightning_kwargs(f"callbacks.{key}", spec)
         else:
-            _named_plugin("callback", CALLBACKS, spec, f"callbacks.{key}")
+            cls, kwargs = _named_plugin("callback", CALLBACKS, spec, f"callbacks.{key}")
+            _check_signature("callback", spec["name"], cls, kwargs)
     for key, spec in (_plain(cfg.get("logger")) or {}).items():
         if spec is not None:
             _check_target(f"logger.{key}", spec)
+            _check_lightning_kwargs(f"logger.{key}", spec)
     trainer = _plain(cfg.trainer)
     _check_target("trainer", trainer)
+    _check_lightning_kwargs("trainer", trainer, extra=("callbacks", "logger"))
     callbacks = _plain(cfg.get("callbacks")) or {}
     adaptive = any(spec and spec.get("name") == "adaptive_grad_clip" for spec in callbacks.values())
     if adaptive and trainer.get("gradient_clip_val"):
@@ -243,6 +425,13 @@ def _validate(cfg: DictConfig) -> None:
             "trainer.gradient_clip_val and the adaptive_grad_clip callback would clip twice; "
             "set trainer.gradient_clip_val=null or callbacks.grad_clip=null"
         )
+    dm_cls, dm_kwargs = _named_plugin("data", DATAMODULES, data, "data")
+    _check_signature("data module", data["name"], dm_cls, dm_kwargs)
+    sys_cls, sys_kwargs = _named_plugin("system", SYSTEMS, system, "system")
+    _check_signature("system", system["name"], sys_cls, {"model": model, **sys_kwargs})
+    _check_data_paths(data)
+    _check_lpips_weights(system)
+    resolve_backends(cfg)
 
 
 def _build_callbacks(cfg: DictConfig) -> list:
@@ -279,13 +468,13 @@ def _build_loggers(cfg: DictConfig) -> list:
 def build(cfg: DictConfig) -> dict[str, Any]:
     """Validate ``cfg`` and build ``{"datamodule", "system", "callbacks", "loggers", "trainer"}``."""
     _validate(cfg)
+    cfg = resolve_backends(cfg)
     data, model, system = _plain(cfg.data), _plain(cfg.model), _plain(cfg.system)
     dm_cls, dm_kwargs = _named_plugin("data", DATAMODULES, data, "data")
-    _check_signature("data module", data["name"], dm_cls, dm_kwargs)
     sys_cls, sys_kwargs = _named_plugin("system", SYSTEMS, system, "system")
-    _check_signature("system", system["name"], sys_cls, {"model": model, **sys_kwargs})
     datamodule = dm_cls(**dm_kwargs)
     lightning_module = sys_cls(model=model, **sys_kwargs)
+    lightning_module.set_sparse_backend(cfg.sparse.backend, _plain(cfg.sparse.per_model))
     callbacks = _build_callbacks(cfg)
     loggers = _build_loggers(cfg)
     trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False, _convert_="all")
@@ -312,6 +501,55 @@ def _resume_path(cfg: DictConfig, checkpoint_dir: Path) -> Optional[str]:
     if not path.is_file():
         raise ConfigError(f"ckpt_path: {path} does not exist")
     return str(path)
+
+
+RUN_PLACEHOLDER = "<run dir>"
+
+
+def config_hash(cfg: DictConfig) -> str:
+    """A hash of the resolved config with the run directory left out: the same command (same task,
+    same values) hashes the same in any run directory."""
+    cfg = cfg.copy()
+    with _open_struct(cfg):
+        cfg.paths.output_dir = RUN_PLACEHOLDER
+        cfg.pop("hydra", None)
+        cfg.pop("ckpt_path", None)
+    text = json.dumps(OmegaConf.to_container(cfg, resolve=True), sort_keys=True, default=str)
+    return hashlib.sha1(text.encode()).hexdigest()[:16]
+
+
+def find_preempted_run(runs_root: Path, digest: str, exclude: Optional[Path] = None) -> Optional[Path]:
+    """The newest run directory under ``runs_root`` whose ``summary.json`` says it was preempted with a
+    config of hash ``digest`` (a finished or failed run is never picked)."""
+    candidates = []
+    for summary_file in runs_root.glob("*/summary.json"):
+        run_dir = summary_file.parent
+        if exclude is not None and run_dir.resolve() == exclude.resolve():
+            continue
+        try:
+            summary = json.loads(summary_file.read_text())
+        except (OSError, ValueError):
+            continue
+        if summary.get("status") == "preempted" and summary.get("config_hash") == digest:
+            if (run_dir / "checkpoints" / "last.ckpt").exists():
+                candidates.append((summary_file.stat().st_mtime, run_dir))
+    return max(candidates)[1] if candidates else None
+
+
+def _hydra_run_dir_is_default() -> Optional[Path]:
+    """Under ``python -m trellis2.train`` with the default (timestamped) run directory: the folder that
+    holds the task's runs; ``None`` when the run directory was chosen (``hydra.run.dir=...``) or outside
+    Hydra."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return None
+    hydra_cfg = HydraConfig.get()
+    if any(o.startswith("hydra.run.dir=") for o in hydra_cfg.overrides.hydra):
+        return None
+    if str(hydra_cfg.mode) != "RunMode.RUN":
+        return None
+    return Path(hydra_cfg.runtime.output_dir).parent
 
 
 def _write_json(path: Path, payload: Mapping[str, Any]) -> None:
@@ -342,6 +580,61 @@ def _route_lightning_logs() -> None:
         logger.propagate = True
 
 
+def _console(message: str) -> None:
+    """A line for the person at the terminal (stderr, rank 0 only), also in the run's log."""
+    log.info(message)
+    if env_is_rank_zero():
+        print(f"trellis2.train: {message}", file=sys.stderr, flush=True)
+
+
+def _announce_debug_data(cfg: DictConfig) -> None:
+    preset, data = cfg.get("debug_preset"), cfg.get("data")
+    if not preset or data is None or not data.get("synthetic"):
+        return
+    synthetic = data.synthetic
+    _console(
+        f"debug={preset}: training on {synthetic.get('num', '?')} synthetic assets at "
+        f"{data.get('resolution', '?')}³ in {data.get('path')} (made on first use), not the experiment's "
+        "data; pass data.path=... data.synthetic=null to use yours"
+    )
+
+
+BF16_PRECISIONS = ("bf16-mixed", "bf16-true", "bf16")
+
+
+def _warn_slow_bf16(cfg: DictConfig) -> Optional[str]:
+    """On a CPU run with a bf16 preset, measure bf16 and fp32 matrix products and warn when bf16 is much
+    slower (CPUs without native bf16 arithmetic emulate it)."""
+    trainer = cfg.trainer
+    if str(trainer.get("precision")) not in BF16_PRECISIONS or _amp_device(trainer.get("accelerator", "auto")) != "cpu":
+        return None
+    fp32, bf16 = matmul_gflops(torch.float32), matmul_gflops(torch.bfloat16)
+    if bf16 >= 0.5 * fp32:
+        return None
+    message = (
+        f"trainer.precision={trainer.precision} on {cpu_model()}: bf16 matrix products run at {bf16:.2f} GFLOP/s "
+        f"against {fp32:.2f} GFLOP/s in fp32 ({fp32 / max(bf16, 1e-9):.1f}× slower); this CPU has no fast bf16. "
+        "Use trainer/precision=fp32 on it"
+    )
+    warnings.warn(message, RuntimeWarning, stacklevel=2)
+    _console(message)
+    return message
+
+
+def _resume_command(output_dir: Path) -> str:
+    """The command that continues this run. Under ``python -m trellis2.train`` it is the same command:
+    with the default run directory the rerun finds this run by task name and config hash; with
+    ``hydra.run.dir=...`` it lands in the same directory. Outside Hydra (a config composed in Python)
+    the run directory must be given."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if HydraConfig.initialized():
+        hydra_cfg = HydraConfig.get()
+        args = list(hydra_cfg.overrides.task) + [o for o in hydra_cfg.overrides.hydra if o.startswith("hydra.run.dir=")]
+        return f"cd {shlex.quote(os.getcwd())} && " + " ".join(["python", "-m", "trellis2.train", *map(shlex.quote, args)])
+    return f"python -m trellis2.train <the same overrides> hydra.run.dir={shlex.quote(str(output_dir))}"
+
+
 def train(cfg: DictConfig) -> dict[str, Any]:
     """Train with a composed config; returns the run summary (also written to ``summary.json``)."""
     import lightning.pytorch as pl
@@ -351,6 +644,19 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     _route_lightning_logs()
     cfg = finalize_config(cfg)  # idempotent: a config from compose_config is already final
     _validate(cfg)
+    cfg = resolve_backends(cfg)
+    digest = config_hash(cfg)
+    runs_root = _hydra_run_dir_is_default()
+    discovered = False
+    if runs_root is not None and cfg.get("ckpt_path") == "auto":
+        previous = find_preempted_run(runs_root, digest, exclude=Path(cfg.paths.output_dir))
+        if previous is not None:
+            with _open_struct(cfg):
+                cfg.paths.output_dir = str(previous)
+            discovered = True
+            _console(f"resuming the preempted run {previous} (same task and config, hash {digest})")
+    _announce_debug_data(cfg)
+    bf16_warning = _warn_slow_bf16(cfg)
     if cfg.get("float32_matmul_precision"):
         torch.set_float32_matmul_precision(cfg.float32_matmul_precision)
     pl.seed_everything(int(cfg.seed), workers=True, verbose=False)
@@ -371,6 +677,8 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     if cfg.get("init_from") and resume_from is None:
         init_report = system.load_initial_weights(_plain(cfg.init_from), use_ema=bool(cfg.get("init_from_ema", True)))
         log.info("init_from %s:\n%s", _plain(cfg.init_from), init_report.format())
+        for message in init_report.warnings:
+            _console(f"init_from: {message}")
         if rank_zero:
             _write_json(output_dir / "init_report.json", {"source": _plain(cfg.init_from), **init_report.to_dict()})
     elif cfg.get("init_from"):
@@ -387,12 +695,15 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     summary: dict[str, Any] = {
         "status": status,
         "global_step": int(trainer.global_step),
+        "max_steps": int(trainer.max_steps),
         "world_size": int(trainer.world_size),
         "output_dir": str(output_dir),
+        "config_hash": digest,
         "resumed_from": resume_from,
         "last_checkpoint": str(checkpoint_dir / "last.ckpt") if (checkpoint_dir / "last.ckpt").exists() else None,
         "metrics": _metrics(trainer),
         "init_report": init_report.to_dict() if init_report is not None else None,
+        "warnings": [bf16_warning] if bf16_warning else [],
     }
     for callback in parts["callbacks"]:
         if hasattr(callback, "summary"):
@@ -400,9 +711,21 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     if preempted is not None:
         summary["exit_code"] = preempted.exit_code
         summary["preempted_by_signal"] = preempted.signum
+        summary["resume_command"] = _resume_command(output_dir)
     if trainer.is_global_zero:
         _write_json(output_dir / "summary.json", summary)
     return summary
+
+
+def summary_line(summary: Mapping[str, Any], limit: int = 6) -> str:
+    """One line: status, steps, the final train/val metrics, the run directory."""
+    metrics = summary.get("metrics") or {}
+    keys = [k for k in sorted(metrics) if k.startswith(("train/loss", "val/"))][:limit]
+    shown = " ".join(f"{k}={metrics[k]:.4g}" for k in keys)
+    steps = f"step {summary['global_step']}"
+    if summary.get("max_steps", -1) > 0:
+        steps += f"/{summary['max_steps']}"
+    return f"{summary['status']} at {steps}" + (f" | {shown}" if shown else "") + f" | {summary['output_dir']}"
 
 
 def run(cfg: DictConfig) -> int:
@@ -412,10 +735,12 @@ def run(cfg: DictConfig) -> int:
     except (ConfigError, MultiProcessRunIdError, OmegaConfBaseException) as exc:
         print(f"trellis2.train: configuration error: {exc}", file=sys.stderr)
         return EXIT_CONFIG_ERROR
+    if env_is_rank_zero():
+        print(f"trellis2.train: {summary_line(summary)}", file=sys.stderr, flush=True)
     if summary["status"] == "preempted":
         print(
-            f"trellis2.train: preempted at step {summary['global_step']}; rerun the same command to resume "
-            f"from {summary['last_checkpoint']}",
+            f"trellis2.train: preempted at step {summary['global_step']} (checkpoint {summary['last_checkpoint']}); "
+            f"to resume run: {summary['resume_command']}",
             file=sys.stderr,
         )
         return int(summary["exit_code"])
@@ -429,7 +754,46 @@ def _hydra_main(cfg: DictConfig) -> None:
         sys.exit(code)
 
 
+_HYDRA_FLAGS_WITHOUT_RUN = ("--help", "-h", "--hydra-help", "--info", "-i", "--shell-completion", "-sc", "-m", "--multirun",
+                            "--config-path", "-cp", "--config-name", "-cn", "--config-dir", "-cd", "--experimental-rerun")
+_HYDRA_FLAGS_WITH_VALUE = ("--cfg", "-c", "--package", "-p")
+
+
+def precheck(overrides: Sequence[str]) -> Optional[str]:
+    """Compose the command line's overrides once before Hydra starts the job, so that a key Hydra
+    cannot apply (a typo, a missing `+`) is a configuration error (exit 2) rather than Hydra's exit 1.
+    Returns the error message or ``None``."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    values, skip = [], False
+    for arg in overrides:
+        if skip:
+            skip = False
+        elif arg in _HYDRA_FLAGS_WITH_VALUE:
+            skip = True
+        elif not arg.startswith("-"):
+            values.append(arg)
+    try:
+        parsed = OverridesParser.create().parse_overrides(values)
+    except Exception as exc:  # noqa: BLE001 - a malformed override
+        return str(exc)
+    if any(o.is_sweep_override() for o in parsed):
+        return None  # a sweep: Hydra checks each job itself
+    try:
+        compose_config([v for v in values if not v.startswith("hydra.")], output_dir=os.devnull)
+    except ConfigError as exc:
+        return str(exc)
+    return None
+
+
 def main() -> None:
+    argv = normalize_overrides(sys.argv[1:])
+    if not any(flag in argv for flag in _HYDRA_FLAGS_WITHOUT_RUN):
+        error = precheck(argv)
+        if error is not None:
+            print(f"trellis2.train: configuration error: {error}", file=sys.stderr)
+            sys.exit(EXIT_CONFIG_ERROR)
+    sys.argv[1:] = argv
     _hydra_main()
 
 

@@ -14,6 +14,7 @@ ema:
   name: ema
   decay: 0.9999
   evaluate_with_ema: false
+  warmup: true           # effective decay min(decay, (1+n)/(10+n)) at update n: meaningful early
 grad_clip:
   name: adaptive_grad_clip
   max_norm: 1.0

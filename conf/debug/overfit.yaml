@@ -1,6 +1,7 @@
-# @package debug
+# @package _global_
 # `debug=overfit`: train on one repeated batch; the loss should go towards zero.
-name: overfit
+# Applied after the experiment; the command line wins over it.
+debug_preset: overfit
 trainer:
   overfit_batches: 1
   max_steps: 300

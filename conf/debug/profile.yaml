@@ -1,9 +1,10 @@
-# @package debug
+# @package _global_
 # `debug=profile`: 30 steps with Lightning's simple profiler; report in <output dir>/fit-profile.txt.
-name: profile
+# Applied after the experiment; the command line wins over it.
+debug_preset: profile
 trainer:
   max_steps: 30
-  val_check_interval: 30
+  val_check_interval: ${trainer.max_steps}
   limit_val_batches: 2
   log_every_n_steps: 5
   profiler:

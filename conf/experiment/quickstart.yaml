@@ -18,6 +18,9 @@ data:
 system:
   optimizer:
     lr: 3.0e-3                 # a short run: the tiny model tolerates a 30× higher rate
+model:
+  decoder:
+    resolution: ${data.resolution}   # the decoder's voxel grid
 trainer:
   max_steps: 150
   val_check_interval: 75
@@ -34,14 +37,3 @@ callbacks:
     name: scvae_reconstruction
     num_samples: 2
     image_size: 256
-
-debug_overrides:
-  fast:
-    data:
-      path: ${paths.data_dir}/synthetic_fast_32
-      resolution: 32
-      synthetic: {num: 4, seed: 0, resolutions: [32], num_views: 0, workers: 1, val_fraction: 0.5}
-      max_voxels: 20000
-      max_batch_size: 2
-    callbacks:
-      reconstruction: {num_samples: 1, image_size: 32, distance_points: 2000}

@@ -24,18 +24,3 @@ trainer:
 callbacks:
   model_checkpoint:
     every_n_train_steps: 10000
-
-debug_overrides:
-  fast:
-    data:
-      path: ${paths.data_dir}/synthetic_fast_32
-      resolution: 32
-      synthetic: {num: 4, seed: 0, resolutions: [32], num_views: 0, workers: 1, val_fraction: 0.5}
-      max_sample_voxels: null
-      max_voxels: 20000
-      max_batch_size: 2
-      num_workers: 0
-      shuffle_buffer: 2
-    model:
-      encoder: {model_channels: [8, 16, 32, 64, 128], latent_channels: 8, num_blocks: [0, 1, 1, 1, 1], use_checkpoint: false}
-      decoder: {model_channels: [128, 64, 32, 16, 8], latent_channels: 8, num_blocks: [1, 1, 1, 1, 0], use_checkpoint: false}

@@ -18,6 +18,9 @@ data:
   max_sample_voxels: 1000000   # official max_active_voxels
   max_voxels: 1000000          # voxel budget of one micro-batch
   max_batch_size: 4            # official: 8 samples per GPU in 2 splits
+model:
+  decoder:
+    resolution: ${data.resolution}   # the decoder's voxel grid
 trainer:
   max_steps: 1000000
   accumulate_grad_batches: 2
@@ -31,20 +34,3 @@ callbacks:
     name: scvae_reconstruction
     num_samples: 4
     image_size: 512
-
-debug_overrides:
-  fast:
-    data:
-      path: ${paths.data_dir}/synthetic_fast_32
-      resolution: 32
-      synthetic: {num: 4, seed: 0, resolutions: [32], num_views: 0, workers: 1, val_fraction: 0.5}
-      max_sample_voxels: null
-      max_voxels: 20000
-      max_batch_size: 2
-      num_workers: 0
-      shuffle_buffer: 2
-    model:
-      encoder: {model_channels: [8, 16, 32, 64, 128], latent_channels: 8, num_blocks: [0, 1, 1, 1, 1], use_checkpoint: false}
-      decoder: {model_channels: [128, 64, 32, 16, 8], latent_channels: 8, num_blocks: [1, 1, 1, 1, 0], use_checkpoint: false}
-    callbacks:
-      reconstruction: {num_samples: 1, image_size: 32, distance_points: 2000}

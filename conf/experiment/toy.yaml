@@ -9,6 +9,9 @@ defaults:
   - override /trainer: cpu
 
 task_name: toy
+model:
+  in_dim: ${data.in_dim}
+  out_dim: ${data.out_dim}
 trainer:
   max_steps: 300
   val_check_interval: 100

@@ -1,14 +1,11 @@
 # Material SC-VAE at CPU size (preset `tiny`).
 defaults:
-  - scvae_material
+  - /model_preset/scvae_encoder@encoder: tiny
+  - /model_preset/scvae_material_decoder@decoder: tiny
   - _self_
 encoder:
-  model_channels: [8, 16, 32, 64, 128]
-  latent_channels: 8
-  num_blocks: [0, 1, 1, 1, 1]
+  name: scvae_encoder
   use_checkpoint: false
 decoder:
-  model_channels: [128, 64, 32, 16, 8]
-  latent_channels: 8
-  num_blocks: [1, 1, 1, 1, 0]
+  name: scvae_material_decoder
   use_checkpoint: false

@@ -1,15 +1,12 @@
 # Shape SC-VAE at CPU size (preset `tiny`): same topology as the paper (5 stages, ×16 down, ×2
 # channels per stage, one ConvNeXt block per stage), 1.39 M encoder + 3.27 M decoder parameters.
 defaults:
-  - scvae_shape
+  - /model_preset/scvae_encoder@encoder: tiny
+  - /model_preset/scvae_shape_decoder@decoder: tiny
   - _self_
 encoder:
-  model_channels: [8, 16, 32, 64, 128]
-  latent_channels: 8
-  num_blocks: [0, 1, 1, 1, 1]
+  name: scvae_encoder
   use_checkpoint: false
 decoder:
-  model_channels: [128, 64, 32, 16, 8]
-  latent_channels: 8
-  num_blocks: [1, 1, 1, 1, 0]
+  name: scvae_shape_decoder
   use_checkpoint: false

@@ -80,6 +80,6 @@ def test_per_module_sources_and_key_conversion_hook(deeper_checkpoint, tmp_path)
 def test_resuming_ignores_init_from(deeper_checkpoint, tmp_path):
     overrides = ["+experiment=toy", "debug=fast", "model.depth=3"]
     train(compose_config(overrides, output_dir=tmp_path))
-    cfg = compose_config([*overrides, "debug.trainer.max_steps=3", f"init_from={deeper_checkpoint}"], output_dir=tmp_path)
+    cfg = compose_config([*overrides, "trainer.max_steps=3", f"init_from={deeper_checkpoint}"], output_dir=tmp_path)
     summary = train(cfg)
     assert summary["resumed_from"] and summary["init_report"] is None and summary["global_step"] == 3

@@ -26,7 +26,7 @@ def _tool():
 @pytest.fixture(scope="module")
 def toy_checkpoint(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("toy")
-    cfg = compose_config(["+experiment=toy", "debug=fast", "debug.trainer.max_steps=4", "callbacks.ema.decay=0.5"], output_dir=out)
+    cfg = compose_config(["+experiment=toy", "debug=fast", "trainer.max_steps=4", "callbacks.ema.decay=0.5"], output_dir=out)
     train(cfg)
     return out / "checkpoints" / "last.ckpt"
 

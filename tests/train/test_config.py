@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 
 import pytest
 from omegaconf import OmegaConf
@@ -26,26 +27,107 @@ def test_experiment_selects_plugins_by_name(tmp_path):
     assert cfg.trainer.max_steps == 300  # from the experiment, over trainer/default's 1e6
 
 
-def test_debug_fast_wins_over_experiment_and_command_line(tmp_path):
-    cfg = compose_config(["+experiment=toy", "debug=fast", "trainer.max_steps=50"], output_dir=tmp_path)
-    assert cfg.trainer.max_steps == 2 and cfg.debug_applied == "fast"
-    cfg = compose_config(["+experiment=toy", "debug=fast", "debug.trainer.max_steps=5"], output_dir=tmp_path)
-    assert cfg.trainer.max_steps == 5
+def test_command_line_wins_over_the_debug_preset(tmp_path):
+    cfg = compose_config(["+experiment=toy", "debug=fast"], output_dir=tmp_path)
+    assert cfg.trainer.max_steps == 2 and cfg.debug_preset == "fast"
+    cfg = compose_config(["+experiment=toy", "debug=fast", "trainer.max_steps=5"], output_dir=tmp_path)
+    assert cfg.trainer.max_steps == 5  # the command line is applied after every preset
+    assert cfg.trainer.val_check_interval == 5 and cfg.callbacks.model_checkpoint.every_n_train_steps == 5
+    assert cfg.trainer.accelerator == "cpu"  # the rest of the preset still applies
 
 
-def test_debug_overrides_of_the_experiment_apply_after_the_preset(tmp_path):
-    cfg = compose_config(
-        ["+experiment=toy", "debug=fast", "+debug_overrides.fast.model.width=8", "+debug_overrides.overfit.model.width=3"],
-        output_dir=tmp_path,
-    )
-    assert cfg.model.width == 8 and "debug_overrides" not in cfg
-    assert finalize_config(cfg) == cfg  # idempotent
+def test_experiment_debug_setup_applies_after_the_preset(tmp_path):
+    cfg = compose_config(["+experiment=scvae_stage1", "debug=fast"], output_dir=tmp_path)
+    assert cfg.data.resolution == 32 and cfg.model.decoder.resolution == 32
+    assert list(cfg.model.encoder.model_channels) == [8, 16, 32, 64, 128]  # from model_preset/*/tiny.yaml
+    assert cfg.trainer.precision == "bf16-mixed"  # kept from the experiment
+    cfg = compose_config(["+experiment=scvae_stage1", "debug=fast", "data.resolution=64"], output_dir=tmp_path)
+    assert cfg.model.decoder.resolution == 64
 
 
 def test_debug_preset_does_not_revive_a_disabled_callback(tmp_path):
     cfg = compose_config(["+experiment=toy", "debug=fast", "callbacks.model_checkpoint=null"], output_dir=tmp_path)
     assert cfg.callbacks.model_checkpoint is None
     assert cfg.callbacks.throughput.log_every_n_steps == 1
+    cfg = compose_config(["+experiment=toy", "debug=fast", "callbacks=none"], output_dir=tmp_path)
+    assert not any(spec is not None for spec in (cfg.callbacks or {}).values())
+    assert finalize_config(cfg) == cfg  # idempotent
+
+
+def _cli(args, tmp_path, timeout=120):
+    import subprocess
+    import sys
+
+    from spine_helpers import subprocess_env
+
+    start = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "trellis2.train", *args], cwd=tmp_path, env=subprocess_env(),
+                          capture_output=True, text=True, timeout=timeout)
+    return proc, time.perf_counter() - start
+
+
+def test_cfg_job_shows_the_config_that_runs(tmp_path):
+    proc, _ = _cli(["+experiment=toy", "debug=fast", "trainer.max_steps=5", "--cfg", "job"], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    shown = OmegaConf.create(proc.stdout)
+    assert shown.trainer.max_steps == 5 and shown.trainer.accelerator == "cpu" and shown.debug_preset == "fast"
+
+
+@pytest.mark.parametrize(
+    "override, expected",
+    [
+        ("trainer.max_step=5", ["trainer.max_step"]),
+        ("+trainer.max_step=5", ["trainer", "max_step", "did you mean `trainer.max_steps`"]),
+        ("+sparse_backend=triton", ["unknown top-level key `sparse_backend`", "sparse"]),
+        ("sparse.backend=nope", ["sparse.backend=nope", "torch", "triton"]),
+    ],
+)
+def test_config_errors_exit_2_before_any_work(override, expected, tmp_path):
+    proc, elapsed = _cli(["+experiment=toy", "debug=fast", override], tmp_path)
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
+    assert "configuration error" in proc.stderr
+    for text in expected:
+        assert text in proc.stderr, (text, proc.stderr[-2000:])
+    assert not (tmp_path / "outputs").exists() or not list((tmp_path / "outputs").rglob("*.ckpt"))
+
+
+def test_missing_data_path_is_a_config_error_naming_the_key(tmp_path):
+    cfg = compose_config(["+experiment=scvae_stage1", f"data.path={tmp_path}/nowhere"], output_dir=tmp_path)
+    with pytest.raises(ConfigError, match=r"data.path=.*nowhere: no such directory.*trellis2.data.prepare"):
+        build(cfg)
+    (tmp_path / "empty").mkdir()
+    cfg = compose_config(["+experiment=scvae_stage1", f"data.path={tmp_path}/empty"], output_dir=tmp_path)
+    with pytest.raises(ConfigError, match="not a prepared dataset"):
+        build(cfg)
+
+
+def test_missing_lpips_weights_name_the_config_key(tmp_path, monkeypatch):
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch_home"))
+    monkeypatch.delenv("TRELLIS2_LPIPS_VGG", raising=False)
+    cfg = compose_config(["+experiment=scvae_stage2", "debug=fast", "system.render.lpips_pretrained=true"],
+                         output_dir=tmp_path)
+    with pytest.raises(ConfigError, match=r"system.render.lpips_pretrained=false.*") as info:
+        build(cfg)
+    assert "vgg16" in str(info.value) and "system.render.lpips_path" in str(info.value)
+
+
+def test_sparse_backend_is_recorded_and_reaches_the_layers(tmp_path, monkeypatch):
+    from trellis2.sparse.nn import SubMConv3d
+    from trellis2.train import resolve_backends
+
+    monkeypatch.delenv("TRELLIS2_SPARSE_BACKEND", raising=False)
+    cfg = compose_config(["+experiment=scvae_stage1", "debug=fast"], output_dir=tmp_path)
+    assert resolve_backends(cfg).sparse.backend == "torch"
+    monkeypatch.setenv("TRELLIS2_SPARSE_BACKEND", "triton")  # the environment is the fallback only
+    assert resolve_backends(cfg).sparse.backend == "triton"
+    cfg = compose_config(["+experiment=scvae_stage1", "debug=fast", "sparse.backend=torch",
+                          "+sparse.per_model.decoder=triton"], output_dir=tmp_path)
+    parts = build(cfg)
+    system = parts["system"]
+    assert {m.backend for m in system.encoder.modules() if isinstance(m, SubMConv3d)} == {"torch"}
+    assert {m.backend for m in system.decoder.modules() if isinstance(m, SubMConv3d)} == {"triton"}
+    with pytest.raises(ConfigError, match="sparse.per_model.nope: this run has no model"):
+        build(compose_config(["+experiment=scvae_stage1", "debug=fast", "+sparse.per_model.nope=torch"], output_dir=tmp_path))
 
 
 @pytest.mark.parametrize(
@@ -97,11 +179,9 @@ def test_ckpt_path_must_exist(tmp_path):
 
 
 def test_composition_errors_name_the_options(tmp_path, capsys):
-    from hydra.errors import MissingConfigException
-
     assert run(compose_config([], output_dir=tmp_path)) == 2  # no experiment: data/model/system unset
     assert "+experiment=NAME" in capsys.readouterr().err
-    with pytest.raises(MissingConfigException, match="toy"):
+    with pytest.raises(ConfigError, match="toy"):
         compose_config(["+experiment=no_such_experiment"])  # Hydra lists the available experiments
 
 
@@ -117,8 +197,8 @@ def test_resolved_config_is_saved_next_to_the_checkpoints(tmp_path):
 def test_overfit_preset_repeats_one_batch_and_fits_it(tmp_path):
     import csv
 
-    cfg = compose_config(["+experiment=toy", "debug=overfit", "debug.trainer.max_steps=20",
-                          "debug.trainer.log_every_n_steps=1", "trainer.enable_progress_bar=false"], output_dir=tmp_path)
+    cfg = compose_config(["+experiment=toy", "debug=overfit", "trainer.max_steps=20",
+                          "trainer.log_every_n_steps=1", "trainer.enable_progress_bar=false"], output_dir=tmp_path)
     assert train(cfg)["global_step"] == 20
     rows = list(csv.DictReader(open(tmp_path / "csv" / "version_0" / "metrics.csv")))
     losses = [float(r["train/loss"]) for r in rows if r.get("train/loss")]
@@ -126,7 +206,7 @@ def test_overfit_preset_repeats_one_batch_and_fits_it(tmp_path):
 
 
 def test_profile_preset_writes_a_report(tmp_path):
-    cfg = compose_config(["+experiment=toy", "debug=profile", "debug.trainer.max_steps=5",
+    cfg = compose_config(["+experiment=toy", "debug=profile", "trainer.max_steps=5",
                           "trainer.enable_progress_bar=false"], output_dir=tmp_path)
     train(cfg)
     assert "run_training_batch" in (tmp_path / "fit-profile.txt").read_text()

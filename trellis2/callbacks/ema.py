@@ -1,5 +1,9 @@
 """Exponential moving average of the trainable parameters (official rate 0.9999).
 
+With ``warmup: true`` (the default) update ``n`` (counted from 0) uses the effective decay
+``min(decay, (1 + n) / (10 + n))``, so the average follows the weights closely early on and is
+meaningful after a short run; ``warmup: false`` uses ``decay`` from the first update (the official code).
+
 The shadow copy is kept in fp32 on the parameters' device, updated after every optimizer step that
 was not skipped (``pl_module.last_step_skipped``, set by ``skip_non_finite``), and saved in the
 checkpoint as ``checkpoint["ema_state_dict"]`` keyed like the system's ``state_dict`` — the format
@@ -33,10 +37,11 @@ def _ema_named_parameters(pl_module: pl.LightningModule) -> dict[str, torch.nn.P
 
 @CALLBACKS.register("ema")
 class EMA(Callback):
-    def __init__(self, decay: float = 0.9999, evaluate_with_ema: bool = False):
+    def __init__(self, decay: float = 0.9999, evaluate_with_ema: bool = False, warmup: bool = True):
         if not 0.0 <= decay < 1.0:
             raise ValueError(f"ema: decay must be in [0, 1), got {decay}")
         self.decay = float(decay)
+        self.warmup = bool(warmup)
         self.evaluate_with_ema = evaluate_with_ema
         self.num_updates = 0
         self._names: list[str] = []
@@ -48,7 +53,7 @@ class EMA(Callback):
 
     # --- state -----------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
-        return {"decay": self.decay, "num_updates": self.num_updates, "last_step": self._last_step}
+        return {"decay": self.decay, "warmup": self.warmup, "num_updates": self.num_updates, "last_step": self._last_step}
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         self.num_updates = int(state_dict.get("num_updates", 0))
@@ -92,11 +97,19 @@ class EMA(Callback):
             return
         self.update()
 
+    def effective_decay(self, num_updates: Optional[int] = None) -> float:
+        """The decay of update ``num_updates`` (default: the next one)."""
+        n = self.num_updates if num_updates is None else int(num_updates)
+        return min(self.decay, (1.0 + n) / (10.0 + n)) if self.warmup else self.decay
+
     @torch.no_grad()
     def update(self) -> None:
         current = [p.detach() if p.dtype == torch.float32 else p.detach().float() for p in self._params]
-        torch._foreach_lerp_(self._shadow, current, 1.0 - self.decay)
+        torch._foreach_lerp_(self._shadow, current, 1.0 - self.effective_decay())
         self.num_updates += 1
+
+    def summary(self) -> dict[str, Any]:
+        return {"ema_updates": self.num_updates, "ema_decay": self.decay}
 
     # --- evaluation with EMA weights ---------------------------------------------------------------
     @torch.no_grad()

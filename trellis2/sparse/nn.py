@@ -23,11 +23,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..registry import SPARSE_CONV_BACKENDS
 from .backends.base import get_backend
 from .spatial import channel_to_space, space_to_channel
 from .tensor import SparseTensor
 
 __all__ = [
+    "set_conv_backend",
     "submanifold_conv3d",
     "SubMConv3d",
     "Linear",
@@ -57,6 +59,17 @@ def submanifold_conv3d(
     nmap = x.structure.neighbor_map(weight.shape[1], dilation)
     out = get_backend(backend).submanifold_conv3d(x.feats, weight, bias, nmap)
     return x.replace(out)
+
+
+def set_conv_backend(module: nn.Module, backend: Optional[str]) -> int:
+    """Give every :class:`SubMConv3d` inside ``module`` the backend ``backend`` (a registry name, checked
+    here; ``None``: the process default at call time). Returns the number of layers set."""
+    if backend is not None:
+        SPARSE_CONV_BACKENDS.get(backend)  # fail fast with the list of known names
+    layers = [m for m in module.modules() if isinstance(m, SubMConv3d)]
+    for layer in layers:
+        layer.backend = backend
+    return len(layers)
 
 
 class SubMConv3d(nn.Module):

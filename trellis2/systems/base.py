@@ -8,10 +8,12 @@ Contract between the spine (``trellis2.train``) and a system:
   builds its modules with :meth:`build_model` (``{"name": <MODELS name>, **kwargs}``); a system with
   several models (an encoder and a decoder) receives ``model: {encoder: {...}, decoder: {...}}``.
   All constructor arguments are saved as hyper-parameters in every checkpoint.
-* **Optimiser.** ``optimizer: {name: <torch.optim class>, **kwargs}`` (default AdamW, lr 1e-4, no
+* **Optimiser.** ``optimizer: {name: <OPTIMIZERS name>, **kwargs}`` (default AdamW, lr 1e-4, no
   weight decay: the official setup) over :meth:`optimizer_parameters`; ``scheduler`` is ``null``
-  (official: none) or ``{name: warmup_constant | warmup_cosine, warmup_steps, [total_steps,
-  min_lr_ratio]}``, stepped per optimizer step.
+  (official: none) or ``{name: <LR_SCHEDULERS name>, **kwargs}`` (built-in: ``warmup_constant``,
+  ``warmup_cosine``; :mod:`trellis2.systems.optim`), stepped per optimizer step.
+* **Kernels.** The spine calls :meth:`set_sparse_backend` with the run's ``sparse.backend`` (and
+  ``sparse.per_model``) after construction; the choice is stored on each convolution layer.
 * **EMA / clipping / non-finite steps** are callbacks (``trellis2.callbacks``). The system chooses what
   the EMA averages (:meth:`ema_parameters`); ``last_step_skipped`` is set by ``skip_non_finite``.
 * **Exports.** :meth:`exportable_modules` names the modules that ``tools/export_weights.py`` writes
@@ -30,7 +32,6 @@ Contract between the spine (``trellis2.train``) and a system:
 from __future__ import annotations
 
 import inspect
-import math
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Optional, Union
 
@@ -39,10 +40,14 @@ import torch
 from torch import nn
 
 from trellis2.registry import MODELS
+from trellis2.sparse.nn import set_conv_backend
+from trellis2.systems.optim import build_optimizer, build_scheduler
 from trellis2.utils.weights import (
     CHECKPOINT_META_KEY,
     EMA_STATE_KEY,
     LoadReport,
+    ema_info,
+    few_ema_updates_warning,
     load_state_dict_tolerant,
     module_state_from_checkpoint,
     read_state_dict,
@@ -52,61 +57,6 @@ from trellis2.utils.weights import (
 __all__ = ["TrainingSystem", "build_optimizer", "build_scheduler"]
 
 InitSource = Union[str, Path, Mapping[str, Union[str, Path]]]
-
-_DEFAULT_OPTIMIZER = {"name": "AdamW", "lr": 1e-4, "weight_decay": 0.0}
-
-
-def _optimizer_classes() -> dict[str, type]:
-    return {
-        name: obj
-        for name, obj in vars(torch.optim).items()
-        if inspect.isclass(obj) and issubclass(obj, torch.optim.Optimizer) and obj is not torch.optim.Optimizer
-    }
-
-
-def build_optimizer(params: Iterable, spec: Optional[Mapping[str, Any]]) -> torch.optim.Optimizer:
-    spec = dict(_DEFAULT_OPTIMIZER if spec is None else spec)
-    name = spec.pop("name", None)
-    classes = _optimizer_classes()
-    if name not in classes:
-        raise ValueError(f"optimizer: unknown name {name!r}; known torch.optim names: {', '.join(sorted(classes))}")
-    if "betas" in spec:
-        spec["betas"] = tuple(spec["betas"])
-    return classes[name](params, **spec)
-
-
-def build_scheduler(optimizer: torch.optim.Optimizer, spec: Optional[Mapping[str, Any]]):
-    """A per-step ``LambdaLR`` or ``None``. Names: ``warmup_constant``, ``warmup_cosine``."""
-    if spec is None:
-        return None
-    spec = dict(spec)
-    name = spec.pop("name", None)
-    warmup = int(spec.pop("warmup_steps", 0))
-    if name == "warmup_constant":
-        if spec:
-            raise ValueError(f"scheduler warmup_constant: unexpected keys {sorted(spec)}")
-
-        def factor(step: int) -> float:
-            return min(1.0, (step + 1) / warmup) if warmup > 0 else 1.0
-
-    elif name == "warmup_cosine":
-        total = int(spec.pop("total_steps"))
-        floor = float(spec.pop("min_lr_ratio", 0.0))
-        if spec:
-            raise ValueError(f"scheduler warmup_cosine: unexpected keys {sorted(spec)}")
-        if total <= warmup:
-            raise ValueError(f"scheduler warmup_cosine: total_steps ({total}) must exceed warmup_steps ({warmup})")
-
-        def factor(step: int) -> float:
-            if step < warmup:
-                return (step + 1) / warmup
-            progress = min(1.0, (step - warmup) / (total - warmup))
-            return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
-
-    else:
-        raise ValueError(f"scheduler: unknown name {name!r}; known: warmup_constant, warmup_cosine (or null)")
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
-
 
 class TrainingSystem(pl.LightningModule):
     def __init__(
@@ -171,6 +121,16 @@ class TrainingSystem(pl.LightningModule):
             return optimizer
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
 
+    def set_sparse_backend(self, default: Optional[str], per_module: Optional[Mapping[str, str]] = None) -> dict[str, int]:
+        """Use the sparse-convolution backend ``default`` (a registry name) in every exported module,
+        ``per_module[name]`` in the module exported as ``name``. Returns the layers set per module."""
+        per_module = dict(per_module or {})
+        exports = self.exportable_modules()
+        unknown = [name for name in per_module if name not in exports]
+        if unknown:
+            raise KeyError(f"sparse backend for {unknown}, but {type(self).__name__} exports {sorted(exports)}")
+        return {name: set_conv_backend(module, per_module.get(name, default)) for name, (module, _) in exports.items()}
+
     def step_generator(self, device: Optional[torch.device] = None) -> torch.Generator:
         """A generator seeded by ``(seed, global_step, global_rank)``: resume-exact randomness."""
         device = device or self.device
@@ -221,7 +181,9 @@ class TrainingSystem(pl.LightningModule):
         ema = checkpoint.get(EMA_STATE_KEY) if use_ema else None
         if ema:
             state.update({k: v.to(state[k].dtype) if k in state else v for k, v in ema.items()})
-        return load_state_dict_tolerant(self, self.convert_init_state_dict(None, state))
+        report = load_state_dict_tolerant(self, self.convert_init_state_dict(None, state))
+        _note_weights(report, "system", checkpoint, "ema" if ema else "raw")
+        return report
 
     def _load_modules(self, sources: dict[str, Union[str, Path]], use_ema: bool) -> LoadReport:
         exports = self.exportable_modules()
@@ -232,12 +194,25 @@ class TrainingSystem(pl.LightningModule):
         for name, file in sources.items():
             module = exports[name][0]
             checkpoint, state = _read_init_file(Path(file))
+            which = "file"
             if checkpoint is not None:
                 saved = (checkpoint.get(CHECKPOINT_META_KEY) or {}).get("exports", {}).get(name, {})
-                state, _ = module_state_from_checkpoint(checkpoint, saved.get("prefix", f"{name}."), use_ema=use_ema)
+                state, which = module_state_from_checkpoint(checkpoint, saved.get("prefix", f"{name}."), use_ema=use_ema)
             assert state is not None
-            report.merge(load_state_dict_tolerant(module, self.convert_init_state_dict(name, state)), prefix=f"{name}.")
+            part = load_state_dict_tolerant(module, self.convert_init_state_dict(name, state))
+            _note_weights(part, name, checkpoint, which)
+            report.merge(part, prefix=f"{name}.")
         return report
+
+
+def _note_weights(report: LoadReport, source: str, checkpoint: Optional[Mapping[str, Any]], which: str) -> None:
+    """Record which weights ``source`` gave (``ema`` / ``raw`` / ``file``) and warn about a young EMA."""
+    report.weights[source] = which
+    if which == "ema" and checkpoint is not None:
+        report.ema_updates, report.ema_decay = ema_info(checkpoint)
+        warning = few_ema_updates_warning(report.ema_updates, report.ema_decay)
+        if warning and warning not in report.warnings:
+            report.warnings.append(warning)
 
 
 def _read_init_file(path: Path) -> tuple[Optional[dict[str, Any]], Optional[dict[str, torch.Tensor]]]:

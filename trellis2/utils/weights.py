@@ -20,6 +20,8 @@ from typing import Any, Mapping, Optional
 import torch
 
 __all__ = [
+    "ema_info",
+    "few_ema_updates_warning",
     "EXPORT_FORMAT",
     "CHECKPOINT_META_KEY",
     "EMA_STATE_KEY",
@@ -85,8 +87,17 @@ class LoadReport:
     missing: list[str] = field(default_factory=list)
     unexpected: list[str] = field(default_factory=list)
     mismatched: list[tuple[str, list[int], list[int]]] = field(default_factory=list)
+    # which weights were read: {source (export name or "system"): "ema" | "raw" | "file"}
+    weights: dict[str, str] = field(default_factory=dict)
+    ema_updates: Optional[int] = None  # optimizer steps the loaded EMA had averaged (None: unknown / not EMA)
+    ema_decay: Optional[float] = None
+    warnings: list[str] = field(default_factory=list)
 
     def merge(self, other: "LoadReport", prefix: str = "") -> None:
+        self.weights.update(other.weights)
+        self.warnings += other.warnings
+        if other.ema_updates is not None:
+            self.ema_updates, self.ema_decay = other.ema_updates, other.ema_decay
         self.loaded += [prefix + k for k in other.loaded]
         self.missing += [prefix + k for k in other.missing]
         self.unexpected += [prefix + k for k in other.unexpected]
@@ -98,6 +109,10 @@ class LoadReport:
 
     def to_dict(self) -> dict[str, Any]:
         return {
+            "weights": dict(self.weights),
+            "ema_updates": self.ema_updates,
+            "ema_decay": self.ema_decay,
+            "warnings": list(self.warnings),
             "loaded": len(self.loaded),
             "missing": self.missing,
             "unexpected": self.unexpected,
@@ -111,11 +126,36 @@ class LoadReport:
             shown = rows[:limit] + ([f"... and {len(rows) - limit} more"] if len(rows) > limit else [])
             return [f"  {title} ({len(rows)}):"] + [f"    {r}" for r in shown]
 
-        lines = [f"loaded {len(self.loaded)} tensors"]
+        which = ", ".join(f"{k}: {v}" for k, v in sorted(self.weights.items())) or "?"
+        lines = [f"loaded {len(self.loaded)} tensors ({which} weights)"]
+        lines += [f"  warning: {w}" for w in self.warnings]
         lines += listing("mismatched shape, kept the current init", [f"{k}: {s} -> {t}" for k, s, t in self.mismatched])
         lines += listing("unexpected (not in the target, dropped)", self.unexpected)
         lines += listing("missing (not in the source, kept the current init)", self.missing)
         return "\n".join(lines)
+
+
+def ema_info(checkpoint: Mapping[str, Any]) -> tuple[Optional[int], Optional[float]]:
+    """``(updates, decay)`` of the EMA callback state stored in a Lightning checkpoint (``None`` if absent)."""
+    for key, state in (checkpoint.get("callbacks") or {}).items():
+        if str(key).startswith("EMA") and isinstance(state, Mapping) and "num_updates" in state:
+            decay = state.get("decay")
+            return int(state["num_updates"]), (float(decay) if decay is not None else None)
+    return None, None
+
+
+def few_ema_updates_warning(updates: Optional[int], decay: Optional[float]) -> Optional[str]:
+    """A warning when an EMA has averaged fewer steps than its time constant ``1 / (1 − decay)``."""
+    if updates is None or decay is None or decay <= 0:
+        return None
+    horizon = 1.0 / (1.0 - decay)
+    if updates >= horizon:
+        return None
+    return (
+        f"the EMA weights have averaged only {updates} optimizer steps at decay {decay} (time constant "
+        f"{horizon:.0f} steps), so they are still close to that run's early weights; set init_from_ema=false "
+        "to load the trained (raw) weights instead"
+    )
 
 
 def load_state_dict_tolerant(module: torch.nn.Module, state: Mapping[str, torch.Tensor]) -> LoadReport:

@@ -1,0 +1,6 @@
+# SC-VAE encoder, preset `tiny`: stages fine → coarse (the official convention).
+in_channels: 6                 # dual vertex − 0.5 (3), flags − 0.5 (3); PBR: 6 material channels
+model_channels: [8, 16, 32, 64, 128]
+num_blocks: [0, 1, 1, 1, 1]
+latent_channels: 8
+mlp_ratio: 4.0
