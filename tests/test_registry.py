@@ -81,3 +81,27 @@ def test_get_registry_lists_kinds():
     assert reg.get_registry("sparse_conv_backend") is reg.SPARSE_CONV_BACKENDS
     with pytest.raises(reg.UnknownPluginError, match="known kinds"):
         reg.get_registry("no_such_kind")
+
+
+def _module_file(tmp_path, monkeypatch, name: str, body: str) -> str:
+    (tmp_path / f"{name}.py").write_text(body)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.delitem(sys.modules, name, raising=False)
+    return name
+
+
+def test_a_broken_builtin_module_shows_its_import_error(tmp_path, monkeypatch):
+    module = _module_file(tmp_path, monkeypatch, "t2_broken_builtin", "import trellis2.no_such_module_here\n")
+    r = reg.Registry("test_kind_broken_builtin", (module,))
+    with pytest.raises(ModuleNotFoundError, match="trellis2.no_such_module_here"):
+        r.get("anything")
+
+
+def test_a_missing_optional_dependency_is_named_in_the_unknown_name_message(tmp_path, monkeypatch):
+    module = _module_file(tmp_path, monkeypatch, "t2_optional_builtin", "import t2_optional_package_xyz\n")
+    r = reg.Registry("test_kind_optional_builtin", (module,))
+    r.add("present", 1)
+    with pytest.raises(reg.UnknownPluginError) as err:
+        r.get("absent")
+    assert "present" in str(err.value) and "t2_optional_package_xyz" in str(err.value)
+    assert "pip install t2_optional_package_xyz" in str(err.value)

@@ -60,6 +60,7 @@ class Registry(Generic[T]):
         self.kind = kind
         self._builtin_modules = builtin_modules
         self._builtins_loaded = False
+        self._unavailable: dict[str, str] = {}  # built-in module -> the optional dependency it lacks
         self._items: dict[str, T] = {}
         _REGISTRIES[kind] = self
 
@@ -90,8 +91,16 @@ class Registry(Generic[T]):
             for module in self._builtin_modules:
                 try:
                     importlib.import_module(module)
-                except ImportError as exc:  # an optional dependency of one plugin must not hide the others
-                    log.debug("%s: built-in module %s not importable: %s", self.kind, module, exc)
+                except ModuleNotFoundError as exc:
+                    missing = exc.name or ""
+                    if missing == module or module.startswith(missing + "."):
+                        continue  # this built-in module is not part of this installation
+                    if missing.split(".")[0] == "trellis2":
+                        raise  # our own code is broken: show the real error, not "unknown name"
+                    # an optional third-party dependency of one plugin must not hide the others
+                    self._unavailable[module] = missing
+                    log.info("%s: built-in module %s needs the optional package %r (not installed)",
+                             self.kind, module, missing)
         load_entry_point_plugins()
 
     def get(self, name: str) -> T:
@@ -102,8 +111,12 @@ class Registry(Generic[T]):
             return self._items[name]
         except KeyError:
             known = ", ".join(sorted(self._items)) or "(none)"
+            missing = "".join(
+                f"; {module} was not loaded: it needs the optional package {package!r} (pip install {package.split('.')[0]})"
+                for module, package in sorted(self._unavailable.items())
+            )
             raise UnknownPluginError(
-                f"unknown {self.kind} {name!r}; known {self.kind} names: {known}"
+                f"unknown {self.kind} {name!r}; known {self.kind} names: {known}{missing}"
             ) from None
 
     def names(self) -> list[str]:

@@ -15,6 +15,7 @@ lists the known names); ``128 + signal`` when preempted by SIGTERM/SIGUSR1 after
 
 from __future__ import annotations
 
+import csv
 import difflib
 import hashlib
 import inspect
@@ -435,7 +436,7 @@ def _validate(cfg: DictConfig) -> None:
 
 
 def _build_callbacks(cfg: DictConfig) -> list:
-    from lightning.pytorch.callbacks import Callback, LearningRateMonitor
+    from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ProgressBar
 
     has_logger = any(spec is not None for spec in (_plain(cfg.get("logger")) or {}).values())
     callbacks = []
@@ -453,8 +454,31 @@ def _build_callbacks(cfg: DictConfig) -> list:
             callback = cls(**kwargs)
         if not isinstance(callback, Callback):
             raise ConfigError(f"callbacks.{key}: built a {type(callback).__name__}, not a Lightning Callback")
+        if isinstance(callback, ProgressBar) and not cfg.trainer.get("enable_progress_bar", True):
+            continue  # Lightning refuses a progress bar callback with enable_progress_bar=false
         callbacks.append(callback)
     return callbacks
+
+
+def continue_csv_logs(loggers: Sequence[Any]) -> None:
+    """On resume, keep the rows of each CSV logger's ``metrics.csv`` (Lightning's writer clears an
+    existing file when it starts): they are read, the writer is started, and they are written back
+    first, so the resumed run's rows follow them in the same file."""
+    from lightning.pytorch.loggers import CSVLogger
+
+    if not env_is_rank_zero():
+        return
+    for logger in loggers:
+        if not isinstance(logger, CSVLogger):
+            continue
+        path = Path(logger.log_dir) / "metrics.csv"
+        if not path.is_file():
+            continue
+        with open(path, newline="") as f:
+            rows = [{k: v for k, v in row.items() if v not in ("", None)} for row in csv.DictReader(f)]
+        writer = logger.experiment  # starting the writer removes the old file
+        writer.metrics = rows + list(writer.metrics)
+        writer.save()
 
 
 def _build_loggers(cfg: DictConfig) -> list:
@@ -685,6 +709,7 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         log.info("resuming from %s: init_from ignored", resume_from)
     if resume_from:
         log.info("resuming from %s", resume_from)
+        continue_csv_logs(parts["loggers"])
 
     status, preempted = "finished", None
     try:

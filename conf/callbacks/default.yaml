@@ -35,6 +35,8 @@ preemption:
 replica_check:
   name: replica_check
   atol: 0.0
+progress_bar:            # dropped when trainer.enable_progress_bar is false
+  name: step_progress_bar
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: step

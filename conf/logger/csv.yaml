@@ -2,5 +2,5 @@ csv:
   _target_: lightning.pytorch.loggers.CSVLogger
   save_dir: ${paths.output_dir}
   name: csv
-  version: null          # <output dir>/csv/version_<k>/metrics.csv: one per launch, so a resumed run
-                         # adds version_1 instead of truncating (CSVLogger clears an existing file)
+  version: 0             # <output dir>/csv/version_0/metrics.csv; a resumed run continues this file
+                         # (trellis2.train keeps its rows: Lightning's CSVLogger would clear it)

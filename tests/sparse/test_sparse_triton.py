@@ -1,4 +1,4 @@
-"""Triton backend under TRITON_INTERPRET=1: forward/backward agree with the torch backend and conv3d.
+"""Triton backend (Triton's interpreter on a CPU): forward/backward agree with the torch backend and conv3d.
 
 The interpreter is slow (about a second per kernel call at N ≈ 500), so cases stay small.
 """
@@ -14,12 +14,6 @@ from sparse_helpers import dense_conv_reference, random_coords  # noqa: E402
 from trellis2.sparse import SparseTensor, SubMConv3d, build_neighbor_map  # noqa: E402
 from trellis2.sparse.backends.torch_backend import TorchBackend, neighbor_masks  # noqa: E402
 from trellis2.sparse.backends.triton_backend import TritonBackend, build_triton_plan  # noqa: E402
-
-
-@pytest.fixture(autouse=True)
-def interpreter(monkeypatch):
-    if not torch.cuda.is_available():
-        monkeypatch.setenv("TRITON_INTERPRET", "1")
 
 
 def device():
@@ -110,15 +104,20 @@ def _or(t: torch.Tensor) -> int:
     return u
 
 
-def test_cpu_without_interpreter_raises(monkeypatch):
+def test_cpu_runs_the_interpreter_unless_compiled_kernels_are_forced(monkeypatch):
+    import os
+
     if torch.cuda.is_available():
         pytest.skip("CPU-only behaviour")
-    monkeypatch.setenv("TRITON_INTERPRET", "0")
+    monkeypatch.delenv("TRITON_INTERPRET", raising=False)  # the choice does not come from the environment
     c = random_coords((10,), (3, 3, 3), seed=12)
-    with pytest.raises(RuntimeError, match="TRITON_INTERPRET"):
-        TritonBackend().submanifold_conv3d(torch.randn(10, 4), torch.randn(4, 3, 3, 3, 4), None, build_neighbor_map(c))
+    x, w = torch.randn(10, 4), torch.randn(4, 3, 3, 3, 4)
+    out = TritonBackend().submanifold_conv3d(x, w, None, build_neighbor_map(c))
+    torch.testing.assert_close(out, TorchBackend().submanifold_conv3d(x, w, None, build_neighbor_map(c)))
+    assert "TRITON_INTERPRET" not in os.environ
+    with pytest.raises(RuntimeError, match="interpret=True"):
+        TritonBackend(interpret=False).submanifold_conv3d(x, w, None, build_neighbor_map(c))
     with pytest.raises(TypeError, match="float64"):
-        monkeypatch.setenv("TRITON_INTERPRET", "1")
         TritonBackend().submanifold_conv3d(
             torch.randn(10, 4, dtype=torch.float64), torch.randn(4, 3, 3, 3, 4, dtype=torch.float64), None, build_neighbor_map(c)
         )

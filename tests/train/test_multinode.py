@@ -42,8 +42,13 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+class RetriedAfterHang(UserWarning):
+    """The two-node test passed only on its retry: shown in the warnings summary of the test report."""
+
+
 @pytest.mark.slow
-def test_two_nodes_on_loopback_train_identical_replicas_into_one_directory(tmp_path):
+@pytest.mark.timeout(400)  # two attempts of at most 120 s each, plus start-up
+def test_two_nodes_on_loopback_train_identical_replicas_into_one_directory(tmp_path, record_property):
     torchrun = shutil.which("torchrun") or str(Path(sys.executable).with_name("torchrun"))
     log_dir = tmp_path / "outputs"
     args = [
@@ -84,8 +89,10 @@ def test_two_nodes_on_loopback_train_identical_replicas_into_one_directory(tmp_p
             stuck.append("\n----\n".join(node.communicate()[0][-3000:] for node in nodes))
     else:
         pytest.fail("torchrun nodes did not finish in 120 s, twice:\n" + "\n====\n".join(stuck))
-    if stuck:
-        warnings.warn("first two-node attempt did not finish in 120 s:\n" + stuck[0])
+    if stuck:  # passed on the retry: say so in the test report, not only in the log
+        record_property("retried_after_hang", True)
+        warnings.warn(RetriedAfterHang("first two-node attempt hung (killed after 120 s) and was retried; "
+                                       "its output:\n" + stuck[0]))
     for node, out in zip(nodes, outputs):
         assert node.returncode == 0, out[-4000:]
 

@@ -52,6 +52,7 @@ def _clipper_state(ckpt: dict) -> dict:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1200)
 def test_sigterm_then_resume_matches_an_uninterrupted_run(tmp_path):
     interrupted, reference = tmp_path / "interrupted", tmp_path / "reference"
     marker = tmp_path / "reached"
@@ -102,7 +103,108 @@ def test_sigterm_then_resume_matches_an_uninterrupted_run(tmp_path):
     got_clip, want_clip = _clipper_state(got), _clipper_state(want)
     assert torch.equal(got_clip["norms"], want_clip["norms"]) and got_clip["threshold"] == want_clip["threshold"]
     assert want_clip["threshold"] < 1.0  # the adaptive threshold was in play
-    assert len(list((interrupted / "csv").glob("version_*"))) == 2  # one log per launch
+    assert [p.name for p in (interrupted / "csv").glob("version_*")] == ["version_0"]  # one log, continued
     got_losses, want_losses = _losses(interrupted), _losses(reference)
     assert sorted(got_losses) == sorted(want_losses) and len(want_losses) == 2 * N
     assert got_losses == want_losses
+
+
+def _sigterm_at(args: list[str], run_dir: Path, step: int, tmp_path: Path) -> str:
+    """Start a run, SIGTERM it once it reached ``step``; returns its output (exit status 143 asserted)."""
+    marker = tmp_path / f"reached-{run_dir.name}"
+    wait = f"+callbacks.wait={{name:test_wait_for_signal,step:{step},marker:{marker}}}"
+    proc = start_with_hooks([*args, wait, f"hydra.run.dir={run_dir}"], cwd=tmp_path)
+    deadline = time.monotonic() + 600
+    while not marker.exists():
+        assert proc.poll() is None, proc.communicate()[0][-3000:]
+        assert time.monotonic() < deadline, "the run never reached the pause step"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    out = proc.communicate(timeout=600)[0]
+    assert proc.returncode == 143, out[-3000:]
+    return out
+
+
+def _assert_same_final_state(got_dir: Path, want_dir: Path) -> None:
+    got = torch.load(got_dir / "checkpoints" / "last.ckpt", weights_only=True)
+    want = torch.load(want_dir / "checkpoints" / "last.ckpt", weights_only=True)
+    assert got["global_step"] == want["global_step"]
+    diffs = {k: (got["state_dict"][k].float() - v.float()).abs().max().item() for k, v in want["state_dict"].items()}
+    assert max(diffs.values()) == 0.0, sorted(diffs.items(), key=lambda kv: -kv[1])[:5]
+    for key, value in want["ema_state_dict"].items():
+        assert torch.equal(got["ema_state_dict"][key], value), key
+    got_opt, want_opt = got["optimizer_states"][0]["state"], want["optimizer_states"][0]["state"]
+    for index, state in want_opt.items():
+        for name, value in state.items():
+            assert torch.equal(got_opt[index][name], value), (index, name)
+
+
+# Experiments with a shard data loader: several batches per epoch (one asset per batch), so the SIGTERM
+# lands mid-epoch and the resumed run must continue the epoch where it stopped, not restart it.
+SHARD_RUNS = {
+    "quickstart": ["+experiment=quickstart", "debug=fast", "data.max_batch_size=1"],
+    "scvae_stage1": ["+experiment=scvae_stage1", "debug=fast", "data.max_batch_size=1", "trainer/precision=fp32"],
+}
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)  # three runs, one after the other
+@pytest.mark.parametrize("experiment", sorted(SHARD_RUNS))
+def test_resume_is_exact_for_shard_experiments(experiment, tmp_path):
+    args = [*SHARD_RUNS[experiment], "trainer.max_steps=5", "callbacks.ema.decay=0.9"]
+    interrupted, reference = tmp_path / "interrupted", tmp_path / "reference"
+    ref_proc = start_with_hooks([*args, f"hydra.run.dir={reference}"], cwd=tmp_path)
+    assert ref_proc.wait(timeout=600) == 0, ref_proc.communicate()[0][-3000:]
+    _sigterm_at(args, interrupted, 2, tmp_path)  # stops at step 3 of 2-batch epochs: the middle of epoch 1
+    assert json.loads((interrupted / "summary.json").read_text())["global_step"] == 3
+    rerun = start_with_hooks([*args, f"hydra.run.dir={interrupted}"], cwd=tmp_path)
+    out = rerun.communicate(timeout=600)[0]
+    assert rerun.returncode == 0, out[-3000:]
+    summary = json.loads((interrupted / "summary.json").read_text())
+    assert summary["status"] == "finished" and summary["resumed_from"]
+    _assert_same_final_state(interrupted, reference)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1200)
+def test_the_same_command_resumes_a_preempted_run_but_never_a_finished_one(tmp_path):
+    """Default (timestamped) run directories: the rerun finds the preempted run by task name and config
+    hash and continues it; once it finished, the same command starts a new run."""
+    marker = tmp_path / "reached"
+    # the pause is part of the command (so of the config hash): the fresh third run sits in it until timeout
+    wait = f"+callbacks.wait={{name:test_wait_for_signal,step:4,marker:{marker},timeout:15}}"
+    args = ["+experiment=toy", "debug=fast", "trainer.max_steps=12", "task_name=rerun", wait]
+    proc = start_with_hooks(args, cwd=tmp_path)
+    deadline = time.monotonic() + 300
+    while not marker.exists():
+        assert proc.poll() is None, proc.communicate()[0][-3000:]
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    out = proc.communicate(timeout=300)[0]
+    assert proc.returncode == 143, out[-3000:]
+    (run_dir,) = (tmp_path / "outputs" / "rerun" / "runs").iterdir()
+    first = json.loads((run_dir / "summary.json").read_text())
+    assert "to resume run: cd " in out and "python -m trellis2.train" in out
+    command = out.split("to resume run: ")[1].splitlines()[0]
+    assert "trainer.max_steps=12" in command and "hydra.run.dir" not in command  # the same command
+
+    time.sleep(1.1)  # the next launch gets another timestamped directory
+    again = start_with_hooks(args, cwd=tmp_path)
+    out = again.communicate(timeout=300)[0]
+    assert again.returncode == 0, out[-3000:]
+    assert f"resuming the preempted run {run_dir}" in out
+    second = json.loads((run_dir / "summary.json").read_text())
+    assert second["status"] == "finished" and second["global_step"] == 12
+    assert second["resumed_from"] == str(run_dir / "checkpoints" / "last.ckpt")
+    assert second["config_hash"] == first["config_hash"]
+
+    time.sleep(1.1)
+    third = start_with_hooks(args, cwd=tmp_path)
+    out = third.communicate(timeout=300)[0]
+    assert third.returncode == 0, out[-3000:]
+    assert "resuming the preempted run" not in out
+    runs = sorted(p for p in (tmp_path / "outputs" / "rerun" / "runs").iterdir() if (p / "summary.json").exists())
+    assert len(runs) == 2
+    fresh = json.loads((runs[-1] / "summary.json").read_text())
+    assert fresh["resumed_from"] is None and fresh["global_step"] == 12

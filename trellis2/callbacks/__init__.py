@@ -5,6 +5,7 @@
 | ``ema`` | :class:`EMA` | EMA of the trainable weights, saved as ``checkpoint["ema_state_dict"]`` |
 | ``adaptive_grad_clip`` | :class:`AdaptiveGradClip` | clip at min(max_norm, p95 of the last 1000 norms) |
 | ``skip_non_finite`` | :class:`SkipNonFinite` | skip steps with NaN/Inf gradients; fp16 loss-scale guard |
+| ``step_progress_bar`` | :class:`StepProgressBar` | progress over ``global_step / max_steps`` for step-based runs |
 | ``throughput`` | :class:`Throughput` | samples/voxels/tokens per second, memory |
 | ``preemption_checkpoint`` | :class:`PreemptionCheckpoint` | checkpoint + stop on SIGTERM/SIGUSR1 |
 | ``replica_check`` | :class:`ReplicaCheck` | parameters identical across DDP ranks |
@@ -17,6 +18,7 @@ from trellis2.callbacks.grad_clip import AdaptiveGradClip
 from trellis2.callbacks.metrics import ReconstructionMetrics
 from trellis2.callbacks.non_finite import NonFiniteTrainingError, SkipNonFinite
 from trellis2.callbacks.preemption import PreemptionCheckpoint, TrainingPreempted
+from trellis2.callbacks.progress import StepProgressBar
 from trellis2.callbacks.reconstruction import Reconstruction
 from trellis2.callbacks.replica_check import ReplicaCheck, ReplicaDivergenceError
 from trellis2.callbacks.throughput import Throughput
@@ -28,6 +30,7 @@ __all__ = [
     "NonFiniteTrainingError",
     "Throughput",
     "PreemptionCheckpoint",
+    "StepProgressBar",
     "TrainingPreempted",
     "ReplicaCheck",
     "Reconstruction",

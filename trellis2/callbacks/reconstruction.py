@@ -28,7 +28,7 @@ from lightning.pytorch.callbacks import Callback
 
 from trellis2.registry import CALLBACKS
 
-from .image_log import log_image
+from .image_log import caption, log_image
 
 __all__ = ["Reconstruction"]
 
@@ -86,9 +86,9 @@ class Reconstruction(Callback):
         for i, rec in enumerate(recs):
             name = _safe_name(rec.get("key", f"sample{i}"))
             if "faces" in rec:
-                m, image = self._shape(rec, out_dir / f"{name}.glb", getattr(pl_module, "resolution", 1))
+                m, image = self._shape(rec, out_dir / f"{name}.glb", getattr(pl_module, "resolution", 1), name)
             else:
-                m, image = self._material(rec, out_dir / f"{name}.glb", getattr(pl_module, "resolution", 1))
+                m, image = self._material(rec, out_dir / f"{name}.glb", getattr(pl_module, "resolution", 1), name)
             m["key"] = rec.get("key", name)
             metrics.append(m)
             if image is not None:
@@ -101,16 +101,16 @@ class Reconstruction(Callback):
             pl_module.log("val/recon_distance_voxels", float(np.mean(dists)), rank_zero_only=True)
 
     # --- per kind --------------------------------------------------------------------------------
-    def _shape(self, rec, path: Path, resolution: int):
+    def _shape(self, rec, path: Path, resolution: int, label: str):
         import trimesh
 
         v, f = rec["vertices"].detach().float().cpu(), rec["faces"].detach().cpu()
         trimesh.Trimesh(v.numpy(), f.numpy(), process=False).export(path)
         m: dict[str, Any] = {"voxels": int(rec["ovoxel"].coords.shape[0]), "faces": int(f.shape[0])}
-        views = [self._normal_views(v, f)]
+        views = [caption(self._normal_views(v, f), f"{label}: ours")]
         if "gt_vertices" in rec:
             gv, gf = rec["gt_vertices"].float().cpu(), rec["gt_faces"].cpu()
-            views.append(self._normal_views(gv, gf))
+            views.append(caption(self._normal_views(gv, gf), f"{label}: truth"))
             if self.distance_points and f.numel():
                 from trellis2.ovoxel.distance import mesh_distance
 
@@ -121,7 +121,7 @@ class Reconstruction(Callback):
                 m["distance_mean_voxels"] = float("inf")
         return m, np.concatenate(views, 0)
 
-    def _material(self, rec, path: Path, resolution: int):
+    def _material(self, rec, path: Path, resolution: int, label: str):
         import trimesh
 
         from trellis2.render import VoxelAttributes
@@ -134,7 +134,8 @@ class Reconstruction(Callback):
         colors = field.sample(gv)[:, :3].clamp(0, 1)
         rgba = np.concatenate([(colors.numpy() * 255).astype(np.uint8), np.full((len(gv), 1), 255, np.uint8)], 1)
         trimesh.Trimesh(gv.numpy(), gf.numpy(), vertex_colors=rgba, process=False).export(path)
-        return m, self._attr_views(gv, gf, field)
+        # the decoded material painted on the ground-truth surface
+        return m, caption(self._attr_views(gv, gf, field), f"{label}: ours (on the true surface)")
 
     # --- images ----------------------------------------------------------------------------------
     def _cameras(self):

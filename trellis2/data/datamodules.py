@@ -280,7 +280,7 @@ class LatentDecoder:
             raise ValueError("LatentDecoder needs latent and/or ss names")
         self.latent, self.ss, self.cond = latent, ss, cond
         self.image_size, self.random_view = image_size, random_view
-        self._rng = random.Random(seed)
+        self.seed = int(seed)
 
     def __call__(self, raw: Mapping[str, Any]) -> dict:
         out: dict[str, Any] = {"key": raw["__key__"]}
@@ -301,7 +301,9 @@ class LatentDecoder:
             views = fmt.view_fields(raw)
             if not views:
                 raise KeyError("sample has no prompt views")
-            name = self._rng.choice(views) if self.random_view else views[0]
+            # the view depends on (seed, sample, epoch) only, so a resumed run picks the same ones
+            rng = random.Random(f"{self.seed}/{raw['__key__']}/{raw.get('__epoch__', 0)}")
+            name = rng.choice(views) if self.random_view else views[0]
             img = fmt.decode_image(raw[name])
             if img.shape[2] == 3:
                 img = np.concatenate([img, np.full(img.shape[:2] + (1,), 255, np.uint8)], axis=2)

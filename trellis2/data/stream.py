@@ -212,6 +212,8 @@ class ShardStream(IterableDataset):
         self._batches_per_rank_override = batches_per_rank
         self.epoch = 0
         self._local_iters = 0
+        self._start = 0
+        self._current_epoch = 0
         self.set_distributed(rank, world_size)
 
     # -- planning ----------------------------------------------------------------------------------
@@ -253,6 +255,15 @@ class ShardStream(IterableDataset):
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch, self._local_iters = int(epoch), 0
+
+    def set_start(self, batches: int) -> None:
+        """Make the next pass (train mode) skip the first ``batches`` batches of this rank's epoch: the
+        resume position. With ``W`` workers the DataLoader takes batch ``i`` from worker ``i % W`` (each
+        worker's count differs by at most one, the first ones having more), so worker ``w`` skips its
+        share of them — the samples are still read (the packing depends on them) but not collated."""
+        if not 0 <= batches <= self.batches_per_rank:
+            raise ValueError(f"start {batches} outside this rank's {self.batches_per_rank} batches per epoch")
+        self._start = int(batches)
 
     # -- iteration ---------------------------------------------------------------------------------
     def _worker(self) -> tuple[int, int]:
@@ -303,6 +314,7 @@ class ShardStream(IterableDataset):
                                        f"readable sample (skips: {dict(stats.reasons)})")
                 ok_this_pass = 0
                 continue
+            raw["__epoch__"] = self._current_epoch  # a decoder's per-epoch randomness depends on it
             try:
                 sample = self.decode(raw)
             except Exception as exc:  # noqa: BLE001 - any decode failure marks the sample corrupt
@@ -337,9 +349,16 @@ class ShardStream(IterableDataset):
             yield cur
 
     def __iter__(self) -> Iterator[dict]:
+        # the start position is taken now: a DataLoader without workers calls iter() when its own
+        # iterator is made, and the main process's copy must not skip again on the next pass
+        start, self._start = self._start, 0
+        return self._iterate(start)
+
+    def _iterate(self, start: int) -> Iterator[dict]:
         worker, num_workers = self._worker()
         epoch = self.epoch + self._local_iters
         self._local_iters += 1
+        self._current_epoch = epoch
         slot = self.rank * num_workers + worker
         num_slots = self.world_size * num_workers
         stats = SkipStats()
@@ -355,11 +374,13 @@ class ShardStream(IterableDataset):
             weights.append(src.weight)
         if train:
             target = _split_evenly(self.batches_per_rank, num_workers, worker)
+            skip = _split_evenly(start, num_workers, worker)
             cap = self.slot_sample_caps[slot] if slot < len(self.slot_sample_caps) else None
             for i, group in enumerate(self._batches(self._mixed(streams, weights, rng), cap)):
                 if i >= target:
                     break
-                yield self._finish(group, stats, padding=False)
+                if i >= skip:
+                    yield self._finish(group, stats, padding=False)
             return
 
         # eval: each source packed on its own, as planned; then padded up to the largest slot's count
@@ -403,7 +424,12 @@ class EpochLoader(DataLoader):
     workers (fresh dataset copies every epoch) still shuffle differently per epoch and deterministically
     on resume. ``epoch_fn()`` gives the epoch (e.g. the trainer's); without it passes are counted.
     ``finalize(batch)`` runs on each batch in the main process (e.g. to build objects that cannot be
-    pickled across worker processes)."""
+    pickled across worker processes).
+
+    Stateful: ``state_dict()`` is ``{"epoch", "batches"}``, the batches of the current pass consumed so
+    far (counted in the main process, as they leave the iterator; Lightning does not prefetch from a
+    sized loader). Lightning saves it in every checkpoint and hands it back on resume; the next pass of
+    that epoch then continues with the following batch (:meth:`ShardStream.set_start`)."""
 
     def __init__(self, dataset: ShardStream, *args, epoch_fn: Callable[[], int | None] | None = None,
                  finalize: Callable[[Any], Any] | None = None, **kwargs):
@@ -414,26 +440,49 @@ class EpochLoader(DataLoader):
         self._epoch_fn = epoch_fn
         self._finalize = finalize
         self._passes = 0
+        self._epoch = 0
+        self._consumed = 0
+        self._resume: dict[str, int] | None = None
 
     def __iter__(self):
         epoch = self._epoch_fn() if self._epoch_fn is not None else None
-        self.dataset.set_epoch(self._passes if epoch is None else epoch)
+        epoch = self._passes if epoch is None else int(epoch)
+        self.dataset.set_epoch(epoch)
         self._passes += 1
-        it = super().__iter__()
-        return it if self._finalize is None else _FinalizingIterator(it, self._finalize)
+        self._epoch, self._consumed = epoch, 0
+        resume, self._resume = self._resume, None
+        if resume is not None and int(resume["epoch"]) == epoch and isinstance(self.dataset, ShardStream):
+            self._consumed = min(int(resume["batches"]), len(self.dataset))
+            self.dataset.set_start(self._consumed)
+        it = super().__iter__()  # workers (if any) get their copy of the dataset, start included, now
+        return _FinalizingIterator(it, self._finalize, self._count)
+
+    def _count(self) -> None:
+        self._consumed += 1
+
+    def state_dict(self) -> dict[str, int]:
+        return {"epoch": int(self._epoch), "batches": int(self._consumed)}
+
+    def load_state_dict(self, state: dict[str, int]) -> None:
+        if state:
+            self._resume = {"epoch": int(state["epoch"]), "batches": int(state["batches"])}
 
 
 class _FinalizingIterator:
-    """Applies ``finalize`` to each batch of a DataLoader iterator; other attributes pass through."""
+    """Applies ``finalize`` (if any) to each batch of a DataLoader iterator and calls ``on_batch`` as each
+    batch leaves it; other attributes pass through."""
 
-    def __init__(self, inner, finalize):
-        self._inner, self._finalize = inner, finalize
+    def __init__(self, inner, finalize, on_batch=None):
+        self._inner, self._finalize, self._on_batch = inner, finalize, on_batch
 
     def __iter__(self):
         return self
 
     def __next__(self):
-        return self._finalize(next(self._inner))
+        batch = next(self._inner)
+        if self._on_batch is not None:
+            self._on_batch()
+        return batch if self._finalize is None else self._finalize(batch)
 
     def __len__(self):
         return len(self._inner)

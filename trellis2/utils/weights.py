@@ -13,6 +13,7 @@ training code.
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Optional
@@ -202,6 +203,14 @@ def module_state_from_checkpoint(
     return state, "raw"
 
 
+def _normal_permissions(path: Path) -> None:
+    """safetensors creates its files owner-only (0600); give them the mode any other file gets (0666
+    less the process umask), so exported weights can be shared like the JSON next to them."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)
+
+
 def export_checkpoint(
     checkpoint_path: str | Path,
     out_dir: str | Path,
@@ -242,6 +251,7 @@ def export_checkpoint(
         state = {k: v.contiguous() for k, v in state.items()}
         weights_path = out_dir / f"{name}.safetensors"
         save_file(state, str(weights_path), metadata={"format": EXPORT_FORMAT, "weights": kind})
+        _normal_permissions(weights_path)
         config = {
             "format": EXPORT_FORMAT,
             "model": entry["model"],

@@ -1,7 +1,7 @@
 """Built-in sparse-convolution backends, registered in ``SPARSE_CONV_BACKENDS``.
 
 - ``torch``: pure PyTorch (masked grouped GEMM / per-offset gather-GEMM-scatter), every device.
-- ``triton``: masked implicit GEMM with split-K in Triton (GPU; CPU only under ``TRITON_INTERPRET=1``).
+- ``triton``: masked implicit GEMM with split-K in Triton (GPU; CPU tensors run in Triton's interpreter).
 
 See :mod:`trellis2.sparse.backends.base` for the interface and the selection order.
 """

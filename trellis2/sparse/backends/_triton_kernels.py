@@ -1,8 +1,8 @@
 """Triton kernels of the ``triton`` sparse-conv backend (masked implicit GEMM with split-K).
 
 Imported by :mod:`.triton_backend` only, once per mode: whether ``triton.jit`` builds GPU kernels or
-interpreter kernels is decided when this file is executed (``TRITON_INTERPRET``), so the backend
-loads it under a mode-specific module name.
+interpreter kernels is decided when this file is executed (Triton's ``runtime.interpret`` knob, which
+the backend sets for that time), so the backend loads it under a mode-specific module name.
 
 Layouts: ``x`` (N, IN) contiguous, ``w`` (V, IN, OUT) contiguous, neighbour table (N, V) int32 with
 ``-1`` for a missing neighbour, ``rows`` (N,) int32 = voxels sorted by neighbour mask, ``vk`` /
@@ -13,15 +13,13 @@ in the interpreter, which multiplies bf16 as raw bits: triton-lang/triton#11584)
 
 from __future__ import annotations
 
-import os
-
 import triton
 import triton.language as tl
 
-INTERPRET = os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
+INTERPRET = bool(triton.knobs.runtime.interpret)
 
 # No triton standard-library @jit helpers (tl.cdiv, ...) are used: they are built as GPU or interpreter
-# functions when triton is first imported, which may predate TRITON_INTERPRET being set.
+# functions when triton is first imported, in whichever mode the process started.
 
 
 def _configs_fwd():

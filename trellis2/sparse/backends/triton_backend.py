@@ -10,18 +10,20 @@ that is summed afterwards — no atomics, so results are deterministic. ``grad_W
 ``x[in]ᵀ · grad_out[out]`` over the pair lists of each offset, also split-K into an fp32 buffer.
 
 Block sizes ``B2``/``BK`` (and ``B1``/``B2``/``BK`` of the weight gradient) are autotuned on the GPU;
-``B1`` of the forward fixes the plan (the per-block offset unions) and is chosen by size. Under
-``TRITON_INTERPRET=1`` (CPU, for CI) a single small config runs and operands of ``tl.dot`` are cast to
-fp32, which is exact and sidesteps the interpreter's bf16 ``tl.dot`` bug.
+``B1`` of the forward fixes the plan (the per-block offset unions) and is chosen by size. In Triton's
+interpreter (CPU, for CI) a single small config runs and operands of ``tl.dot`` are cast to fp32,
+which is exact and sidesteps the interpreter's bf16 ``tl.dot`` bug.
 
-CPU tensors need ``TRITON_INTERPRET=1``; fp64 is not supported (use the ``torch`` backend).
+Compiled or interpreted is an explicit choice: ``TritonBackend(interpret=None)`` runs CUDA tensors
+compiled and CPU tensors in the interpreter; ``interpret=True`` / ``False`` forces one mode. The kernel
+file is built only for the modes used, by setting Triton's ``runtime.interpret`` knob for the time it is
+executed (the process environment is not touched). fp64 is not supported (use the ``torch`` backend).
 """
 
 from __future__ import annotations
 
 import importlib.util
 import math
-import os
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,7 +36,7 @@ from ..neighbor import NeighborMap
 from .base import SparseConvBackend
 from .torch_backend import _check_args, _to_vio
 
-__all__ = ["TritonBackend", "TritonPlan", "build_triton_plan", "triton_available", "interpreter_enabled"]
+__all__ = ["TritonBackend", "TritonPlan", "build_triton_plan", "triton_available", "kernel_module"]
 
 _KERNEL_FILE = Path(__file__).with_name("_triton_kernels.py")
 _kernel_modules: dict[bool, object] = {}
@@ -47,29 +49,23 @@ def triton_available() -> bool:
     return importlib.util.find_spec("triton") is not None
 
 
-def interpreter_enabled() -> bool:
-    return os.environ.get("TRITON_INTERPRET", "0") not in ("", "0")
-
-
-def _kernels(interpret: bool):
-    """The kernel module compiled for GPU (``interpret=False``) or for the interpreter."""
+def kernel_module(interpret: bool):
+    """The kernel module built for the GPU (``interpret=False``) or for Triton's interpreter, made once
+    per mode on first use: ``triton.jit`` decides between the two when the file is executed, from the
+    ``runtime.interpret`` knob, which is set for exactly that time."""
     with _kernel_lock:
         mod = _kernel_modules.get(interpret)
         if mod is None:
             if not triton_available():
                 raise RuntimeError("the 'triton' sparse-conv backend needs the triton package (pip install triton)")
-            previous = os.environ.get("TRITON_INTERPRET")
-            os.environ["TRITON_INTERPRET"] = "1" if interpret else "0"
-            try:
+            import triton
+
+            with triton.knobs.runtime.scope():
+                triton.knobs.runtime.interpret = bool(interpret)
                 name = f"{__package__}._triton_kernels_{'interpreter' if interpret else 'gpu'}"
                 spec = importlib.util.spec_from_file_location(name, _KERNEL_FILE)
                 mod = importlib.util.module_from_spec(spec)
                 spec.loader.exec_module(mod)
-            finally:
-                if previous is None:
-                    os.environ.pop("TRITON_INTERPRET", None)
-                else:
-                    os.environ["TRITON_INTERPRET"] = previous
             _kernel_modules[interpret] = mod
         return mod
 
@@ -160,14 +156,15 @@ def _pow2_floor(x: float) -> int:
 
 class _Launcher:
     def __init__(self, backend: "TritonBackend", device: torch.device, dtype: torch.dtype):
-        self.interpret = device.type != "cuda"
-        if self.interpret and not interpreter_enabled():
+        self.interpret = device.type != "cuda" if backend.interpret is None else bool(backend.interpret)
+        if device.type != "cuda" and not self.interpret:
             raise RuntimeError(
-                "the 'triton' backend runs on CUDA tensors; on CPU it needs TRITON_INTERPRET=1 (slow, for tests)"
+                "the 'triton' backend compiles kernels for CUDA tensors only; CPU tensors need "
+                "TritonBackend(interpret=True) (Triton's interpreter, slow: tests) or the 'torch' backend"
             )
         if dtype == torch.float64:
             raise TypeError("the 'triton' backend does not support float64; use the 'torch' backend")
-        self.k = _kernels(self.interpret)
+        self.k = kernel_module(self.interpret)
         self.backend = backend
         self.device = device
         if self.interpret:
@@ -312,11 +309,14 @@ class TritonBackend(SparseConvBackend):
         splitk: fixed split-K factor for all kernels; default chosen from the SM count (1 in the
             interpreter).
         allow_tf32: use TF32 tensor cores for fp32 inputs (faster, ~1e-3 relative error).
+        interpret: ``None`` (default): compiled kernels for CUDA tensors, Triton's interpreter for CPU
+            tensors; ``True``/``False`` force the interpreter / compiled kernels.
     """
 
     name = "triton"
 
-    def __init__(self, block_rows: Optional[int] = None, splitk: Optional[int] = None, allow_tf32: bool = False):
+    def __init__(self, block_rows: Optional[int] = None, splitk: Optional[int] = None, allow_tf32: bool = False,
+                 interpret: Optional[bool] = None):
         if block_rows is not None and (block_rows < 16 or block_rows & (block_rows - 1)):
             raise ValueError(f"block_rows must be a power of two >= 16, got {block_rows}")
         if splitk is not None and splitk < 1:
@@ -324,6 +324,7 @@ class TritonBackend(SparseConvBackend):
         self.block_rows = block_rows
         self.splitk = splitk
         self.allow_tf32 = allow_tf32
+        self.interpret = interpret
 
     def submanifold_conv3d(self, feats, weight, bias, neighbor_map):
         _check_args(feats, weight, bias, neighbor_map)
