@@ -24,7 +24,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from trellis2 import sparse as sp  # noqa: E402
-from trellis2.models.scvae.presets import preset_kwargs  # noqa: E402
+from trellis2.models.build import preset_kwargs  # noqa: E402
 from trellis2.systems.scvae import ShapeVAE  # noqa: E402
 
 
@@ -118,8 +118,8 @@ def main(argv=None) -> int:
         samples = [shell_ovoxel_feats(args.resolution, s) for s in range(max(args.batch))]
     while len(samples) < max(args.batch):
         samples = samples + samples
-    enc = {"name": "scvae_encoder", **preset_kwargs(args.preset, "encoder"), "use_checkpoint": args.checkpoint}
-    dec = {"name": "scvae_shape_decoder", "resolution": args.resolution, **preset_kwargs(args.preset, "shape_decoder"),
+    enc = {"name": "scvae_encoder", **preset_kwargs("scvae_encoder", args.preset), "use_checkpoint": args.checkpoint}
+    dec = {"name": "scvae_shape_decoder", "resolution": args.resolution, **preset_kwargs("scvae_shape_decoder", args.preset),
            "use_checkpoint": args.checkpoint}
     torch.manual_seed(0)
     system = ShapeVAE({"encoder": enc, "decoder": dec}).to(device)

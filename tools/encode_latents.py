@@ -50,7 +50,8 @@ __all__ = ["load_encoder", "encode_dataset", "LatentStats", "main"]
 # --------------------------------------------------------------------------------------------------
 def load_encoder(path: str | Path, preset: Optional[str] = None, use_ema: bool = True) -> SCVAEEncoder:
     """The SC-VAE encoder from a training checkpoint, an export or an official weights file."""
-    from trellis2.models.scvae import build_preset, load_official_weights
+    from trellis2.models.build import build
+    from trellis2.models.scvae import load_official_weights
     from trellis2.registry import MODELS
     from trellis2.utils.weights import CHECKPOINT_META_KEY, load_exported_model, module_state_from_checkpoint, read_checkpoint
 
@@ -58,7 +59,7 @@ def load_encoder(path: str | Path, preset: Optional[str] = None, use_ema: bool =
     if not path.is_file():
         raise FileNotFoundError(f"encoder weights not found: {path}")
     if preset is not None:
-        enc = build_preset(preset, "encoder")
+        enc = build("scvae_encoder", preset)
         load_official_weights(enc, path)
         return enc
     if path.suffix == ".safetensors":

@@ -13,10 +13,10 @@ render:
   normal: 1.0                  # weight of [L1 + ssim·(1 − SSIM) + lpips·LPIPS] on the normal maps
   ssim: 0.2
   lpips: 0.2
-  depth_normalize: false
-  normal_facing: away
+  depth_normalize: false       # official: raw camera z; true divides by the far−near span (2)
+  normal_facing: away          # official: face normals flipped away from the viewer
   r_min: 2.0                   # camera radius range: 1/r² ~ U(1/r_max², 1/r_min²)
   r_max: 100.0
-  lpips_pretrained: true       # VGG16 trunk from disk (see trellis2.render.load_lpips)
+  lpips_pretrained: true       # VGG16 trunk from disk (trellis2.render.load_lpips); false: random trunk (smoke runs)
   lpips_path: null
   rasterizer: torch

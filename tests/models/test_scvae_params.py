@@ -7,7 +7,8 @@ import json
 import pytest
 import torch
 
-from trellis2.models.scvae import MaterialDecoder, SCVAEEncoder, ShapeDecoder, build_preset
+from trellis2.models.build import build
+from trellis2.models.scvae import MaterialDecoder, SCVAEEncoder, ShapeDecoder
 from trellis2.models.scvae.official import load_official_weights, map_official_state_dict
 from trellis2.registry import MODELS
 
@@ -21,7 +22,7 @@ OFFICIAL_KEYS = {
 
 def _meta(preset: str, part: str):
     with torch.device("meta"):
-        return build_preset(preset, part)
+        return build("scvae_" + part, preset)
 
 
 def _count(m) -> int:
@@ -79,8 +80,8 @@ def test_official_file_is_placed_under_the_right_prefix(official):
 def test_load_official_weights_casts_fp16_and_rejects_wrong_shapes(tmp_path):
     from safetensors.torch import save_file
 
-    dec = build_preset("tiny", "shape_decoder")
-    ref = build_preset("tiny", "shape_decoder")
+    dec = build("scvae_shape_decoder", "tiny")
+    ref = build("scvae_shape_decoder", "tiny")
     half = {k: (v.normal_() if v.is_floating_point() else v).half() for k, v in ref.state_dict().items()}
     path = tmp_path / "shape_dec.safetensors"
     save_file(half, str(path))

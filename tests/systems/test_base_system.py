@@ -16,7 +16,7 @@ def test_optimizer_defaults_to_the_official_adamw_and_names_are_checked():
     assert opt.defaults["lr"] == 1e-4 and opt.defaults["weight_decay"] == 0.0
     opt = build_optimizer(params, {"name": "AdamW", "lr": 1e-3, "betas": [0.8, 0.9]})
     assert opt.defaults["betas"] == (0.8, 0.9)
-    with pytest.raises(ValueError, match="known torch.optim names: .*AdamW"):
+    with pytest.raises(ValueError, match="unknown optimizer .Adamw.; known optimizer names: .*AdamW"):
         build_optimizer(params, {"name": "Adamw"})
 
 
@@ -58,3 +58,22 @@ def test_step_generator_depends_only_on_seed_step_and_rank():
     draw = lambda s: torch.rand(3, generator=s.step_generator(torch.device("cpu")))  # noqa: E731
     assert torch.equal(draw(a), draw(b))
     assert not torch.equal(draw(a), draw(ToyRegressionSystem(model=MODEL, seed=2)))
+
+
+def test_optimizers_and_schedulers_come_from_their_registries():
+    from trellis2.registry import LR_SCHEDULERS, OPTIMIZERS
+
+    @OPTIMIZERS.register("test_plain_sgd", override=True)
+    class PlainSGD(torch.optim.SGD):
+        pass
+
+    @LR_SCHEDULERS.register("test_halved", override=True)
+    def halved(optimizer, factor: float = 0.5):
+        return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: factor)
+
+    opt = build_optimizer([torch.nn.Parameter(torch.zeros(1))], {"name": "test_plain_sgd", "lr": 1.0})
+    assert type(opt) is PlainSGD
+    assert build_scheduler(opt, {"name": "test_halved"}).lr_lambdas[0](7) == 0.5
+    with pytest.raises(ValueError, match="test_halved.*unexpected keyword|got an unexpected keyword"):
+        build_scheduler(opt, {"name": "test_halved", "warmup_steps": 3})
+    assert {"warmup_constant", "warmup_cosine"} <= set(LR_SCHEDULERS.names())

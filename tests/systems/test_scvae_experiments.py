@@ -6,7 +6,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from trellis2.models.scvae.presets import preset_kwargs
+from trellis2.models.build import preset_kwargs
 from trellis2.train import compose_config
 
 PAPER = {"encoder": 354_385_392, "shape_decoder": 474_231_463, "material_decoder": 474_216_006}
@@ -53,13 +53,17 @@ def test_stage_settings_match_the_official_recipes():
     assert m2["render"]["ssim"] == 0.2 and m2["render"]["lpips"] == 0.2 and m2["render"]["resolution"] == 512
 
 
-def test_tiny_configs_match_the_presets():
+def test_tiny_configs_are_the_presets():
+    """conf/model_preset/*/tiny.yaml is the one place of the tiny widths: the quickstart model and every
+    `debug=fast` SC-VAE setup use exactly those values."""
     q = _model("quickstart")
-    assert {k: q["model"]["encoder"][k] for k in preset_kwargs("tiny", "encoder")} == preset_kwargs("tiny", "encoder")
-    dec = preset_kwargs("tiny", "shape_decoder")
+    assert {k: q["model"]["encoder"][k] for k in preset_kwargs("scvae_encoder", "tiny")} == preset_kwargs("scvae_encoder", "tiny")
+    dec = preset_kwargs("scvae_shape_decoder", "tiny")
     assert {k: q["model"]["decoder"][k] for k in dec} == dec
     fast = _model("scvae_material_stage2", "debug=fast")
-    assert {k: fast["model"]["decoder"][k] for k in dec} == dec
+    mat = preset_kwargs("scvae_material_decoder", "tiny")
+    assert {k: fast["model"]["decoder"][k] for k in mat} == mat
+    assert {k: fast["model"]["encoder"][k] for k in preset_kwargs("scvae_encoder", "tiny")} == preset_kwargs("scvae_encoder", "tiny")
     assert fast["trainer"]["accelerator"] == "cpu" and fast["system"]["render"]["lpips_pretrained"] is False
 
 

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from trellis2 import sparse as sp
-from trellis2.models.scvae.presets import preset_kwargs
+from trellis2.models.build import preset_kwargs
 from trellis2.systems.scvae import ShapeVAE
 
 RES = 64
@@ -39,8 +39,8 @@ def test_tiny_shape_vae_overfits_one_asset(tmp_path):
     coords = torch.cat([torch.zeros(len(ov.coords), 1, dtype=torch.int32), ov.coords.to(torch.int32)], 1)
     feats = torch.cat([ov.dual_vertices.float(), ov.flags.float()], 1)
     batch = {"shape": sp.SparseTensor(feats, coords), "keys": ["asset"]}
-    enc = {"name": "scvae_encoder", **preset_kwargs("tiny", "encoder")}
-    dec = {"name": "scvae_shape_decoder", "resolution": RES, **preset_kwargs("tiny", "shape_decoder")}
+    enc = {"name": "scvae_encoder", **preset_kwargs("scvae_encoder", "tiny")}
+    dec = {"name": "scvae_shape_decoder", "resolution": RES, **preset_kwargs("scvae_shape_decoder", "tiny")}
     system = ShapeVAE({"encoder": enc, "decoder": dec})
     opt = torch.optim.AdamW(system.parameters(), lr=5e-3, weight_decay=0.0)
     for _ in range(STEPS):

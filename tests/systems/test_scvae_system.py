@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from trellis2 import sparse as sp
-from trellis2.models.scvae.presets import preset_kwargs
+from trellis2.models.build import preset_kwargs
 from trellis2.systems.scvae import MaterialVAE, ShapeVAE
 
 RES = 32
@@ -34,9 +34,9 @@ def shape_batch(seed: int = 0, batch: int = 2) -> dict:
 
 
 def model_cfg(decoder: str) -> dict:
-    enc = {"name": "scvae_encoder", **preset_kwargs("tiny", "encoder")}
+    enc = {"name": "scvae_encoder", **preset_kwargs("scvae_encoder", "tiny")}
     part = "shape_decoder" if decoder == "scvae_shape_decoder" else "material_decoder"
-    dec = {"name": decoder, **preset_kwargs("tiny", part)}
+    dec = {"name": decoder, **preset_kwargs("scvae_" + part, "tiny")}
     if decoder == "scvae_shape_decoder":
         dec["resolution"] = RES
     return {"encoder": enc, "decoder": dec}

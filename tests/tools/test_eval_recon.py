@@ -69,12 +69,12 @@ def _tiny_shape_vae_checkpoint(path: Path, resolution: int = 32) -> None:
     import lightning
     import torch
 
-    from trellis2.models.scvae.presets import preset_kwargs
+    from trellis2.models.build import preset_kwargs
     from trellis2.systems.scvae import ShapeVAE
 
     torch.manual_seed(0)
-    enc = {"name": "scvae_encoder", **preset_kwargs("tiny", "encoder")}
-    dec = {"name": "scvae_shape_decoder", **preset_kwargs("tiny", "shape_decoder"), "resolution": resolution}
+    enc = {"name": "scvae_encoder", **preset_kwargs("scvae_encoder", "tiny")}
+    dec = {"name": "scvae_shape_decoder", **preset_kwargs("scvae_shape_decoder", "tiny"), "resolution": resolution}
     system = ShapeVAE({"encoder": enc, "decoder": dec})
     ckpt = {"state_dict": system.state_dict(), "hyper_parameters": dict(system.hparams),
             "pytorch-lightning_version": lightning.__version__}

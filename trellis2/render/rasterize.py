@@ -507,20 +507,25 @@ def _finish(b, h, w, pixel_index, face_index, camera_vertices, faces, cameras, k
 
 
 class NvdiffrastRasterizer:
-    """nvdiffrast's CUDA rasterizer behind the same interface (barycentrics get nvdiffrast's gradients)."""
+    """nvdiffrast's CUDA rasterizer behind the same interface (barycentrics get nvdiffrast's gradients).
+
+    A CUDA rasterization context is made once per device and kept by this instance (making one costs
+    milliseconds and GPU memory): hold one instance (``get_rasterizer``) and reuse it across calls.
+    """
 
     def __init__(self, device: torch.device | str | None = None):
         import nvdiffrast.torch as dr  # noqa: F401 - fail early when missing
 
         self._dr = dr
-        self._device = None if device is None else torch.device(device)
-        self._ctx = None
+        self._contexts: dict[torch.device, Any] = {}
+        if device is not None:
+            self._context(torch.device(device))
 
     def _context(self, device: torch.device):
-        if self._ctx is None or self._device != device:
-            self._ctx = self._dr.RasterizeCudaContext(device=device)
-            self._device = device
-        return self._ctx
+        ctx = self._contexts.get(device)
+        if ctx is None:
+            ctx = self._contexts[device] = self._dr.RasterizeCudaContext(device=device)
+        return ctx
 
     def rasterize(self, camera_vertices: Tensor, faces: Tensor, cameras: Camera, *,
                   peel: Rasterization | Tensor | None = None) -> Rasterization:

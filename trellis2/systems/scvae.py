@@ -47,43 +47,25 @@ __all__ = [
     "SCVAESystem",
     "ShapeVAE",
     "MaterialVAE",
-    "SHAPE_LOSS_DEFAULTS",
-    "SHAPE_RENDER_DEFAULTS",
-    "MATERIAL_LOSS_DEFAULTS",
-    "MATERIAL_RENDER_DEFAULTS",
+    "config_defaults",
 ]
 
 log = logging.getLogger(__name__)
 
-SHAPE_LOSS_DEFAULTS = {"vertex": 1e-2, "flag": 0.1, "subdivision": 0.1, "kl": 1e-6}
-SHAPE_RENDER_DEFAULTS = {
-    "resolution": 1024,          # official shape render resolution
-    "mask": 1.0,
-    "depth": 10.0,
-    "normal": 1.0,               # weight of the normal group [L1 + ssim·(1−SSIM) + lpips·LPIPS]
-    "ssim": 0.2,
-    "lpips": 0.2,
-    "depth_normalize": False,    # official: raw camera z; true divides by the far−near span (2)
-    "normal_facing": "away",     # official: face normals flipped away from the viewer
-    "r_min": 2.0,
-    "r_max": 100.0,
-    "lpips_pretrained": True,    # false: random VGG trunk (tests/smoke runs only)
-    "lpips_path": None,
-    "rasterizer": "torch",
-}
-MATERIAL_LOSS_DEFAULTS = {"l1": 1.0, "kl": 1e-6}
-MATERIAL_RENDER_DEFAULTS = {
-    "resolution": 512,
-    "weight": 1.0,               # official lambda_render
-    "l1": 0.0,                   # official: SSIM + LPIPS only on the material maps
-    "ssim": 0.2,
-    "lpips": 0.2,
-    "r_min": 2.0,
-    "r_max": 100.0,
-    "lpips_pretrained": True,
-    "lpips_path": None,
-    "rasterizer": "torch",
-}
+# The defaults of the loss and render settings are the system configs (conf/system/*.yaml, shipped
+# inside the package as trellis2/conf): a system built in Python without them reads the same numbers.
+SYSTEM_CONFIG_DIR = Path(__file__).resolve().parents[1] / "conf" / "system"
+
+
+def config_defaults(config: str, key: str) -> dict[str, Any]:
+    """``key`` (``loss`` / ``render``) of ``conf/system/<config>.yaml`` as a fresh dict."""
+    from omegaconf import OmegaConf
+
+    path = SYSTEM_CONFIG_DIR / f"{config}.yaml"
+    node = OmegaConf.load(path).get(key)
+    if node is None:
+        raise KeyError(f"{path} has no `{key}` section")
+    return dict(OmegaConf.to_container(node, resolve=True))
 
 
 def _merge(defaults: Mapping[str, Any], given: Optional[Mapping[str, Any]], what: str) -> dict[str, Any]:
@@ -137,6 +119,15 @@ class SCVAESystem(TrainingSystem):
         self.val_max_voxels = int(val_max_voxels)
         self.init_source: Optional[Any] = None
         self._lpips_holder: list[nn.Module] = []  # kept out of the state dict (frozen, not trained)
+        self._rasterizer_holder: list[Any] = []  # one rasterizer (and its per-device contexts) per system
+
+    def rasterizer(self, name: str):
+        """The rasterizer ``name`` (``render.rasterizer``), made once and reused by every render loss."""
+        if not self._rasterizer_holder:
+            from trellis2.render import get_rasterizer
+
+            self._rasterizer_holder.append(get_rasterizer(name, self.device))
+        return self._rasterizer_holder[0]
 
     # --- spine hooks ------------------------------------------------------------------------------
     def exportable_modules(self):
@@ -293,7 +284,7 @@ class ShapeVAE(SCVAESystem):
 
     Args:
         loss: weights ``{vertex, flag, subdivision, kl}``.
-        render: ``None`` (stage 1) or the stage-2 render-loss settings (keys of ``SHAPE_RENDER_DEFAULTS``).
+        render: ``None`` (stage 1) or the stage-2 render-loss settings (keys of ``render`` in conf/system/shape_vae_stage2.yaml).
     """
 
     decoder_names = ("scvae_shape_decoder",)
@@ -311,8 +302,8 @@ class ShapeVAE(SCVAESystem):
         render: Optional[Mapping[str, Any]] = None,
     ):
         super().__init__(model, optimizer, scheduler, grad_checkpointing, seed, expect_init_from, val_max_voxels)
-        self.loss_weights = _merge(SHAPE_LOSS_DEFAULTS, loss, "shape_vae.loss")
-        self.render_cfg = None if render is None else _merge(SHAPE_RENDER_DEFAULTS, render, "shape_vae.render")
+        self.loss_weights = _merge(config_defaults("shape_vae", "loss"), loss, "shape_vae.loss")
+        self.render_cfg = None if render is None else _merge(config_defaults("shape_vae_stage2", "render"), render, "shape_vae.render")
 
     @property
     def resolution(self) -> int:
@@ -373,8 +364,8 @@ class ShapeVAE(SCVAESystem):
             cam = cams[b : b + 1]
             with torch.no_grad():
                 gts.append(_render_views(gt["vertices"].to(self.device).float(), gt["faces"].to(self.device),
-                                         cam, res, cfg["normal_facing"], cfg["rasterizer"]))
-            preds.append(_render_views(pv.float(), pf, cam, res, cfg["normal_facing"], cfg["rasterizer"]))
+                                         cam, res, cfg["normal_facing"], self.rasterizer(cfg["rasterizer"])))
+            preds.append(_render_views(pv.float(), pf, cam, res, cfg["normal_facing"], self.rasterizer(cfg["rasterizer"])))
         cat = lambda maps, k: torch.cat([m[k] for m in maps], 0)  # noqa: E731
         pm, gm = cat(preds, "mask"), cat(gts, "mask")
         pd, gd = cat(preds, "depth"), cat(gts, "depth")
@@ -448,7 +439,7 @@ class MaterialVAE(SCVAESystem):
 
     Args:
         loss: weights ``{l1, kl}``.
-        render: ``None`` (stage 1) or the stage-2 render settings (keys of ``MATERIAL_RENDER_DEFAULTS``).
+        render: ``None`` (stage 1) or the stage-2 render settings (keys of ``render`` in conf/system/material_vae_stage2.yaml).
         resolution: the O-Voxel grid size (for placing voxels in the normalised box when rendering).
     """
 
@@ -468,8 +459,8 @@ class MaterialVAE(SCVAESystem):
         resolution: int = 256,
     ):
         super().__init__(model, optimizer, scheduler, grad_checkpointing, seed, expect_init_from, val_max_voxels)
-        self.loss_weights = _merge(MATERIAL_LOSS_DEFAULTS, loss, "material_vae.loss")
-        self.render_cfg = None if render is None else _merge(MATERIAL_RENDER_DEFAULTS, render, "material_vae.render")
+        self.loss_weights = _merge(config_defaults("material_vae", "loss"), loss, "material_vae.loss")
+        self.render_cfg = None if render is None else _merge(config_defaults("material_vae_stage2", "render"), render, "material_vae.render")
         self.resolution = int(resolution)
 
     def _inputs(self, batch) -> sp.SparseTensor:
@@ -521,7 +512,7 @@ class MaterialVAE(SCVAESystem):
             attrs = {"pred": pred_field}
             if textured is None:
                 attrs["gt"] = VoxelAttributes(coords, x.feats[sl] * 0.5 + 0.5, self.resolution)
-            maps = _render_material(verts, faces, cams[b : b + 1], res, attrs, textured, cfg["rasterizer"])
+            maps = _render_material(verts, faces, cams[b : b + 1], res, attrs, textured, self.rasterizer(cfg["rasterizer"]))
             pred_maps.append(maps["pred"])
             gt_maps.append(maps["gt"])
         pred = torch.cat(pred_maps, 0)

@@ -1,7 +1,7 @@
 """SC-VAE: the paper's Sparse Compression VAE (shape and material encoders/decoders).
 
 Registered in :data:`trellis2.registry.MODELS` as ``scvae_encoder``, ``scvae_shape_decoder`` and
-``scvae_material_decoder``; the paper-size and tiny CPU configurations are in :mod:`.presets`.
+``scvae_material_decoder``; the paper-size, small and tiny configurations are conf/model_preset/scvae_*/{paper,small,tiny}.yaml (:func:`trellis2.models.build.build`).
 """
 
 from ...registry import MODELS
@@ -15,7 +15,6 @@ from .features import (
 )
 from .guide import SubdivisionGuide
 from .official import load_official_weights, map_official_state_dict
-from .presets import PRESETS, build_preset
 
 MODELS.add("scvae_encoder", SCVAEEncoder)
 MODELS.add("scvae_shape_decoder", ShapeDecoder)
@@ -41,6 +40,4 @@ __all__ = [
     "decode_material_features",
     "load_official_weights",
     "map_official_state_dict",
-    "PRESETS",
-    "build_preset",
 ]
