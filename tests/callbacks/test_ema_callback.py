@@ -7,20 +7,33 @@ from trellis2.callbacks import EMA
 from callback_harness import ParamRecorder, fit, toy_system
 
 
-def _expected_ema(snapshots, decay):
+def _expected_ema(snapshots, decay, warmup=False):
     ema = [t.clone() for t in snapshots[0]]
-    for params in snapshots[1:]:
-        ema = [decay * e + (1 - decay) * p for e, p in zip(ema, params)]
+    for n, params in enumerate(snapshots[1:]):
+        d = min(decay, (1 + n) / (10 + n)) if warmup else decay
+        ema = [d * e + (1 - d) * p for e, p in zip(ema, params)]
     return ema
 
 
 @pytest.mark.parametrize("accumulate", [1, 3])
 def test_ema_follows_the_formula_once_per_optimizer_step(accumulate, tmp_path):
-    ema, recorder = EMA(decay=0.7), ParamRecorder()
+    ema, recorder = EMA(decay=0.7, warmup=False), ParamRecorder()
     fit(toy_system(), [recorder, ema], tmp_path, max_steps=5, accumulate_grad_batches=accumulate)
     assert ema.num_updates == 5 and len(recorder.snapshots) == 6
     for got, want in zip(ema._shadow, _expected_ema(recorder.snapshots, 0.7)):
         torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
+
+
+def test_ema_warmup_uses_the_smaller_early_decay(tmp_path):
+    ema, recorder = EMA(decay=0.9999), ParamRecorder()
+    assert [ema.effective_decay(n) for n in (0, 10, 10**6)] == [0.1, 11 / 20, 0.9999]
+    fit(toy_system(), [recorder, ema], tmp_path, max_steps=5)
+    for got, want in zip(ema._shadow, _expected_ema(recorder.snapshots, 0.9999, warmup=True)):
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
+    # after 5 steps the average has moved most of the way from the start towards the current weights
+    start, now = recorder.snapshots[0], recorder.snapshots[-1]
+    moved = sum((s - a).norm() for s, a in zip(ema._shadow, start)) / sum((b - a).norm() for b, a in zip(now, start))
+    assert moved > 0.5
 
 
 def test_ema_is_saved_keyed_like_the_state_dict_and_restored(tmp_path):

@@ -83,3 +83,29 @@ def test_resuming_ignores_init_from(deeper_checkpoint, tmp_path):
     cfg = compose_config([*overrides, "trainer.max_steps=3", f"init_from={deeper_checkpoint}"], output_dir=tmp_path)
     summary = train(cfg)
     assert summary["resumed_from"] and summary["init_report"] is None and summary["global_step"] == 3
+
+
+def test_init_report_names_the_weights_and_warns_about_a_young_ema(deeper_checkpoint, tmp_path, capsys):
+    from trellis2.train import run
+
+    cfg = compose_config(["+experiment=toy", "debug=fast", "model.depth=3", "callbacks.ema.decay=0.9999",
+                          f"init_from={deeper_checkpoint}"], output_dir=tmp_path)
+    assert run(cfg) == 0
+    report = json.loads((tmp_path / "init_report.json").read_text())
+    assert report["weights"] == {"system": "ema"}
+    assert report["ema_updates"] == 2 and report["ema_decay"] == 0.5  # the source run: 2 steps at decay 0.5
+    assert report["warnings"] == []  # 2 updates >= time constant 1 / (1 - 0.5)
+    young = tmp_path / "young"
+    train(compose_config(["+experiment=toy", "debug=fast", "model.depth=3", "callbacks.ema.decay=0.9999"], output_dir=young))
+    cfg = compose_config(["+experiment=toy", "debug=fast", "model.depth=3", f"init_from={young}/checkpoints/last.ckpt"],
+                         output_dir=tmp_path / "from_young")
+    assert run(cfg) == 0
+    report = json.loads((tmp_path / "from_young" / "init_report.json").read_text())
+    assert report["weights"] == {"system": "ema"} and report["ema_updates"] == 2
+    assert "only 2 optimizer steps" in report["warnings"][0] and "init_from_ema=false" in report["warnings"][0]
+    assert "init_from: the EMA weights have averaged only 2" in capsys.readouterr().err
+    raw = compose_config(["+experiment=toy", "debug=fast", "model.depth=3", "init_from_ema=false",
+                          f"init_from={young}/checkpoints/last.ckpt"], output_dir=tmp_path / "raw")
+    assert run(raw) == 0
+    report = json.loads((tmp_path / "raw" / "init_report.json").read_text())
+    assert report["weights"] == {"system": "raw"} and report["warnings"] == []

@@ -34,6 +34,8 @@ def toy_checkpoint(tmp_path_factory) -> Path:
 def test_export_writes_ema_weights_and_a_rebuildable_config(toy_checkpoint, tmp_path, capsys):
     assert _tool().main([str(toy_checkpoint), str(tmp_path)]) == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model.json", "model.safetensors"]
+    json_mode = (tmp_path / "model.json").stat().st_mode & 0o777
+    assert (tmp_path / "model.safetensors").stat().st_mode & 0o777 == json_mode  # not owner-only 0600
     config = json.loads((tmp_path / "model.json").read_text())
     assert config["model"]["name"] == "toy_mlp" and config["weights"] == "ema" and config["global_step"] == 4
     weights = load_file(str(tmp_path / "model.safetensors"))

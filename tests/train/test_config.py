@@ -210,3 +210,21 @@ def test_profile_preset_writes_a_report(tmp_path):
                           "trainer.enable_progress_bar=false"], output_dir=tmp_path)
     train(cfg)
     assert "run_training_batch" in (tmp_path / "fit-profile.txt").read_text()
+
+
+@pytest.mark.parametrize("model", ["scvae_shape", "scvae_shape_tiny", "scvae_material", "scvae_material_tiny", "toy_mlp"])
+def test_model_configs_compose_on_their_own(model, tmp_path):
+    cfg = compose_config([f"model={model}"], output_dir=tmp_path)
+    plain = OmegaConf.to_container(cfg.model, resolve=True)  # no interpolation into data.* or elsewhere
+    assert plain
+
+
+def test_a_preset_that_replaces_the_data_says_so_on_the_console(tmp_path, capsys):
+    from trellis2.train import _announce_debug_data
+
+    _announce_debug_data(compose_config(["+experiment=scvae_stage1", "debug=fast"], output_dir=tmp_path))
+    err = capsys.readouterr().err
+    assert "debug=fast: training on 4 synthetic assets at 32³" in err and "synthetic_fast_32" in err
+    _announce_debug_data(compose_config(["+experiment=scvae_stage1", "debug=fast", f"data.path={tmp_path}",
+                                         "data.synthetic=null"], output_dir=tmp_path))
+    assert capsys.readouterr().err == ""  # the user's data: nothing replaced
