@@ -1,36 +1,90 @@
-"""What the CPU is and how fast it multiplies matrices in a given dtype (start-up checks)."""
+"""What CPU a process runs on and how fast its matrix multiply is, per dtype.
+
+Half-precision speed differs by two orders of magnitude between CPUs: with AMX (recent Xeons) a bf16
+``torch.mm`` is several times faster than fp32, without AVX512-BF16/AMX (e.g. AMD EPYC Zen 3) it falls
+back to a path some 50–100× slower than fp32. Benchmarks report these rates next to their
+numbers, and the trainer can warn before a bf16 run that would crawl. Torch only, no other dependency.
+"""
 
 from __future__ import annotations
 
 import platform
 import time
 from pathlib import Path
+from typing import Optional, Union
 
 import torch
 
 __all__ = ["cpu_model", "matmul_gflops"]
 
+_CPUINFO = Path("/proc/cpuinfo")
 
-def cpu_model() -> str:
-    """The CPU's model name (``/proc/cpuinfo`` on Linux, else :func:`platform.processor`)."""
-    cpuinfo = Path("/proc/cpuinfo")
-    if cpuinfo.is_file():
-        for line in cpuinfo.read_text(errors="replace").splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
+
+def cpu_model(cpuinfo: Union[str, Path, None] = None) -> str:
+    """The CPU's model name, e.g. ``"AMD EPYC 7B13"``.
+
+    Read from the first ``model name`` line of ``cpuinfo`` (default ``/proc/cpuinfo``); where that file
+    is missing or has no such line (macOS, Windows, some ARM kernels), :func:`platform.processor` or,
+    failing that, the machine type (``"x86_64"``).
+    """
+    path = _CPUINFO if cpuinfo is None else Path(cpuinfo)
+    try:
+        with open(path, encoding="utf-8", errors="replace") as f:
+            for line in f:
+                key, sep, value = line.partition(":")
+                if sep and key.strip() == "model name" and value.strip():
+                    return value.strip()
+    except OSError:
+        pass
     return platform.processor() or platform.machine() or "unknown CPU"
 
 
-def matmul_gflops(dtype: torch.dtype, size: int = 256, min_seconds: float = 0.05) -> float:
-    """Measured GFLOP/s of a ``size × size`` matrix product in ``dtype`` on the CPU (at least ``min_seconds``)."""
-    generator = torch.Generator().manual_seed(0)
-    a = torch.randn(size, size, generator=generator).to(dtype)
-    b = torch.randn(size, size, generator=generator).to(dtype)
-    torch.mm(a, b)  # warm-up
-    runs, start = 0, time.perf_counter()
-    while True:
-        torch.mm(a, b)
-        runs += 1
-        elapsed = time.perf_counter() - start
-        if elapsed >= min_seconds:
-            return 2.0 * size**3 * runs / elapsed / 1e9
+def matmul_gflops(
+    dtype: torch.dtype = torch.float32,
+    *,
+    threads: Optional[int] = None,
+    min_seconds: float = 0.02,
+    max_size: int = 1024,
+    repeats: int = 3,
+) -> float:
+    """Measured ``torch.mm`` rate on the CPU in GFLOP/s (``2·n³ / t``, best of ``repeats``).
+
+    The square size starts at 128 and doubles until one product takes ``min_seconds`` or the size
+    reaches ``max_size``, so a slow dtype (bf16 without hardware support) is measured on a small
+    product and the call stays short (well under a second on any CPU) whatever the rate.
+
+    Args:
+        dtype: a floating-point dtype (``torch.float32``, ``torch.bfloat16``, ...).
+        threads: intra-op threads for the measurement (restored afterwards); None keeps the current.
+    """
+    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+        raise ValueError(f"matmul_gflops needs a floating-point torch dtype, got {dtype!r}")
+    if threads is not None and threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
+    if repeats < 1 or max_size < 1 or not min_seconds > 0:
+        raise ValueError(f"bad measurement settings: repeats={repeats}, max_size={max_size}, min_seconds={min_seconds}")
+    previous = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        gen = torch.Generator().manual_seed(0)
+        size = min(128, max_size)
+        while True:
+            a = torch.randn(size, size, generator=gen).to(dtype)
+            b = torch.randn(size, size, generator=gen).to(dtype)
+            torch.mm(a, b)  # warm-up: kernel selection, packing buffers
+            t0 = time.perf_counter()
+            torch.mm(a, b)
+            elapsed = time.perf_counter() - t0
+            if elapsed >= min_seconds or size >= max_size:
+                break
+            size = min(2 * size, max_size)
+        best = elapsed
+        for _ in range(repeats - 1):
+            t0 = time.perf_counter()
+            torch.mm(a, b)
+            best = min(best, time.perf_counter() - t0)
+    finally:
+        if torch.get_num_threads() != previous:
+            torch.set_num_threads(previous)
+    return 2.0 * size**3 / max(best, 1e-9) / 1e9
