@@ -79,9 +79,12 @@ def _raw_sample(num_views=4, seed=0):
 def test_view_sampler_is_uniform_in_training_and_view_zero_in_eval():
     raw = _raw_sample(4)
     train = ViewSampler(16, random_view=True, seed=0)
-    picks = [train(raw)[0] for _ in range(400)]
+    picks = [train({**raw, "__epoch__": epoch})[0] for epoch in range(400)]
     counts = np.bincount(picks, minlength=4)
     assert counts.min() > 60  # ~100 each
+    # a function of (seed, key, epoch) only: the same sample in the same epoch gets the same view (exact resume)
+    assert [train({**raw, "__epoch__": e})[0] for e in range(20)] == picks[:20]
+    assert ViewSampler(16, random_view=True, seed=0)({**raw, "__epoch__": 7})[0] == picks[7]
     assert {ViewSampler(16, random_view=False)(raw)[0] for _ in range(5)} == {0}
 
 

@@ -35,7 +35,8 @@ from trellis2.data.occupancy import dense_occupancy, occupancy_cells
 from trellis2.data.shards import ShardWriter, list_shards, read_manifest, write_manifest
 from trellis2.data.stream import SkipStats, iter_shard_samples
 from trellis2.models.official import load_official
-from trellis2.models.scvae import SCVAEEncoder, build_preset, encode_shape_features, load_official_weights
+from trellis2.models.build import build
+from trellis2.models.scvae import SCVAEEncoder, encode_shape_features, load_official_weights
 from trellis2.models.ss_vae import SSVAEEncoder
 from trellis2.registry import MODELS
 from trellis2.utils.weights import (
@@ -68,7 +69,7 @@ def load_encoder(path: str | Path, preset: Optional[str] = None, use_ema: bool =
     if not path.is_file():
         raise FileNotFoundError(f"encoder weights not found: {path}")
     if preset is not None:
-        enc = build_preset(preset, "encoder")
+        enc = build("scvae_encoder", preset)
         load_official_weights(enc, path)
         return enc
     if path.suffix == ".safetensors":
