@@ -11,9 +11,6 @@
 # experiments' `debug=fast` uses (made on first use), in fp32: reduced-precision 3D convolutions are
 # orders of magnitude slower than fp32 ones on CPUs.
 defaults:
-  # the tiny model of `debug=fast`, straight from the presets
-  - /model_preset/ss_vae_encoder@debug_overrides.fast.model.encoder: tiny
-  - /model_preset/ss_vae_decoder@debug_overrides.fast.model.decoder: tiny
   - override /data: ss_vae
   - override /model: ss_vae
   - override /system: ss_vae
@@ -33,17 +30,3 @@ trainer:
 callbacks:
   model_checkpoint:
     every_n_train_steps: 10000
-
-debug_overrides:
-  fast:
-    data:
-      path: ${paths.data_dir}/synthetic_fast_32
-      resolution: 32
-      grid: 32                 # the model is fully convolutional: 32³ → 8³ latents
-      synthetic: {num: 4, seed: 0, resolutions: [32], num_views: 0, workers: 1, val_fraction: 0.5}
-      batch_size: 2
-      num_workers: 0
-      shuffle_buffer: 2
-    trainer:
-      precision: 32-true
-      plugins: null
