@@ -127,3 +127,14 @@ def test_repo_id_not_in_cache_is_not_downloaded(tmp_path):
 def test_directory_without_config_fails_clearly(tmp_path):
     with pytest.raises(ConditionerWeightsNotFoundError, match="no config.json"):
         DinoV2Conditioner(str(tmp_path))
+
+
+def test_random_init_builds_the_configured_backbone_and_excludes_weights(tmp_path):
+    cfg = dict(patch_size=16, image_size=32, **TINY)
+    a = DinoV3Conditioner(image_size=32, random_init=cfg)
+    b = DinoV3Conditioner(image_size=32, random_init=cfg)
+    x = torch.rand(1, 3, 32, 32)
+    assert a(x).shape == (1, 5 + 4, 32)
+    assert torch.equal(a(x), b(x))  # seeded: the same backbone every time
+    with pytest.raises(ValueError, match="not both"):
+        DinoV3Conditioner(str(tmp_path), random_init=cfg)
