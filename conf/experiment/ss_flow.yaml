@@ -7,6 +7,8 @@
 #     system.ss_vae.encoder_weights=ckpts/ss_enc_conv3d_16l8_fp16.safetensors \
 #     system.ss_vae.decoder_weights=ckpts/ss_dec_conv3d_16l8_fp16.safetensors \
 #     system.conditioner.model=path/to/dinov3-vitl16-pretrain-lvd1689m
+# Pre-encoded SS latents instead of on-the-fly encoding (tools/encode_latents.py --ss-encoder ... --ss-name ss):
+#   data=latent data.ss=ss data.image_size=512 (one random view per sample, the same official crop)
 # Fine-tune the released flow: init_from=ckpts/ss_flow_img_dit_1_3B_64_bf16.safetensors (official key
 # names; loaded shape-tolerantly into the `model` export).
 # `debug=fast` (tests) swaps in the tiny presets, a tiny randomly initialised DINOv3 and a few synthetic
