@@ -39,6 +39,8 @@ trainer:
 callbacks:
   model_checkpoint:
     every_n_train_steps: 10000
+  validation_images:           # true | generated occupancies of the validation samples to the loggers
+    name: validation_images
 
 debug_overrides:
   fast:

@@ -105,26 +105,36 @@ def test_latent_normalisation_round_trip_and_bad_stats():
         LatentNormalization(8, std=0.0)
 
 
-def test_validation_generates_logs_iou_and_an_image(monkeypatch):
-    import trellis2.systems.ss_flow as module
+def test_validation_generates_logs_iou_and_an_image_for_the_callback(monkeypatch):
+    from trellis2.callbacks import ValidationImages
 
     system = _system()
-    logged, images = {}, []
+    logged = {}
     monkeypatch.setattr(system, "log", lambda k, v, **_: logged.__setitem__(k, float(v)))
-
-    class Trainer:
-        is_global_zero = True
-
-    system._trainer = Trainer()
-    monkeypatch.setattr(module, "log_image", lambda trainer, key, image: images.append((key, image)))
     system.on_validation_epoch_start()
     batch = _batch()
     system.validation_step(batch, 0)
     assert 0.0 <= logged["val/iou"] <= 1.0 and logged["val/loss"] > 0
-    (key, image), = images
+    (key, image), = system.validation_images.items()
     assert key == "val/ss_generated" and image.shape == (2 * 16, 6 * 16, 3) and image.dtype.name == "uint8"
+    assert image[:, : 3 * 16].max() > 0  # the true occupancy is drawn (left half)
+
+    class Logger:
+        def __init__(self):
+            self.images = []
+
+        def log_image(self, key, images, step):
+            self.images.append((key, images[0].shape, step))
+
+    class Trainer:
+        is_global_zero, sanity_checking, global_step = True, False, 7
+        loggers = [Logger()]
+
+    ValidationImages().on_validation_epoch_end(Trainer(), system)
+    assert Trainer.loggers[0].images == [("val/ss_generated", image.shape, 7)]
+    assert system.validation_images == {}
     system.validation_step(batch, 1)  # generation on the first batch only
-    assert len(images) == 1
+    assert system.validation_images == {}
 
 
 def test_missing_inputs_fail_clearly():

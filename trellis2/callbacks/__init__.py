@@ -9,6 +9,7 @@
 | ``preemption_checkpoint`` | :class:`PreemptionCheckpoint` | checkpoint + stop on SIGTERM/SIGUSR1 |
 | ``replica_check`` | :class:`ReplicaCheck` | parameters identical across DDP ranks |
 | ``scvae_reconstruction`` | :class:`Reconstruction` | SC-VAE validation reconstructions (GLB, images) |
+| ``validation_images`` | :class:`ValidationImages` | images a system makes in validation (``pl_module.validation_images``) to the loggers |
 | ``reconstruction_metrics`` | :class:`ReconstructionMetrics` | MD / CD / F1 / normal PSNR, LPIPS on a fixed val subset |
 """
 
@@ -20,6 +21,7 @@ from trellis2.callbacks.preemption import PreemptionCheckpoint, TrainingPreempte
 from trellis2.callbacks.reconstruction import Reconstruction
 from trellis2.callbacks.replica_check import ReplicaCheck, ReplicaDivergenceError
 from trellis2.callbacks.throughput import Throughput
+from trellis2.callbacks.validation_images import ValidationImages
 
 __all__ = [
     "EMA",
@@ -33,4 +35,5 @@ __all__ = [
     "Reconstruction",
     "ReplicaDivergenceError",
     "ReconstructionMetrics",
+    "ValidationImages",
 ]

@@ -16,8 +16,9 @@ Validation: the loss at fixed draws, and for the first ``val_samples`` samples o
 a generation with the official SS sampler (Euler, 12 steps, CFG w 7.5, rescale φ 0.7, interval [0.6, 1],
 ``rescale_t`` 5) from noise and the sample's condition; the de-normalised latent goes through the frozen SS
 VAE decoder, ``logit > 0`` is the occupancy and ``val/iou`` its IoU with the true occupancy (the batch's
-``occupancy``, or the decoded true latent when the batch holds latents only). Rank 0 sends an image of the
-true and generated occupancies (depth-shaded x/y/z projections) to every logger that takes images.
+``occupancy``, or the decoded true latent when the batch holds latents only), and an image of the true and
+generated occupancies (depth-shaded x/y/z projections) in ``validation_images``, which the
+``validation_images`` callback sends to every logger that takes images.
 
 Frozen parts (conditioner, SS VAE) are not trainable, never in train mode and not in the checkpoints: they
 are rebuilt from their own weights (``ss_vae.encoder_weights`` / ``decoder_weights``: a safetensors file —
@@ -36,7 +37,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from trellis2.callbacks.image_log import log_image
 from trellis2.models.conditioners import build_conditioner
 from trellis2.registry import SYSTEMS
 from trellis2.systems.base import TrainingSystem
@@ -151,6 +151,7 @@ class SSFlowSystem(FlowMatchingSystem):
         self.normalization = LatentNormalization(self.model.in_channels, stats.get("mean"), stats.get("std"))
         self.val_samples, self.log_images = int(val_samples), int(log_images)
         self._val_batch_done = False
+        self.validation_images: dict[str, np.ndarray] = {}  # logged by the `validation_images` callback
 
     # --- frozen helpers follow the system across devices/dtypes -------------------------------------
     def _apply(self, fn, *args, **kwargs):
@@ -216,8 +217,8 @@ class SSFlowSystem(FlowMatchingSystem):
         generated = self.generate(inputs.cond[:n], generator=gen)
         truth = self.true_occupancy(batch, inputs.x0)[:n]
         self.log("val/iou", occupancy_iou(generated, truth).mean(), on_epoch=True, batch_size=n, sync_dist=True)
-        if self.log_images and self._trainer is not None and self.trainer.is_global_zero:
-            log_image(self.trainer, "val/ss_generated", self.occupancy_image(truth, generated))
+        if self.log_images:
+            self.validation_images["val/ss_generated"] = self.occupancy_image(truth, generated)
 
     # --- generation -----------------------------------------------------------------------------------
     @torch.no_grad()
