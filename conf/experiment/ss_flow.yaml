@@ -12,7 +12,7 @@
 # Fine-tune the released flow: init_from=ckpts/ss_flow_img_dit_1_3B_64_bf16.safetensors (official key
 # names; loaded shape-tolerantly into the `model` export).
 # `debug=fast` (tests) swaps in the tiny presets, a tiny randomly initialised DINOv3 and a few synthetic
-# 64³ assets with rendered views made on first use.
+# 32³ assets with rendered views made on first use, in fp32.
 defaults:
   # the tiny models of `debug=fast`, straight from the presets
   - /model_preset/ss_flow@debug_overrides.fast.model: tiny
@@ -45,14 +45,19 @@ callbacks:
 debug_overrides:
   fast:
     data:
-      path: ${paths.data_dir}/synthetic_fast_ss64_views
-      resolution: 64
+      path: ${paths.data_dir}/synthetic_fast_32_views
+      resolution: 32
+      grid: 32                     # fully convolutional SS VAE: 32³ → 8³ latents (8³ = 512 DiT tokens)
       image_size: 32
-      synthetic: {num: 4, seed: 0, resolutions: [64], num_views: 2, view_size: 64, workers: 1, val_fraction: 0.5}
+      synthetic: {num: 4, seed: 0, resolutions: [32], num_views: 2, view_size: 64, workers: 1, val_fraction: 0.5}
       batch_size: 2
       num_workers: 0
       shuffle_buffer: 2
+    trainer:                       # fp32: reduced-precision 3D convolutions are very slow on CPUs
+      precision: 32-true
+      plugins: null
     model:
+      resolution: 8
       cond_channels: 32            # the tiny conditioner's width
     system:
       conditioner:
