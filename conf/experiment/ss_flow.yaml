@@ -15,9 +15,6 @@
 # 32³ assets with rendered views made on first use, in fp32.
 defaults:
   # the tiny models of `debug=fast`, straight from the presets
-  - /model_preset/ss_flow@debug_overrides.fast.model: tiny
-  - /model_preset/ss_vae_encoder@debug_overrides.fast.system.ss_vae.encoder: tiny
-  - /model_preset/ss_vae_decoder@debug_overrides.fast.system.ss_vae.decoder: tiny
   - override /data: ss_flow
   - override /model: ss_flow
   - override /system: ss_flow
@@ -41,31 +38,3 @@ callbacks:
     every_n_train_steps: 10000
   validation_images:           # true | generated occupancies of the validation samples to the loggers
     name: validation_images
-
-debug_overrides:
-  fast:
-    data:
-      path: ${paths.data_dir}/synthetic_fast_32_views
-      resolution: 32
-      grid: 32                     # fully convolutional SS VAE: 32³ → 8³ latents (8³ = 512 DiT tokens)
-      image_size: 32
-      synthetic: {num: 4, seed: 0, resolutions: [32], num_views: 2, view_size: 64, workers: 1, val_fraction: 0.5}
-      batch_size: 2
-      num_workers: 0
-      shuffle_buffer: 2
-    trainer:                       # fp32: reduced-precision 3D convolutions are very slow on CPUs
-      precision: 32-true
-      plugins: null
-    model:
-      resolution: 8
-      cond_channels: 32            # the tiny conditioner's width
-    system:
-      conditioner:
-        model: null
-        image_size: 32
-        random_init: {hidden_size: 32, intermediate_size: 64, num_hidden_layers: 2, num_attention_heads: 2,
-                      num_register_tokens: 4, patch_size: 16, image_size: 32}
-      sampler:
-        steps: 2
-      val_samples: 1
-      log_images: 1
