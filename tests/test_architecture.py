@@ -24,7 +24,7 @@ LAYERS = {
 # Edges inside a layer, all one way (documented there): metrics → render → ovoxel, metrics → ovoxel;
 # utils → registry; generate → pipelines.
 SAME_LAYER_EDGES = {("metrics", "render"), ("metrics", "ovoxel"), ("render", "ovoxel"), ("utils", "registry"),
-                    ("generate", "pipelines")}
+                    ("callbacks", "data"), ("generate", "pipelines")}
 
 
 def _module_name(path: Path) -> str:

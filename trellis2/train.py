@@ -54,6 +54,7 @@ from trellis2.utils.launch_env import (
     env_num_nodes,
     env_run_id,
 )
+from trellis2.callbacks.preemption import TrainingPreempted
 
 __all__ = [
     "CONFIG_DIR",
@@ -663,21 +664,17 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     """Train with a composed config; returns the run summary (also written to ``summary.json``)."""
     import lightning.pytorch as pl
 
-    from trellis2.callbacks.preemption import TrainingPreempted
-
     _route_lightning_logs()
     cfg = finalize_config(cfg)  # idempotent: a config from compose_config is already final
     _validate(cfg)
     cfg = resolve_backends(cfg)
     digest = config_hash(cfg)
     runs_root = _hydra_run_dir_is_default()
-    discovered = False
     if runs_root is not None and cfg.get("ckpt_path") == "auto":
         previous = find_preempted_run(runs_root, digest, exclude=Path(cfg.paths.output_dir))
         if previous is not None:
             with _open_struct(cfg):
                 cfg.paths.output_dir = str(previous)
-            discovered = True
             _console(f"resuming the preempted run {previous} (same task and config, hash {digest})")
     _announce_debug_data(cfg)
     bf16_warning = _warn_slow_bf16(cfg)

@@ -68,7 +68,7 @@ def _corrupt(shard, key, field):
 def test_lightning_fit_skips_corrupt_sample_and_logs_count(tmp_path):
     import lightning.pytorch as pl
 
-    from trellis2.data.datamodules import DataStatsLogger
+    from trellis2.callbacks import DataStatsLogger
     from trellis2.data.shards import list_shards
 
     _write_latents(tmp_path, n=8, per_shard=4)

@@ -15,17 +15,6 @@ from trellis2.data.synthetic import generate, make_asset
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _stages_available() -> bool:
-    from trellis2.data.stages import StageUnavailableError, check_stage_apis
-
-    try:
-        check_stage_apis(PrepareConfig(inputs=["x"], num_views=1))
-    except StageUnavailableError:
-        return False
-    return True
-
-
-needs_stages = pytest.mark.skipif(not _stages_available(), reason="trellis2.ovoxel lacks load_asset/voxelize_material/storage")
 
 
 def test_discover_inputs_folder_glob_csv(tmp_path):
@@ -79,7 +68,6 @@ def _broken_inputs(d: Path) -> dict:
     }
 
 
-@needs_stages
 def test_broken_inputs_each_recorded_with_a_reason(tmp_path):
     expected = _broken_inputs(tmp_path / "in")
     summary = prepare(PrepareConfig(inputs=[str(tmp_path / "in")], output=str(tmp_path / "out"),
@@ -101,7 +89,6 @@ def _run_prepare_cli(args, **kw):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, **kw)
 
 
-@needs_stages
 @pytest.mark.slow
 def test_kill_midway_then_rerun_completes_without_duplicates(tmp_path):
     assets = tmp_path / "assets"
@@ -143,15 +130,3 @@ def test_kill_midway_then_rerun_completes_without_duplicates(tmp_path):
     assert s3["processed"] == 0 and s3["skipped_done"] == summary["total_samples"]
 
 
-def test_missing_stage_api_fails_up_front_naming_it(tmp_path, monkeypatch):
-    import trellis2.render
-    import trellis2.render.textured as textured
-    from trellis2.data.stages import StageUnavailableError
-
-    monkeypatch.delattr(textured, "render_textured")
-    monkeypatch.delattr(trellis2.render, "render_textured", raising=False)
-    generate(tmp_path / "in", num=1, progress=False)
-    with pytest.raises(StageUnavailableError, match="render_textured"):
-        prepare(PrepareConfig(inputs=[str(tmp_path / "in")], output=str(tmp_path / "out"), num_views=2,
-                              progress=False))
-    assert not (tmp_path / "out" / "failures.jsonl").exists()  # nothing recorded against the assets

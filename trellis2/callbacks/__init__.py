@@ -11,9 +11,11 @@
 | ``replica_check`` | :class:`ReplicaCheck` | parameters identical across DDP ranks |
 | ``scvae_reconstruction`` | :class:`Reconstruction` | SC-VAE validation reconstructions (GLB, images) |
 | ``validation_images`` | :class:`ValidationImages` | images a system makes in validation (``pl_module.validation_images``) to the loggers |
+| ``data_stats`` | :class:`DataStatsLogger` | the shard data module's skipped-sample and shard-error counters |
 | ``reconstruction_metrics`` | :class:`ReconstructionMetrics` | MD / CD / F1 / normal PSNR, LPIPS on a fixed val subset |
 """
 
+from trellis2.callbacks.data_stats import DataStatsLogger
 from trellis2.callbacks.ema import EMA
 from trellis2.callbacks.grad_clip import AdaptiveGradClip
 from trellis2.callbacks.metrics import ReconstructionMetrics
@@ -26,6 +28,7 @@ from trellis2.callbacks.throughput import Throughput
 from trellis2.callbacks.validation_images import ValidationImages
 
 __all__ = [
+    "DataStatsLogger",
     "EMA",
     "AdaptiveGradClip",
     "SkipNonFinite",

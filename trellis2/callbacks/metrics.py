@@ -30,6 +30,7 @@ from lightning.pytorch.callbacks import Callback
 from trellis2.registry import CALLBACKS, METRICS
 
 from .image_log import log_image
+from trellis2.metrics import voxel_material_images
 
 __all__ = ["ReconstructionMetrics", "DEFAULT_METRIC_ARGS"]
 
@@ -185,8 +186,6 @@ class ReconstructionMetrics(Callback):
         return results
 
     def _update_materials(self, rec: Mapping[str, Any], resolution: Optional[int]) -> None:
-        from trellis2.metrics import voxel_material_images
-
         if resolution is None:
             raise TypeError("reconstruction_metrics: material_maps needs the system's voxel `resolution`")
         size = self.metric_args.get("material_maps", {}).get("image_size", 512)

@@ -29,6 +29,8 @@ from lightning.pytorch.callbacks import Callback
 from trellis2.registry import CALLBACKS
 
 from .image_log import caption, log_image
+from trellis2.ovoxel.distance import mesh_distance
+from trellis2.render import VoxelAttributes, eval_cameras, render_mesh
 
 __all__ = ["Reconstruction"]
 
@@ -112,8 +114,6 @@ class Reconstruction(Callback):
             gv, gf = rec["gt_vertices"].float().cpu(), rec["gt_faces"].cpu()
             views.append(caption(self._normal_views(gv, gf), f"{label}: truth"))
             if self.distance_points and f.numel():
-                from trellis2.ovoxel.distance import mesh_distance
-
                 d = mesh_distance(v.numpy(), f.numpy(), gv.numpy(), gf.numpy(), samples=self.distance_points)
                 m["distance_mean_voxels"] = d.mean * resolution
                 m["distance_max_voxels"] = d.hausdorff * resolution
@@ -123,8 +123,6 @@ class Reconstruction(Callback):
 
     def _material(self, rec, path: Path, resolution: int, label: str):
         import trimesh
-
-        from trellis2.render import VoxelAttributes
 
         m: dict[str, Any] = {"voxels": int(rec["coords"].shape[0])}
         if "gt_vertices" not in rec:
@@ -139,13 +137,9 @@ class Reconstruction(Callback):
 
     # --- images ----------------------------------------------------------------------------------
     def _cameras(self):
-        from trellis2.render import eval_cameras
-
         return eval_cameras(resolution=self.image_size)
 
     def _normal_views(self, v: torch.Tensor, f: torch.Tensor) -> np.ndarray:
-        from trellis2.render import render_mesh
-
         cams = self._cameras()
         if f.numel() == 0:
             return np.zeros((self.image_size, self.image_size * len(cams), 3), np.uint8)
@@ -154,8 +148,6 @@ class Reconstruction(Callback):
         return _tile(img)
 
     def _attr_views(self, v: torch.Tensor, f: torch.Tensor, field) -> np.ndarray:
-        from trellis2.render import render_mesh
-
         maps = render_mesh(v, f, self._cameras(), self.image_size, {"attrs": field})
         return _tile(maps["attrs"][:, :3].clamp(0, 1))
 

@@ -7,7 +7,6 @@ Lightning DataModules registered in ``DATAMODULES`` (``ovoxel``, ``latent``).
 
 from .datamodules import (
     MATERIAL_ATTRS,
-    DataStatsLogger,
     DatasetSpec,
     LatentDataModule,
     OVoxelDataModule,
@@ -22,7 +21,6 @@ from trellis2.data import synthetic_vectors  # noqa: F401  (spine test fixture)
 
 __all__ = [
     "MATERIAL_ATTRS",
-    "DataStatsLogger",
     "DatasetSpec",
     "LatentDataModule",
     "OVoxelDataModule",

@@ -15,6 +15,8 @@ import struct
 from pathlib import Path
 from typing import Iterator
 from urllib.parse import unquote
+from trellis2.ovoxel.convert import check_mesh_arrays as check_ovoxel_input
+from trellis2.ovoxel.errors import MeshInputError
 
 
 __all__ = [
@@ -298,9 +300,6 @@ def check_asset_file(path: str | os.PathLike) -> list[str]:
 def check_mesh_arrays(vertices, faces, name: str = "mesh") -> None:
     """Raise :class:`InvalidMeshError` if the geometry is malformed, empty, non-finite or indexes out of
     range (the checks of :func:`trellis2.ovoxel.check_mesh_arrays`, named after the asset)."""
-    from trellis2.ovoxel.convert import check_mesh_arrays as check_ovoxel_input
-    from trellis2.ovoxel.errors import MeshInputError
-
     try:
         check_ovoxel_input(vertices, faces)
     except MeshInputError as exc:

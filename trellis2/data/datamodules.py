@@ -10,28 +10,31 @@ batch) and ``is_padding`` (eval padding batches, which systems should leave out 
 from __future__ import annotations
 
 import logging
-import random
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, Optional, Sequence
 
 import numpy as np
 import torch
-from lightning.pytorch import Callback, LightningDataModule
+from lightning.pytorch import LightningDataModule
 
-from ..registry import CALLBACKS, DATAMODULES
+from trellis2 import sparse as sp
+from trellis2.ovoxel.storage import from_bytes, quantize_dual_vertices
+
+from ..registry import DATAMODULES
 from . import format as fmt
 from .filters import SampleFilter, voxel_count_key
 from .shards import list_shards, read_manifest
 from .stream import EpochLoader, ShardSource, ShardStream
 from .views import ViewSampler
+from .prepare import PrepareConfig, prepare
+from .synthetic import generate
 
 __all__ = [
     "DatasetSpec",
     "ShardDataModule",
     "OVoxelDataModule",
     "LatentDataModule",
-    "DataStatsLogger",
     "OVoxelDecoder",
     "collate_ovoxel",
     "LatentDecoder",
@@ -73,23 +76,6 @@ def _specs(path: Optional[str], datasets: Optional[Sequence[Any]]) -> list[Datas
                 raise ValueError(f"dataset entries take path, weight, name; got {sorted(d)}")
             out.append(DatasetSpec(str(d["path"]), float(d.get("weight", 1.0)), d.get("name")))
     return out
-
-
-def _require(module: str, what: str):
-    import importlib
-
-    try:
-        return importlib.import_module(module)
-    except ImportError as exc:
-        raise ImportError(f"{what} needs {module}, which is not importable: {exc}") from exc
-
-
-def _sparse_api():
-    sp = _require("trellis2.sparse", "sparse collation")
-    missing = [n for n in ("SparseTensor", "sparse_cat") if not hasattr(sp, n)]
-    if missing:
-        raise ImportError(f"sparse collation needs trellis2.sparse.{', '.join(missing)}, which is missing")
-    return sp
 
 
 # feature encodings of SparseParts in transit, expanded by materialize (on the device after transfer)
@@ -161,7 +147,6 @@ def materialize(batch: Any) -> Any:
     parts = {k: v for k, v in batch.items() if isinstance(v, SparseParts)}
     if not parts:
         return batch
-    sp = _sparse_api()
     out = dict(batch)
     for k, v in parts.items():
         if v.share is None:
@@ -194,20 +179,15 @@ class OVoxelDecoder:
     """
 
     def __init__(self, resolution: int, with_material: bool = False, with_mesh: bool = True):
-        from .stages import require_api
-
         self.resolution = int(resolution)
         self.with_material = with_material
         self.with_mesh = with_mesh
-        # resolved now: a missing API is a setup error, not a stream of "corrupt" samples
-        self.from_bytes = require_api("from_bytes", "decode")
-        self.quantize = require_api("quantize_dual_vertices", "decode")
 
     def __call__(self, raw: Mapping[str, Any]) -> dict:
         name = fmt.ovoxel_field(self.resolution)
         if name not in raw:
             raise KeyError(f"sample has no {name} (members: {sorted(k for k in raw if not k.startswith('__'))})")
-        ov = self.from_bytes(raw[name])
+        ov = from_bytes(raw[name])
         if ov.resolution != self.resolution:
             raise ValueError(f"{name} holds resolution {ov.resolution}")
         coords = ov.coords
@@ -216,7 +196,7 @@ class OVoxelDecoder:
         dv = ov.dual_vertices
         if dv.numel() and (dv.min() < 0 or dv.max() > 1):
             raise ValueError(f"{name}: dual vertices outside [0, 1]")
-        out = shape_sample(raw["__key__"], ov, self.quantize)
+        out = shape_sample(raw["__key__"], ov, quantize_dual_vertices)
         if self.with_material:
             feats = []
             for attr, ch in MATERIAL_ATTRS:
@@ -387,9 +367,6 @@ class ShardDataModule(LightningDataModule):
         out = Path(self.specs[0].path)
         if (out / "manifest.parquet").is_file() or (out / "manifest.json").is_file():
             return
-        from .prepare import PrepareConfig, prepare
-        from .synthetic import generate
-
         opts = dict(self.synthetic)
         assets = out.parent / (out.name + "_assets")
         generate(assets, int(opts.pop("num", 16)), int(opts.pop("seed", 0)), opts.pop("kinds", None))
@@ -567,14 +544,3 @@ class _TokenLimit:
 
     def __call__(self, row: Mapping) -> bool:
         return self.base(row) and int(row.get(self.key) or 0) <= self.limit
-
-
-@CALLBACKS.register("data_stats")
-class DataStatsLogger(Callback):
-    """Logs the DataModule's skip counters (``data/skipped_samples``, ``data/shard_errors``) each step."""
-
-    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-        dm = getattr(trainer, "datamodule", None)
-        if isinstance(dm, ShardDataModule):
-            pl_module.log("data/skipped_samples", float(dm.skipped_samples), on_step=True, prog_bar=False)
-            pl_module.log("data/shard_errors", float(dm.shard_errors), on_step=True, prog_bar=False)

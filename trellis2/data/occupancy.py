@@ -17,6 +17,8 @@ from typing import Any, Mapping, Optional, Sequence
 
 import torch
 
+from trellis2.ovoxel.storage import from_bytes
+
 from ..registry import DATAMODULES
 from . import format as fmt
 from .datamodules import ShardDataModule
@@ -52,17 +54,14 @@ class OccupancyDecoder:
     """Raw shard sample → ``{key, cells (M, 3) int16}`` at ``grid``³ from its ``resolution`` O-Voxel (picklable)."""
 
     def __init__(self, resolution: int, grid: int):
-        from .stages import require_api
-
         self.resolution, self.grid = int(resolution), int(grid)
         occupancy_cells(torch.zeros(0, 3), self.resolution, self.grid)  # validates the pair now
-        self.from_bytes = require_api("from_bytes", "decode")
 
     def __call__(self, raw: Mapping[str, Any]) -> dict:
         name = fmt.ovoxel_field(self.resolution)
         if name not in raw:
             raise KeyError(f"sample has no {name} (members: {sorted(k for k in raw if not k.startswith('__'))})")
-        ov = self.from_bytes(raw[name])
+        ov = from_bytes(raw[name])
         if ov.resolution != self.resolution:
             raise ValueError(f"{name} holds resolution {ov.resolution}")
         cells = occupancy_cells(ov.coords, self.resolution, self.grid)

@@ -38,9 +38,10 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, Optional, Sequence
 
 from .checks import SUPPORTED_EXTENSIONS
-from .stages import StageFailure, StageUnavailableError, check_stage_apis
+from .stages import StageFailure
 from .shards import (FailureLog, ShardWriter, asset_key, atomic_write_text, scan_shards, split_for_key, split_score,
                      write_manifest)
+from .stages import OVoxelSampleBuilder
 
 __all__ = ["PrepareConfig", "AssetTask", "discover_inputs", "prepare", "load_config", "main"]
 
@@ -189,8 +190,6 @@ def _init_worker(config: dict, threads: int) -> None:
     import torch
 
     torch.set_num_threads(threads)
-    from .stages import OVoxelSampleBuilder
-
     _WORKER_BUILDER = OVoxelSampleBuilder(PrepareConfig(**config))
 
 
@@ -256,8 +255,6 @@ def _results(cfg: PrepareConfig, tasks: list[AssetTask]) -> Iterator[dict]:
     signal handlers are untouched and the thread setting is restored afterwards) or in a spawn pool."""
     config = asdict(cfg)
     if cfg.workers <= 1:
-        from .stages import OVoxelSampleBuilder
-
         with _thread_limit(cfg.threads_per_worker):
             builder = OVoxelSampleBuilder(PrepareConfig(**config))
             for t in tasks:
@@ -282,7 +279,6 @@ def prepare(cfg: PrepareConfig) -> dict:
 
     atomic_write_text(out / "prepare_config.yaml", OmegaConf.to_yaml(OmegaConf.structured(cfg)))
 
-    check_stage_apis(cfg)  # fail now, not once per asset, when another package lacks a stage's API
     found = discover_inputs(cfg.inputs, cfg.recursive)
     keys = _hash_all([r["path"] for r in found], cfg.progress)
     scan = scan_shards(out)
@@ -516,9 +512,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         summary = prepare(cfg)
-    except StageUnavailableError as exc:
-        print(f"prepare: {exc}", file=sys.stderr)
-        return 3
     except KeyboardInterrupt:  # before any asset was processed (discovery, hashing): nothing to commit
         print("prepare: interrupted before processing started; rerun to continue", file=sys.stderr)
         return 130

@@ -4,7 +4,7 @@ store → render prompt views → meta. Each stage is timed, and any error is re
 
 The stages use the O-Voxel package (``load_asset``, ``mesh_to_ovoxel``, ``voxelize_material``,
 ``to_bytes``) and the renderer (``sphere_cameras``, ``render_textured`` on a ``TexturedMesh`` built from
-the same asset, ``sample_point_lights``). :func:`check_stage_apis` verifies before a run that all of them exist.
+the same asset, ``sample_point_lights``).
 
 Frame: the project's Z-up world (``docs/architecture.md``). ``load_asset`` turns glTF's Y-up into Z-up
 as the official (Blender-based) toolkit does, and keeps the axes of OBJ/PLY/STL/OFF; ``z_up=true`` in the
@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import importlib
 import math
 import time
 from pathlib import Path
@@ -26,6 +25,14 @@ from typing import Any, Iterator, Optional
 import numpy as np
 import torch
 
+from trellis2.ovoxel.asset import load_asset
+from trellis2.ovoxel.convert import mesh_to_ovoxel
+from trellis2.ovoxel.material import voxelize_material
+from trellis2.ovoxel.storage import to_bytes
+from trellis2.render.camera import sphere_cameras
+from trellis2.render.shading import sample_point_lights
+from trellis2.render.textured import render_textured, textured_mesh_from_asset
+
 from . import format as fmt
 from .checks import MISSING_MATERIAL_LIBRARY, check_asset_file, check_mesh_arrays, check_voxel_count
 from .filters import voxel_count_key
@@ -33,16 +40,9 @@ from .filters import voxel_count_key
 __all__ = [
     "OVoxelSampleBuilder",
     "StageFailure",
-    "StageUnavailableError",
-    "require_api",
-    "check_stage_apis",
     "z_up_argument",
     "has_real_material",
 ]
-
-
-class StageUnavailableError(RuntimeError):
-    """A stage needs an API of another trellis2 package that is not available in this installation."""
 
 
 class StageFailure(Exception):
@@ -52,59 +52,6 @@ class StageFailure(Exception):
         super().__init__(f"{stage}: {type(error).__name__}: {error}")
         self.stage = stage
         self.error = error
-
-
-# where each API lives: the package namespace first, then the defining module
-_API_MODULES = {
-    "load_asset": ("trellis2.ovoxel", "trellis2.ovoxel.asset"),
-    "mesh_to_ovoxel": ("trellis2.ovoxel", "trellis2.ovoxel.convert"),
-    "voxelize_material": ("trellis2.ovoxel", "trellis2.ovoxel.material"),
-    "to_bytes": ("trellis2.ovoxel", "trellis2.ovoxel.storage"),
-    "from_bytes": ("trellis2.ovoxel", "trellis2.ovoxel.storage"),
-    "quantize_dual_vertices": ("trellis2.ovoxel.storage",),
-    "sphere_cameras": ("trellis2.render", "trellis2.render.camera"),
-    "render_textured": ("trellis2.render", "trellis2.render.textured"),
-    "textured_mesh_from_asset": ("trellis2.render", "trellis2.render.textured"),
-    "sample_point_lights": ("trellis2.render", "trellis2.render.shading"),
-}
-
-
-def require_api(name: str, stage: str):
-    """The function ``name`` of the O-Voxel/render packages, or :class:`StageUnavailableError`."""
-    problems = []
-    for module in _API_MODULES[name]:
-        try:
-            mod = importlib.import_module(module)
-        except ImportError as exc:
-            problems.append(f"{module} not importable ({exc})")
-            continue
-        if hasattr(mod, name):
-            return getattr(mod, name)
-        problems.append(f"{module} has no {name}")
-    raise StageUnavailableError(f"stage {stage!r} needs {name}: " + "; ".join(problems))
-
-
-def stage_apis(cfg) -> list[tuple[str, str]]:
-    """(API name, stage) of everything the configured stages call."""
-    apis = [("load_asset", "load"), ("mesh_to_ovoxel", "convert"), ("to_bytes", "store")]
-    if cfg.material:
-        apis.append(("voxelize_material", "material"))
-    if cfg.num_views > 0:
-        apis += [("sphere_cameras", "render"), ("textured_mesh_from_asset", "render"), ("render_textured", "render"),
-                 ("sample_point_lights", "render")]
-    return apis
-
-
-def check_stage_apis(cfg) -> None:
-    """Raise :class:`StageUnavailableError` listing every missing API of the configured stages."""
-    missing = []
-    for name, stage in stage_apis(cfg):
-        try:
-            require_api(name, stage)
-        except StageUnavailableError as exc:
-            missing.append(str(exc))
-    if missing:
-        raise StageUnavailableError("cannot prepare: " + "; ".join(missing))
 
 
 def z_up_argument(mode: Any) -> Optional[bool]:
@@ -197,7 +144,7 @@ class OVoxelSampleBuilder:
         with self.stage("check", timings):
             warnings = check_asset_file(task.path)
         with self.stage("load", timings):
-            asset = require_api("load_asset", "load")(task.path, z_up=z_up_argument(cfg.z_up))
+            asset = load_asset(task.path, z_up=z_up_argument(cfg.z_up))
             z_up = bool(getattr(asset, "converted_from_y_up", False))
             vertices, faces = np.asarray(asset.vertices), np.asarray(asset.faces)
             check_mesh_arrays(vertices, faces, name=Path(task.path).name)
@@ -210,7 +157,6 @@ class OVoxelSampleBuilder:
         voxel_counts: dict[int, int] = {}
         ovoxels = {}
         with self.stage("convert", timings):
-            mesh_to_ovoxel = require_api("mesh_to_ovoxel", "convert")
             for res in cfg.resolutions:
                 ov = mesh_to_ovoxel(vertices, faces, res, boundary_weight=cfg.boundary_weight,
                                     regularization_weight=cfg.regularization_weight)
@@ -220,12 +166,10 @@ class OVoxelSampleBuilder:
 
         if has_material:
             with self.stage("material", timings):
-                voxelize_material = require_api("voxelize_material", "material")
                 for res in sorted(self.material_resolutions):
                     ovoxels[res].attrs.update(voxelize_material(asset, ovoxels[res]))
 
         with self.stage("store", timings):
-            to_bytes = require_api("to_bytes", "store")
             for res, ov in ovoxels.items():
                 members[fmt.ovoxel_field(res)] = to_bytes(ov)
             if cfg.store_mesh:
@@ -268,10 +212,7 @@ class OVoxelSampleBuilder:
         ``sphere_cameras`` (FoV range of the config, radius from the FoV), 1-3 random point lights per
         view, glTF materials with depth-peeled transparency."""
         cfg = self.cfg
-        sphere_cameras = require_api("sphere_cameras", "render")
-        render_textured = require_api("render_textured", "render")
-        sample_point_lights = require_api("sample_point_lights", "render")
-        mesh = require_api("textured_mesh_from_asset", "render")(asset)
+        mesh = textured_mesh_from_asset(asset)
         gen = torch.Generator().manual_seed(seed)
         cams = sphere_cameras(cfg.num_views, gen, fov_deg=tuple(cfg.fov_deg), resolution=cfg.view_size)
         lights = sample_point_lights(cams, gen)

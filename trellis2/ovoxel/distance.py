@@ -11,6 +11,7 @@ from typing import Optional
 
 import numpy as np
 from numba import njit, prange
+from ._parallel import threads_for
 
 __all__ = ["point_mesh_distance", "sample_surface", "MeshDistance", "mesh_distance"]
 
@@ -163,8 +164,6 @@ def point_mesh_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndar
         cell_size = max(float(np.median(tri_ext)) * 1.5, ext / 128.0, 1e-9)
     dims = np.maximum(np.ceil((hi - lo) / cell_size).astype(np.int64) + 1, 1)
     starts, items = _build_grid(tri, lo, float(cell_size), dims)
-    from ._parallel import threads_for
-
     with threads_for(points.shape[0] // 8):
         return _query(points, tri, lo, float(cell_size), dims, starts, items)
 

@@ -15,6 +15,8 @@ from . import _material_kernels as MK
 from ._parallel import threads_for
 from .asset import Asset, Material
 from .structure import OVoxel, linear_keys
+from .convert import check_mesh_arrays
+from .errors import MeshInputError
 
 __all__ = ["ATTR_LAYOUT", "voxelize_material", "sample_attrs", "build_mipmaps", "triangle_mip_lengths"]
 
@@ -133,9 +135,6 @@ def voxelize_material(asset: Asset, ov: OVoxel) -> dict[str, torch.Tensor]:
     ``1 − |plane distance|``. Voxels no triangle reaches get the default material (0.8 grey, metallic 0,
     roughness 0.5, alpha 1). ``ov`` must use the asset's frame (same aabb as the conversion).
     """
-    from .convert import check_mesh_arrays
-    from .errors import MeshInputError
-
     check_mesh_arrays(asset.vertices, asset.faces)
     nf = asset.faces.shape[0]
     fm = np.asarray(asset.face_material)

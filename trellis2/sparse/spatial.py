@@ -36,6 +36,7 @@ import torch
 
 from .structure import SparseStructure, Subdivision
 from .tensor import SparseTensor
+from .neighbor import voxel_keys
 
 __all__ = ["space_to_channel", "channel_to_space", "avg_groups", "dup_groups", "subdivision_between"]
 
@@ -65,8 +66,6 @@ def subdivision_between(coarse: SparseStructure, fine: SparseStructure) -> Subdi
     if fine.batch_size != coarse.batch_size:
         raise ValueError(f"batch sizes differ: coarse {coarse.batch_size}, fine {fine.batch_size}")
     # general case: look up every fine voxel's parent among the coarse coords
-    from .neighbor import voxel_keys
-
     fc = fine.coords.to(torch.int64)
     half = torch.div(fc[:, 1:], 2, rounding_mode="floor")
     child = ((fc[:, 1:] - 2 * half) * torch.tensor([1, 2, 4], device=fc.device)).sum(dim=1)

@@ -44,8 +44,11 @@ from trellis2.models.scvae import (
 from trellis2.models.scvae.losses import binary_accuracy, bce_fp32, kl_divergence, subdivision_losses
 from trellis2.ovoxel.asset import Asset, Material
 from trellis2.registry import SYSTEMS
-from trellis2.render import textured_mesh_from_asset
 from trellis2.systems.base import TrainingSystem
+from trellis2.models.scvae.mesh import decoded_ovoxels, ovoxel_meshes
+from trellis2.render import (VoxelAttributes, get_rasterizer, load_lpips, lpips_loss, render_mesh,
+                             sample_training_cameras, ssim, textured_mesh_from_asset)
+from trellis2.utils.weights import LoadReport, load_state_dict_tolerant, read_state_dict
 
 __all__ = [
     "SCVAESystem",
@@ -128,8 +131,6 @@ class SCVAESystem(TrainingSystem):
     def rasterizer(self, name: str):
         """The rasterizer ``name`` (``render.rasterizer``), made once and reused by every render loss."""
         if not self._rasterizer_holder:
-            from trellis2.render import get_rasterizer
-
             self._rasterizer_holder.append(get_rasterizer(name, self.device))
         return self._rasterizer_holder[0]
 
@@ -144,16 +145,12 @@ class SCVAESystem(TrainingSystem):
         """As the base class, plus official per-network files: a single ``.safetensors``/``.pt`` weights
         file or a list of them is placed under ``encoder.``/``decoder.`` by its key set."""
         if isinstance(source, (list, tuple)):
-            from trellis2.utils.weights import LoadReport
-
             report = LoadReport()
             for item in source:
                 report.merge(self.load_initial_weights(item, use_ema=use_ema))
             self.init_source = list(source)
             return report
         if not isinstance(source, Mapping) and _is_plain_weights_file(Path(source)):
-            from trellis2.utils.weights import load_state_dict_tolerant, read_state_dict
-
             state = map_official_state_dict(read_state_dict(source), {"encoder": self.encoder, "decoder": self.decoder})
             report = load_state_dict_tolerant(self, state)
         else:
@@ -187,8 +184,6 @@ class SCVAESystem(TrainingSystem):
     # --- helpers ----------------------------------------------------------------------------------
     def _lpips(self, pretrained: bool, path: Optional[str]) -> nn.Module:
         if not self._lpips_holder:
-            from trellis2.render import load_lpips
-
             self._lpips_holder.append(load_lpips(pretrained=pretrained, backbone_path=path))
         model = self._lpips_holder[0]
         if next(model.parameters()).device != self.device:
@@ -254,8 +249,6 @@ def _is_plain_weights_file(path: Path) -> bool:
 
 
 def _render_views(verts, faces, cameras, resolution, normal_facing, rasterizer, attrs=None, antialias=True):
-    from trellis2.render import render_mesh
-
     if faces.numel() == 0:  # nothing decoded yet: empty maps, no gradient
         b = len(cameras)
         z = lambda c: verts.new_zeros(b, c, resolution, resolution)  # noqa: E731
@@ -271,8 +264,6 @@ def _render_views(verts, faces, cameras, resolution, normal_facing, rasterizer, 
 
 def _image_group(pred: torch.Tensor, gt: torch.Tensor, l1: float, ssim_w: float, lpips_w: float, lpips_model):
     """``l1·L1 + ssim_w·(1−SSIM) + lpips_w·LPIPS`` and its parts (images in [0, 1])."""
-    from trellis2.render import lpips_loss, ssim
-
     parts = {"l1": F.l1_loss(pred, gt), "ssim": 1.0 - ssim(pred, gt)}
     total = l1 * parts["l1"] + ssim_w * parts["ssim"]
     if lpips_w:
@@ -350,9 +341,6 @@ class ShapeVAE(SCVAESystem):
 
     def render_losses(self, batch, out: sp.SparseTensor, heads, gt_flags: torch.Tensor) -> dict[str, torch.Tensor]:
         """Stage-2 render losses: decoded mesh (train-mode extraction, GT flags) vs the GT mesh."""
-        from trellis2.models.scvae.mesh import decoded_ovoxels, ovoxel_meshes
-        from trellis2.render import sample_training_cameras
-
         cfg = self.render_cfg
         meshes = batch.get("meshes")
         if not meshes:
@@ -403,8 +391,6 @@ class ShapeVAE(SCVAESystem):
     @torch.no_grad()
     def reconstruct(self, batch, max_samples: int = 4) -> list[dict[str, Any]]:
         """Inference decode (predicted structure and flags) of the first ``max_samples`` samples."""
-        from trellis2.models.scvae.mesh import decoded_ovoxels, ovoxel_meshes
-
         keep = list(range(min(max_samples, batch["shape"].batch_size)))
         xs, vs, fs = self._inputs({"shape": batch["shape"].select(keep)})
         enc = self.encoder(xs.replace(encode_shape_features(vs, fs)), sample_posterior=False)
@@ -498,8 +484,6 @@ class MaterialVAE(SCVAESystem):
     def render_losses(self, batch, x: sp.SparseTensor, out: sp.SparseTensor) -> dict[str, torch.Tensor]:
         """Base-colour and metallic-roughness-alpha maps on the GT geometry: GT textures (or, for meshes
         without materials, the GT voxel attributes) vs the decoded voxels sampled trilinearly."""
-        from trellis2.render import VoxelAttributes, sample_training_cameras
-
         cfg = self.render_cfg
         meshes = batch.get("meshes")
         if not meshes:
@@ -603,8 +587,6 @@ def _material_value(key: str, value):
 
 def _render_material(verts, faces, camera, res, attrs, textured, rasterizer) -> dict[str, torch.Tensor]:
     """(1, 6, H, W) ``pred`` and ``gt`` maps (base colour 3, metallic, roughness, alpha)."""
-    from trellis2.render import render_mesh
-
     maps = render_mesh(verts, faces, camera, res, attrs, antialias=False, backend=rasterizer, return_rast=textured is not None)
     out = {"pred": maps["pred"]}
     if textured is None:

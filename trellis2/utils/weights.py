@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any, Mapping, Optional
 
 import torch
+from trellis2.registry import MODELS
 
 __all__ = [
     "ema_info",
@@ -267,8 +268,6 @@ def export_checkpoint(
 
 def load_exported_model(path: str | Path, *, strict: bool = True) -> torch.nn.Module:
     """Rebuild a module from ``NAME.safetensors`` + ``NAME.json`` through the ``MODELS`` registry."""
-    from trellis2.registry import MODELS
-
     path = Path(path)
     weights_path = path.with_suffix(".safetensors")
     config_path = path.with_suffix(".json")

@@ -12,23 +12,11 @@ from typing import Optional
 
 import torch
 
+from ... import ovoxel
 from ... import sparse as sp
 from .decoder import ShapeHeads
 
 __all__ = ["decoded_ovoxels", "ovoxel_meshes"]
-
-
-def _ovoxel_api():
-    try:
-        from ... import ovoxel
-    except ImportError as exc:  # pragma: no cover - the package is part of the project
-        raise ImportError(f"mesh extraction needs trellis2.ovoxel: {exc}") from exc
-    missing = [n for n in ("OVoxel", "ovoxel_to_mesh") if not hasattr(ovoxel, n)]
-    if missing:
-        raise ImportError(
-            f"mesh extraction needs trellis2.ovoxel.{' and '.join(missing)}, which this installation lacks"
-        )
-    return ovoxel
 
 
 def decoded_ovoxels(
@@ -46,7 +34,6 @@ def decoded_ovoxels(
         flags: (N, 3) bool flags to use instead of the predicted ``flag_logits > 0`` (ground-truth
             topology for train-mode extraction).
     """
-    ovoxel = _ovoxel_api()
     if flags is None:
         flags = heads.flag_logits > 0
     if flags.shape != heads.flag_logits.shape:
@@ -67,5 +54,4 @@ def decoded_ovoxels(
 
 def ovoxel_meshes(ovoxels: list, train: bool = False) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """``(vertices, faces)`` of each O-Voxel (differentiable in ``train`` mode)."""
-    ovoxel = _ovoxel_api()
     return [ovoxel.ovoxel_to_mesh(ov, split_weights=ov.split_weights, train=train) for ov in ovoxels]
