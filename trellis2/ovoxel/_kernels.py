@@ -819,7 +819,7 @@ _FACE_MARGIN = 1e-3
 
 
 @njit(cache=True)
-def _solve_range(acc, keys, res, vs, reg_weight, exact, out, lo_i, hi_i):
+def _solve_range(acc, keys, res, vs, reg_weight, official_precision, out, lo_i, hi_i):
     """Dual vertices (voxel-local units) of voxels ``lo_i:hi_i``; see :func:`solve_dual_vertices`."""
     q = np.empty((4, 4), dtype=np.float32)
     a = np.empty((3, 3), dtype=np.float32)
@@ -873,7 +873,7 @@ def _solve_range(acc, keys, res, vs, reg_weight, exact, out, lo_i, hi_i):
         for k in range(3):
             lo[k] = np.float32(coord[k]) * vs
             hi[k] = np.float32(coord[k] + 1) * vs
-        if not exact:
+        if not official_precision:
             # the same quadric solved in float64 in the voxel's frame (x = lo + vs·u): A u = −(A lo + b) / vs
             a00 = np.float64(q[0, 0])
             a01 = np.float64(q[0, 1])
@@ -918,13 +918,13 @@ def _solve_range(acc, keys, res, vs, reg_weight, exact, out, lo_i, hi_i):
 
 
 @njit(cache=True, parallel=True)
-def solve_dual_vertices(acc, keys, res, vs, reg_weight, exact):
+def solve_dual_vertices(acc, keys, res, vs, reg_weight, official_precision):
     """Dual vertex of each voxel in voxel-local units [0, 1]³ (float32) from its float32 world-frame
     accumulator (regularisation ``reg_weight``·cnt·|x − mean crossing|² added in float32, as the official
     code does).
 
-    ``exact=True`` solves every voxel with the official float32 arithmetic (:func:`_solve_official_one`),
-    which reproduces the official output bit for bit from bit-identical sums. ``exact=False`` solves the
+    ``official_precision=True`` solves every voxel with the official float32 arithmetic (:func:`_solve_official_one`),
+    which reproduces the official output bit for bit from bit-identical sums. ``official_precision=False`` solves the
     same quadric in float64 in the voxel's own frame and keeps that minimum when it lies inside the voxel,
     at least ``_FACE_MARGIN`` voxel from its faces; the other voxels take the official float32 path, since
     the official box-constrained choice there depends on float32 rounding (candidates whose energies differ
@@ -934,14 +934,14 @@ def solve_dual_vertices(acc, keys, res, vs, reg_weight, exact):
     out = np.empty((n, 3), dtype=np.float32)
     nchunks = 64
     for ch in prange(nchunks):
-        _solve_range(acc, keys, res, vs, reg_weight, exact, out, (n * ch) // nchunks, (n * (ch + 1)) // nchunks)
+        _solve_range(acc, keys, res, vs, reg_weight, official_precision, out, (n * ch) // nchunks, (n * (ch + 1)) // nchunks)
     return out
 
 
 @njit(cache=True, parallel=True)
-def solve_slabs(acc, keys, counts, res, vs, reg_weight, exact):
+def solve_slabs(acc, keys, counts, res, vs, reg_weight, official_precision):
     ns = counts.shape[0]
     out = np.empty((ns, acc.shape[1], 3), dtype=np.float32)
     for s in prange(ns):
-        _solve_range(acc[s], keys[s], res, vs, reg_weight, exact, out[s], 0, counts[s])
+        _solve_range(acc[s], keys[s], res, vs, reg_weight, official_precision, out[s], 0, counts[s])
     return out

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import Optional, Union
 
 import numba
@@ -126,7 +127,32 @@ def _slab_bounds(res: int, weights, count: int) -> np.ndarray:
     return np.unique(np.concatenate([[0], cuts, [res]])).astype(np.int64)
 
 
-def _convert_serial(tri, normals, planes, local, faces, res, vs, vox_est, exact, face_weight, boundary_weight, rw):
+@dataclass(frozen=True)
+class _Triangles:
+    """The mesh as the kernels take it: box-relative float32 corners, planes, and the faces for boundary edges."""
+
+    tri: np.ndarray       # (F, 3, 3) corners relative to the box minimum
+    normals: np.ndarray
+    planes: np.ndarray
+    local: np.ndarray     # (V, 3) box-relative vertices
+    faces: np.ndarray     # (F, 3) vertex indices (canonical order unless the official precision is emulated)
+
+
+@dataclass(frozen=True)
+class _Settings:
+    """Grid and quadric weights of one conversion."""
+
+    res: int
+    voxel_size: np.float32
+    face_weight: float
+    boundary_weight: float
+    regularization_weight: float
+    official_precision: bool  # ``emulate_official_precision``: every voxel solved with the official float32 path
+
+
+def _convert_serial(mesh: _Triangles, cfg: _Settings, vox_est: float):
+    tri, normals, planes, local, faces = mesh.tri, mesh.normals, mesh.planes, mesh.local, mesh.faces
+    res, vs, face_weight, boundary_weight = cfg.res, cfg.voxel_size, cfg.face_weight, cfg.boundary_weight
     vox_cap = int(vox_est)
     brick_cap = int(min(vox_cap // 6 + 1024, ((res + 3) // 4) ** 3))
     while True:
@@ -159,14 +185,15 @@ def _convert_serial(tri, normals, planes, local, faces, res, vs, vox_est, exact,
             K.boundary_term(seg, float(boundary_weight), res, vs, *vmap, acc)
     t3 = time.perf_counter()
     with threads_for(n):
-        dv = K.solve_dual_vertices(acc, keys, res, vs, rw, exact)
+        dv = K.solve_dual_vertices(acc, keys, res, vs, cfg.regularization_weight, cfg.official_precision)
     return keys, flags, dv, (t1, t2, t3)
 
 
-def _convert_by_slabs(tri, normals, planes, local, faces, res, vs, weights, nslabs, exact, face_weight,
-                      boundary_weight, rw):
+def _convert_by_slabs(mesh: _Triangles, cfg: _Settings, weights, nslabs: int):
     """The same conversion with every phase run per x-slab in parallel; voxels are merged back into the
     serial first-touch order and every voxel's sums are those of the serial run (bitwise)."""
+    tri, normals, planes, local, faces = mesh.tri, mesh.normals, mesh.planes, mesh.local, mesh.faces
+    res, vs, face_weight, boundary_weight = cfg.res, cfg.voxel_size, cfg.face_weight, cfg.boundary_weight
     t0 = time.perf_counter()
     bounds = _slab_bounds(res, weights, nslabs)
     area, xlo, xhi = weights
@@ -200,7 +227,7 @@ def _convert_by_slabs(tri, normals, planes, local, faces, res, vs, weights, nsla
             K.boundary_slabs(seg, float(boundary_weight), res, vs, bounds, bkeys, bvals, bshift, bmask, bvox, nb,
                              acc)
     t3 = time.perf_counter()
-    dv = K.solve_slabs(acc, keys, counts, res, vs, rw, exact)
+    dv = K.solve_slabs(acc, keys, counts, res, vs, cfg.regularization_weight, cfg.official_precision)
     keys, flags, dv = K.merge_slabs(counts, stamps, keys, flags, dv)
     return keys, flags, dv, (t1 - t0, t2 - t0, t3 - t0)
 
@@ -269,7 +296,9 @@ def mesh_to_ovoxel(
     local = v.astype(np.float32) - box_np[0].astype(np.float32)
     tri = np.ascontiguousarray(local[f])
     normals, planes = _triangle_planes(tri)
-    exact = bool(emulate_official_precision)
+    mesh = _Triangles(tri, normals, planes, local, f)
+    cfg = _Settings(res, vs, float(face_weight), float(boundary_weight), float(regularization_weight),
+                    bool(emulate_official_precision))
 
     # Buffer capacity: the voxel count is close to the L1 (sum of axis-projected) area in voxel units,
     # since each voxel carries about one crossing (geometry clipped to the box: outside it makes no voxels);
@@ -283,14 +312,10 @@ def mesh_to_ovoxel(
     threads = numba.get_num_threads()
     stamp_fits = tri.shape[0] * 6.0 * float(res) ** 2 * 4.0 < 2.0 ** 62
     if threads > 1 and stamp_fits and vox_est >= 2 * MIN_WORK_PER_THREAD:
-        keys, flags, dv, tm = _convert_by_slabs(tri, normals, planes, local, f, res, vs, area_l1_axis_x(tri, vs),
-                                                2 * threads, exact, face_weight, boundary_weight,
-                                                float(regularization_weight))
+        keys, flags, dv, tm = _convert_by_slabs(mesh, cfg, area_l1_axis_x(tri, vs), 2 * threads)
         t2, t3, t4 = t1 + tm[0], t1 + tm[1], t1 + tm[2]
     else:
-        keys, flags, dv, (t2, t3, t4) = _convert_serial(tri, normals, planes, local, f, res, vs, vox_est, exact,
-                                                         face_weight, boundary_weight,
-                                                         float(regularization_weight))
+        keys, flags, dv, (t2, t3, t4) = _convert_serial(mesh, cfg, vox_est)
     coords = np.stack([keys // (res * res), (keys // res) % res, keys % res], axis=1).astype(np.int32)
     flag_bool = ((flags[:, None] >> np.arange(3, dtype=np.uint8)) & 1).astype(bool)
     t5 = time.perf_counter()
