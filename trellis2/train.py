@@ -26,6 +26,7 @@ import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from trellis2.models.dit import DiTBlock, FlowDiT
 from trellis2.registry import CALLBACKS, DATAMODULES, MODELS, SYSTEMS, UnknownPluginError
 from trellis2.utils.launch_env import (
     MultiProcessRunIdError,
@@ -276,6 +277,78 @@ def _build_loggers(cfg: DictConfig) -> list:
     ]
 
 
+# FSDP: config names of the module classes that become FSDP units / are activation-checkpointed
+FSDP_BLOCKS = {"dit_block": DiTBlock}
+_FSDP_TARGET = "lightning.pytorch.strategies.FSDPStrategy"
+_FSDP_POLICY_KEYS = ("auto_wrap_policy", "activation_checkpointing_policy")
+
+
+def _fsdp_strategy_class():
+    from lightning.pytorch.strategies import FSDPStrategy
+
+    class CPUFSDPStrategy(FSDPStrategy):
+        """Lightning's FSDPStrategy on CPU processes over gloo (the CPU tests). Lightning refuses its own
+        class (an exact type check) with any accelerator but CUDA, and wraps with ``device_id=None``,
+        which torch's FSDP refuses on a machine without an accelerator; here the CPU is named as the
+        FSDP device, the rest is Lightning's (the already-wrapped path: activation checkpointing)."""
+
+        def _setup_model(self, model: torch.nn.Module) -> torch.nn.Module:
+            from torch.distributed.fsdp import FullyShardedDataParallel
+
+            if not any(isinstance(m, FullyShardedDataParallel) for m in model.modules()):
+                model = FullyShardedDataParallel(
+                    module=model,
+                    cpu_offload=self.cpu_offload,
+                    mixed_precision=self.mixed_precision_config,
+                    sharding_strategy=self.sharding_strategy,
+                    device_id=torch.device("cpu"),
+                    **self.kwargs,
+                )
+                self.kwargs.pop("auto_wrap_policy", None)  # applied
+            return super()._setup_model(model)
+
+    return CPUFSDPStrategy
+
+
+def _fsdp_block_set(key: str, value: Any) -> Optional[set]:
+    if value is None:
+        return None
+    names = [value] if isinstance(value, str) else list(value)
+    unknown = [n for n in names if n not in FSDP_BLOCKS]
+    if unknown:
+        raise ConfigError(f"trainer.strategy.{key}: unknown block {unknown}; known: {', '.join(FSDP_BLOCKS)} (or null)")
+    return {FSDP_BLOCKS[n] for n in names}
+
+
+def _build_trainer(cfg: DictConfig, system, callbacks: list, loggers: list):
+    """The Lightning trainer; an FSDP strategy gets its block classes (``FSDP_BLOCKS``) and, when it
+    checkpoints activations by block, the DiTs' own block checkpointing is switched off (not both)."""
+    strategy = _plain(cfg.trainer.get("strategy"))
+    if not (isinstance(strategy, Mapping) and strategy.get("_target_") == _FSDP_TARGET):
+        return hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False, _convert_="all")
+    policies = {key: _fsdp_block_set(key, strategy.pop(key, None)) for key in _FSDP_POLICY_KEYS}
+    if policies["activation_checkpointing_policy"]:
+        for name, module in system.named_modules():
+            if isinstance(module, FlowDiT):
+                if module.memory_controller is not None:
+                    raise ConfigError(
+                        f"{name}: elastic block checkpointing (memory_controller) and FSDP activation "
+                        "checkpointing exclude each other; set trainer.strategy.activation_checkpointing_policy=null"
+                    )
+                if module.checkpoint_blocks:
+                    log.info("%s: FSDP checkpoints the DiT blocks; the model's checkpoint_blocks=%d is switched off",
+                             name, module.checkpoint_blocks)
+                    module.checkpoint_blocks = 0
+    if str(cfg.trainer.get("accelerator")) == "cpu":
+        strategy.pop("_target_")
+        built = _fsdp_strategy_class()(**strategy, **{k: v for k, v in policies.items() if v})
+    else:
+        built = hydra.utils.instantiate(strategy, **{k: v for k, v in policies.items() if v}, _convert_="all")
+    trainer_cfg = {k: v for k, v in _plain(cfg.trainer).items() if k != "strategy"}
+    return hydra.utils.instantiate(trainer_cfg, strategy=built, callbacks=callbacks, logger=loggers or False,
+                                   _convert_="all")
+
+
 def build(cfg: DictConfig) -> dict[str, Any]:
     """Validate ``cfg`` and build ``{"datamodule", "system", "callbacks", "loggers", "trainer"}``."""
     _validate(cfg)
@@ -288,7 +361,7 @@ def build(cfg: DictConfig) -> dict[str, Any]:
     lightning_module = sys_cls(model=model, **sys_kwargs)
     callbacks = _build_callbacks(cfg)
     loggers = _build_loggers(cfg)
-    trainer = hydra.utils.instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False, _convert_="all")
+    trainer = _build_trainer(cfg, lightning_module, callbacks, loggers)
     return {
         "datamodule": datamodule,
         "system": lightning_module,

@@ -6,6 +6,9 @@ checkpoint as ``checkpoint["ema_state_dict"]`` keyed like the system's ``state_d
 ``tools/export_weights.py`` reads. Which parameters are averaged is the system's choice:
 ``pl_module.ema_parameters()`` (all trainable parameters by default).
 
+Under FSDP each rank averages its own shard of the parameters; the checkpoint still holds the full
+averaged tensors under the plain parameter names (gathered on save, sharded again on resume).
+
 Deviation from the official code: the EMA is kept on every rank instead of rank 0 only, so evaluation
 with EMA weights behaves the same on all ranks (memory: one fp32 copy of the parameters per process).
 """
@@ -20,6 +23,7 @@ import torch
 from lightning.pytorch.callbacks import Callback
 
 from trellis2.registry import CALLBACKS
+from trellis2.utils.fsdp import clean_name, fsdp_root, full_parameters, named_clean_parameters
 from trellis2.utils.weights import EMA_STATE_KEY
 
 __all__ = ["EMA"]
@@ -55,25 +59,58 @@ class EMA(Callback):
         self._last_step = state_dict.get("last_step")
 
     def on_save_checkpoint(self, trainer: pl.Trainer, pl_module: pl.LightningModule, checkpoint: dict) -> None:
-        if self._shadow:
+        root = fsdp_root(trainer.model)
+        if self._shadow and root is not None:
+            checkpoint[EMA_STATE_KEY] = self._gather_full(root, pl_module)
+        elif self._shadow:
             checkpoint[EMA_STATE_KEY] = dict(zip(self._names, self._shadow))
         elif self._loaded is not None:  # saved before fit started (e.g. right after restore)
             checkpoint[EMA_STATE_KEY] = self._loaded
 
     def on_load_checkpoint(self, trainer: pl.Trainer, pl_module: pl.LightningModule, checkpoint: dict) -> None:
         self._loaded = checkpoint.get(EMA_STATE_KEY)
+        if self._shadow and self._loaded is not None:  # FSDP restores after on_fit_start
+            self._shadow = self._shadow_from(self._loaded, trainer, pl_module)
+            self._loaded = None
+
+    @torch.no_grad()
+    def _gather_full(self, root, pl_module: pl.LightningModule) -> dict[str, torch.Tensor]:
+        """The full averaged tensors from the shards (collective: all ranks call it)."""
+        self._swap()
+        try:
+            with full_parameters(root):
+                full = dict(named_clean_parameters(pl_module))
+                return {n: full[n].detach().to("cpu", torch.float32).clone() for n in self._names}
+        finally:
+            self._swap()
+
+    @torch.no_grad()
+    def _shadow_from(self, loaded: dict, trainer: pl.Trainer, pl_module: pl.LightningModule) -> list[torch.Tensor]:
+        missing = [n for n in self._names if n not in loaded]
+        if missing:
+            raise KeyError(f"ema: the checkpoint's EMA lacks {len(missing)} parameters, e.g. {missing[:5]}")
+        root = fsdp_root(trainer.model)
+        if root is None:
+            return [loaded[n].to(p.device, torch.float32).clone() for n, p in zip(self._names, self._params)]
+        # FSDP: write the full EMA into the parameters, keep each rank's shard of it, restore the weights
+        current = [p.detach().clone() for p in self._params]
+        with full_parameters(root, writeback=True):
+            full = dict(named_clean_parameters(pl_module))
+            for n in self._names:
+                full[n].copy_(loaded[n].to(full[n].device, full[n].dtype))
+        shadow = [p.detach().to(torch.float32).clone() for p in self._params]
+        for p, c in zip(self._params, current):
+            p.copy_(c)
+        return shadow
 
     # --- lifecycle -------------------------------------------------------------------------------
     def on_fit_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         named = _ema_named_parameters(pl_module)
         if not named:
             raise ValueError("ema: the system has no trainable parameters to average")
-        self._names, self._params = list(named), list(named.values())
+        self._names, self._params = [clean_name(n) for n in named], list(named.values())
         if self._loaded is not None:
-            missing = [n for n in self._names if n not in self._loaded]
-            if missing:
-                raise KeyError(f"ema: the checkpoint's EMA lacks {len(missing)} parameters, e.g. {missing[:5]}")
-            self._shadow = [self._loaded[n].to(p.device, torch.float32).clone() for n, p in named.items()]
+            self._shadow = self._shadow_from(self._loaded, trainer, pl_module)
             self._loaded = None
         else:  # start from the current weights (after init_from), as the official fine-tuning does
             self._shadow = [p.detach().to(torch.float32).clone() for p in self._params]

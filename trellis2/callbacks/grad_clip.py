@@ -6,7 +6,8 @@ from the buffer (so it never exceeds ``max_norm``). Non-finite norms are not sto
 its position and the threshold are checkpointed, so a resumed run clips exactly as an uninterrupted one.
 
 Runs in ``on_before_optimizer_step``: after gradient accumulation and the DDP all-reduce, and after
-the mixed-precision loss scale was removed, so every rank clips identical gradients identically.
+the mixed-precision loss scale was removed, so every rank clips identical gradients identically. Under FSDP the gradients are sharded: the norm is
+the joint one over all ranks (FSDP's ``clip_grad_norm_``).
 Do not combine with ``trainer.gradient_clip_val`` (``trellis2.train`` refuses the combination).
 """
 
@@ -21,6 +22,7 @@ import torch
 from lightning.pytorch.callbacks import Callback
 
 from trellis2.registry import CALLBACKS
+from trellis2.utils.fsdp import clip_grad_norm, fsdp_root
 
 __all__ = ["AdaptiveGradClip"]
 
@@ -87,10 +89,15 @@ class AdaptiveGradClip(Callback):
 
     def on_before_optimizer_step(self, trainer: pl.Trainer, pl_module: pl.LightningModule, optimizer) -> None:
         params = [p for group in optimizer.param_groups for p in group["params"]]
-        if not any(p.grad is not None for p in params):  # a skipped step
-            return
+        root = fsdp_root(trainer.model)
         threshold = self.threshold
-        self.last_norm = self.clip(params)
+        if root is not None:  # sharded gradients: the joint norm over all ranks (collective)
+            self.last_norm = clip_grad_norm(root, threshold)
+            self.record(self.last_norm)
+        elif not any(p.grad is not None for p in params):  # a skipped step
+            return
+        else:
+            self.last_norm = self.clip(params)
         if self.log and math.isfinite(self.last_norm):
             pl_module.log_dict(
                 {"train/grad_norm": self.last_norm, "train/grad_clip_threshold": threshold},

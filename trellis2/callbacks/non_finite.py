@@ -19,6 +19,7 @@ import torch
 from lightning.pytorch.callbacks import Callback
 
 from trellis2.registry import CALLBACKS
+from trellis2.utils.fsdp import fsdp_root
 
 log = logging.getLogger(__name__)
 
@@ -53,6 +54,8 @@ class SkipNonFinite(Callback):
     def on_before_optimizer_step(self, trainer: pl.Trainer, pl_module: pl.LightningModule, optimizer) -> None:
         params = [p for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
         skipped = bool(params) and not self.gradients_finite([p.grad for p in params])
+        if fsdp_root(trainer.model) is not None:  # sharded gradients: skip when any rank's shard is bad
+            skipped = bool(trainer.strategy.reduce_boolean_decision(skipped, all=False))
         pl_module.last_step_skipped = skipped
         if skipped:
             for p in params:

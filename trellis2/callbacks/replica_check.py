@@ -3,6 +3,7 @@
 At the end of training (and with ``every_n_steps``, periodically) it computes, per parameter, the
 element-wise max minus min over ranks, and raises if the largest difference exceeds ``atol``. It
 communicates one parameter at a time, so its memory cost is one extra copy of the largest tensor.
+Under FSDP the parameters are sharded, not replicated: the check is skipped (``max_abs_diff`` None).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.utilities import rank_zero_info
 
 from trellis2.registry import CALLBACKS
+from trellis2.utils.fsdp import fsdp_root
 
 __all__ = ["ReplicaCheck", "ReplicaDivergenceError", "replica_max_abs_diff"]
 
@@ -49,6 +51,9 @@ class ReplicaCheck(Callback):
 
     def _check(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         self.world_size = trainer.world_size
+        if fsdp_root(trainer.model) is not None:  # each rank holds its own shard: there are no replicas
+            self.max_abs_diff = None
+            return
         self.max_abs_diff = replica_max_abs_diff(pl_module)
         rank_zero_info(f"replica check over {trainer.world_size} ranks: max |difference| = {self.max_abs_diff:g}")
         if self.max_abs_diff > self.atol:

@@ -22,6 +22,7 @@ import torch
 __all__ = [
     "EXPORT_FORMAT",
     "CHECKPOINT_META_KEY",
+    "SHARDED_META_FILE",
     "EMA_STATE_KEY",
     "LoadReport",
     "read_state_dict",
@@ -40,9 +41,41 @@ EMA_STATE_KEY = "ema_state_dict"  # checkpoint["ema_state_dict"] = {system state
 _TORCH_SUFFIXES = (".pt", ".pth", ".bin", ".ckpt")
 
 
+SHARDED_META_FILE = "meta.pt"  # the non-tensor part of Lightning's sharded FSDP checkpoint directory
+
+
+def _read_sharded_checkpoint(path: Path) -> dict[str, Any]:
+    """Consolidate a sharded FSDP checkpoint directory (torch.distributed.checkpoint files + ``meta.pt``,
+    as Lightning's FSDPStrategy writes with ``state_dict_type: sharded``) into one full checkpoint dict,
+    in this process, without a process group."""
+    import tempfile
+
+    from torch.distributed.checkpoint.format_utils import dcp_to_torch_save
+
+    meta = path / SHARDED_META_FILE
+    if not meta.is_file() or not (path / ".metadata").is_file():
+        raise FileNotFoundError(
+            f"{path} is a directory but not a sharded FSDP checkpoint (needs .metadata and {SHARDED_META_FILE})"
+        )
+    checkpoint = torch.load(meta, map_location="cpu", weights_only=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        full = Path(tmp) / "full.pt"
+        dcp_to_torch_save(str(path), str(full))
+        tensors = torch.load(full, map_location="cpu", weights_only=True)
+    checkpoint["state_dict"] = tensors.pop("model")
+    checkpoint["optimizer_states"] = [tensors[k] for k in sorted(tensors) if k.startswith("optimizer_")]
+    return checkpoint
+
+
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Load a Lightning checkpoint written by trellis2 (tensors and primitives only: ``weights_only``)."""
+    """Load a Lightning checkpoint written by trellis2 (tensors and primitives only: ``weights_only``).
+
+    A file (single process, DDP, or FSDP with the full state dict) or a sharded FSDP checkpoint
+    directory, consolidated here into the same full dict (parameter names without FSDP wrappers).
+    """
     path = Path(path)
+    if path.is_dir():
+        return _read_sharded_checkpoint(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     obj = torch.load(path, map_location="cpu", weights_only=True)
