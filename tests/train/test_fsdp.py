@@ -144,3 +144,15 @@ def test_fsdp_block_names():
     assert _fsdp_block_set("auto_wrap_policy", None) is None
     with pytest.raises(ConfigError, match="activation_checkpointing_policy.*unknown block"):
         _fsdp_block_set("activation_checkpointing_policy", "dit_blok")
+
+
+def test_wrapper_segments_are_dropped_from_names():
+    assert clean_name("model._fsdp_wrapped_module.blocks.0._checkpoint_wrapped_module.mlp.mlp.0.weight") == \
+        "model.blocks.0.mlp.mlp.0.weight"
+    assert clean_name("model.blocks.0.mlp.mlp.0.weight") == "model.blocks.0.mlp.mlp.0.weight"
+
+
+def test_a_directory_that_is_not_a_sharded_checkpoint_is_named(tmp_path):
+    (tmp_path / "last.ckpt").mkdir()
+    with pytest.raises(FileNotFoundError, match="last.ckpt is a directory but not a sharded FSDP checkpoint"):
+        read_checkpoint(tmp_path / "last.ckpt")
