@@ -382,7 +382,7 @@ def _resume_path(cfg: DictConfig, checkpoint_dir: Path) -> Optional[str]:
     if value == "auto":
         return str(last) if last.exists() else None
     path = Path(str(value))
-    if not path.is_file():
+    if not path.exists():  # a file, or a sharded FSDP checkpoint directory
         raise ConfigError(f"ckpt_path: {path} does not exist")
     return str(path)
 
