@@ -14,6 +14,7 @@ ema:
   name: ema
   decay: 0.9999
   evaluate_with_ema: false
+  warmup: true           # effective decay min(decay, (1+n)/(10+n)) at update n: meaningful early
 grad_clip:
   name: adaptive_grad_clip
   max_norm: 1.0
@@ -34,6 +35,8 @@ preemption:
 replica_check:
   name: replica_check
   atol: 0.0
+progress_bar:            # dropped when trainer.enable_progress_bar is false
+  name: step_progress_bar
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: step

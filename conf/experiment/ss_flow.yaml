@@ -7,15 +7,14 @@
 #     system.ss_vae.encoder_weights=ckpts/ss_enc_conv3d_16l8_fp16.safetensors \
 #     system.ss_vae.decoder_weights=ckpts/ss_dec_conv3d_16l8_fp16.safetensors \
 #     system.conditioner.model=path/to/dinov3-vitl16-pretrain-lvd1689m
+# Pre-encoded SS latents instead of on-the-fly encoding (tools/encode_latents.py --ss-encoder ... --ss-name ss):
+#   data=latent data.ss=ss data.image_size=512 (one random view per sample, the same official crop)
 # Fine-tune the released flow: init_from=ckpts/ss_flow_img_dit_1_3B_64_bf16.safetensors (official key
 # names; loaded shape-tolerantly into the `model` export).
 # `debug=fast` (tests) swaps in the tiny presets, a tiny randomly initialised DINOv3 and a few synthetic
-# 64³ assets with rendered views made on first use.
+# 32³ assets with rendered views made on first use, in fp32.
 defaults:
   # the tiny models of `debug=fast`, straight from the presets
-  - /model_preset/ss_flow@debug_overrides.fast.model: tiny
-  - /model_preset/ss_vae_encoder@debug_overrides.fast.system.ss_vae.encoder: tiny
-  - /model_preset/ss_vae_decoder@debug_overrides.fast.system.ss_vae.decoder: tiny
   - override /data: ss_flow
   - override /model: ss_flow
   - override /system: ss_flow
@@ -37,26 +36,5 @@ trainer:
 callbacks:
   model_checkpoint:
     every_n_train_steps: 10000
-
-debug_overrides:
-  fast:
-    data:
-      path: ${paths.data_dir}/synthetic_fast_ss64_views
-      resolution: 64
-      image_size: 32
-      synthetic: {num: 4, seed: 0, resolutions: [64], num_views: 2, view_size: 64, workers: 1, val_fraction: 0.5}
-      batch_size: 2
-      num_workers: 0
-      shuffle_buffer: 2
-    model:
-      cond_channels: 32            # the tiny conditioner's width
-    system:
-      conditioner:
-        model: null
-        image_size: 32
-        random_init: {hidden_size: 32, intermediate_size: 64, num_hidden_layers: 2, num_attention_heads: 2,
-                      num_register_tokens: 4, patch_size: 16, image_size: 32}
-      sampler:
-        steps: 2
-      val_samples: 1
-      log_images: 1
+  validation_images:           # true | generated occupancies of the validation samples to the loggers
+    name: validation_images

@@ -33,11 +33,21 @@ def _flag_closure_holds(ov) -> bool:
 
 
 @pytest.mark.slow
+def _reference_input(path):
+    """The mesh the reference figures were made from: the file's scene with its node transforms. For a
+    skinned glTF (Silver) that differs from ``load_asset``, which poses skinned meshes by their joints."""
+    if path.suffix.lower() not in (".glb", ".gltf") or "skins" not in path.read_bytes()[:1 << 16].decode("latin-1"):
+        asset = load_asset(path, z_up=False)
+        return asset.vertices, asset.faces
+    mesh = trimesh.load(path, process=False, force="mesh")
+    return normalize_vertices(np.asarray(mesh.vertices))[0], np.asarray(mesh.faces)
+
+
 def test_voxel_counts_match_the_official_converter(mesh_files):
     for name, (n64, n256) in OFFICIAL_COUNTS.items():
-        asset = load_asset(mesh_files[name], z_up=False)
+        vertices, faces = _reference_input(mesh_files[name])
         for res, expected in ((64, n64), (256, n256)):
-            ov = mesh_to_ovoxel(asset.vertices, asset.faces, res)
+            ov = mesh_to_ovoxel(vertices, faces, res)
             assert ov.num_voxels == expected, f"{name} @{res}: {ov.num_voxels} voxels, official {expected}"
             dv = ov.dual_vertices
             assert float(dv.min()) >= 0.0 and float(dv.max()) <= 1.0
@@ -228,16 +238,16 @@ def test_bad_parameters():
         mesh_to_ovoxel(v, f, 32, boundary_weight=-1)
 
 
-@pytest.mark.parametrize("name", ["bunny", "Duck", "fandisk"])
+@pytest.mark.parametrize("name", ["bunny", "Duck", "fandisk", "soup"])
 def test_dual_vertices_agree_with_official_float32_precision(mesh_files, name):
-    # the default voxel-local accumulation vs an emulation of the official float32 world-frame
-    # accumulation and float32 solve: acceptance is 0.01 voxel mean, 0.05 voxel at the 99th percentile
+    # the default mode (canonical face vertex order, float64 interior solves) vs the bit-exact emulation
+    # of the official arithmetic: acceptance is 0.01 voxel at the 99th percentile (soup: unwelded triangles)
     asset = load_asset(mesh_files[name])
     ours = mesh_to_ovoxel(asset.vertices, asset.faces, 256)
     official = mesh_to_ovoxel(asset.vertices, asset.faces, 256, emulate_official_precision=True)
     assert torch.equal(ours.coords, official.coords) and torch.equal(ours.flags, official.flags)
     d = (ours.dual_vertices - official.dual_vertices).norm(dim=1)
-    assert float(d.mean()) <= 0.01 and float(d.quantile(0.99)) <= 0.05, (float(d.mean()), float(d.quantile(0.99)))
+    assert float(d.mean()) <= 0.005 and float(d.quantile(0.99)) <= 0.01, (float(d.mean()), float(d.quantile(0.99)))
 
 
 def test_slab_parallel_conversion_is_bitwise_the_serial_one(mesh_files):

@@ -23,9 +23,10 @@ from pathlib import Path
 
 import pytest
 import torch
+from omegaconf import OmegaConf
 
 from spine_helpers import subprocess_env
-from trellis2.train import _fsdp_block_set, ConfigError
+from trellis2.train import CONFIG_DIR, ConfigError, _fsdp_block_set
 from trellis2.models.dit import DiTBlock
 from trellis2.utils.fsdp import clean_name
 from trellis2.utils.weights import EMA_STATE_KEY, export_checkpoint, load_exported_model, read_checkpoint
@@ -47,14 +48,23 @@ def _descendants(pid: int) -> list[int]:
     return out
 
 
-def _train(tmp: Path, name: str, trainer: str, *extra: str) -> Path:
+def _strategy_override(trainer: str, **changes: str) -> str:
+    """``trainer.strategy={...}`` from conf/trainer/<trainer>.yaml: `debug=fast` sets `strategy: auto` over
+    the trainer group's strategy, and only the command line comes after it."""
+    spec = dict(OmegaConf.to_container(OmegaConf.load(CONFIG_DIR / "trainer" / f"{trainer}.yaml").strategy))
+    spec.update(changes)
+    items = ",".join(f"{k}:{'null' if v is None else str(v).lower() if isinstance(v, bool) else v}" for k, v in spec.items())
+    return "trainer.strategy={" + items + "}"
+
+
+def _train(tmp: Path, name: str, trainer: str, *extra: str, **strategy: str) -> Path:
     """Two CPU processes (Lightning's launcher) of the tiny ss_flow run; returns its run directory."""
     log_dir = tmp / name
     args = [
-        "+experiment=ss_flow", "debug=fast", f"trainer={trainer}", "trainer/precision=fp32",
-        "trainer.accelerator=cpu", "trainer.devices=2", "~debug.trainer.strategy", "~debug.trainer.devices",
-        "debug.trainer.max_steps=5", "debug.trainer.limit_val_batches=0", f"paths.log_dir={log_dir}",
-        f"paths.data_dir={tmp / 'data'}", "hydra.run.dir=" + str(log_dir / "run"), *extra,
+        "+experiment=ss_flow", "debug=fast", f"trainer={trainer}", _strategy_override(trainer, **strategy),
+        "trainer/precision=fp32", "trainer.accelerator=cpu", "trainer.devices=2", "trainer.max_steps=5",
+        "trainer.limit_val_batches=0", "callbacks.model_checkpoint.every_n_train_steps=2",
+        f"paths.log_dir={log_dir}", f"paths.data_dir={tmp / 'data'}", "hydra.run.dir=" + str(log_dir / "run"), *extra,
     ]
     proc = subprocess.Popen([sys.executable, "-m", "trellis2.train", *args], cwd=tmp, env=subprocess_env(),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
@@ -82,7 +92,7 @@ def runs(tmp_path_factory):
     fsdp = _train(tmp, "fsdp", "fsdp")
     # resume from the uninterrupted run's step-2 checkpoint, saving sharded checkpoints from then on
     resumed = _train(tmp, "resumed", "fsdp", f"ckpt_path={fsdp / 'checkpoints' / 'step00000002.ckpt'}",
-                     "trainer.strategy.state_dict_type=sharded")
+                     state_dict_type="sharded")
     return {"ddp": ddp, "fsdp": fsdp, "resumed": resumed, "tmp": tmp}
 
 

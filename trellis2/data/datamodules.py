@@ -305,7 +305,7 @@ class LatentDecoder:
         if self.cond:
             cond = np.asarray(fmt.decode_npy(raw[fmt.cond_field(self.cond)]), dtype=np.float32)
             if cond.ndim == 3:  # per view
-                view = self.views.pick(len(cond)) if view is None else view
+                view = self.views.pick(len(cond), raw) if view is None else view
                 if view >= len(cond):
                     raise IndexError(f"cond {self.cond}: features of {len(cond)} views, view {view} chosen")
                 cond = cond[view]
