@@ -170,6 +170,17 @@ def shape_sample(key: str, ov, quantize: Callable) -> dict:
     return {"key": key, "coords": ov.coords.to(torch.int16), "shape_u8": shape}
 
 
+def read_ovoxel(raw: Mapping[str, Any], resolution: int):
+    """The sample's O-Voxel at ``resolution`` (a :class:`~trellis2.ovoxel.OVoxel`), or a named error."""
+    name = fmt.ovoxel_field(resolution)
+    if name not in raw:
+        raise KeyError(f"sample has no {name} (members: {sorted(k for k in raw if not k.startswith('__'))})")
+    ov = from_bytes(raw[name])
+    if ov.resolution != resolution:
+        raise ValueError(f"{name} holds resolution {ov.resolution}")
+    return ov
+
+
 class OVoxelDecoder:
     """Raw sample → ``{key, coords, shape_u8, material_u8?, mesh?}`` (picklable, for DataLoader workers).
 
@@ -184,12 +195,8 @@ class OVoxelDecoder:
         self.with_mesh = with_mesh
 
     def __call__(self, raw: Mapping[str, Any]) -> dict:
+        ov = read_ovoxel(raw, self.resolution)
         name = fmt.ovoxel_field(self.resolution)
-        if name not in raw:
-            raise KeyError(f"sample has no {name} (members: {sorted(k for k in raw if not k.startswith('__'))})")
-        ov = from_bytes(raw[name])
-        if ov.resolution != self.resolution:
-            raise ValueError(f"{name} holds resolution {ov.resolution}")
         coords = ov.coords
         if coords.numel() and (coords.min() < 0 or coords.max() >= self.resolution):
             raise ValueError(f"{name}: coords outside [0, {self.resolution})")

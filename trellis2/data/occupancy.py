@@ -17,11 +17,8 @@ from typing import Any, Mapping, Optional, Sequence
 
 import torch
 
-from trellis2.ovoxel.storage import from_bytes
-
 from ..registry import DATAMODULES
-from . import format as fmt
-from .datamodules import ShardDataModule
+from .datamodules import ShardDataModule, read_ovoxel
 from .filters import SampleFilter
 
 __all__ = ["occupancy_cells", "dense_occupancy", "OccupancyDecoder", "collate_occupancy", "OccupancyDataModule"]
@@ -58,12 +55,7 @@ class OccupancyDecoder:
         occupancy_cells(torch.zeros(0, 3), self.resolution, self.grid)  # validates the pair now
 
     def __call__(self, raw: Mapping[str, Any]) -> dict:
-        name = fmt.ovoxel_field(self.resolution)
-        if name not in raw:
-            raise KeyError(f"sample has no {name} (members: {sorted(k for k in raw if not k.startswith('__'))})")
-        ov = from_bytes(raw[name])
-        if ov.resolution != self.resolution:
-            raise ValueError(f"{name} holds resolution {ov.resolution}")
+        ov = read_ovoxel(raw, self.resolution)
         cells = occupancy_cells(ov.coords, self.resolution, self.grid)
         return {"key": raw["__key__"], "cells": cells.to(torch.int16), "grid": self.grid}
 
