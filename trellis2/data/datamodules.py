@@ -268,9 +268,10 @@ def _num_voxels(sample: dict) -> int:
 
 
 class LatentDecoder:
-    """Raw latent sample → ``{key, coords?, latent?, ss?, cond?, image?, view?}`` (picklable).
+    """Raw latent sample → ``{key, coords?, latent?, shape_latent?, ss?, cond?, image?, view?}`` (picklable).
 
-    ``latent``: (L, C) features of ``latent_{latent}.npz`` at ``coords`` (L, 3); ``ss``: dense
+    ``latent``: (L, C) features of ``latent_{latent}.npz`` at ``coords`` (L, 3); ``shape_latent``: the
+    features of ``latent_{concat_latent}.npz`` (the material flow's shape latent; same coords required); ``ss``: dense
     ``ss_{ss}.npy`` tensor; ``cond``: precomputed prompt features ``cond_{cond}.npy`` — per view (V, N, C)
     arrays give the (N, C) features of the chosen view; ``image``: one prompt view, official crop
     (:func:`trellis2.data.views.crop_view`: square bbox crop, LANCZOS resize, premultiplied RGB (3, S, S) in
@@ -279,10 +280,13 @@ class LatentDecoder:
     """
 
     def __init__(self, latent: Optional[str] = None, ss: Optional[str] = None, cond: Optional[str] = None,
-                 image_size: Optional[int] = None, random_view: bool = False, seed: int = 0):
+                 image_size: Optional[int] = None, random_view: bool = False, seed: int = 0,
+                 concat_latent: Optional[str] = None):
         if not (latent or ss):
             raise ValueError("LatentDecoder needs latent and/or ss names")
-        self.latent, self.ss, self.cond = latent, ss, cond
+        if concat_latent and not latent:
+            raise ValueError("LatentDecoder: concat_latent needs latent")
+        self.latent, self.ss, self.cond, self.concat_latent = latent, ss, cond, concat_latent
         self.image_size, self.random_view = image_size, random_view
         self.views = ViewSampler(image_size or 1, random_view=random_view, seed=seed)
 
@@ -297,6 +301,13 @@ class LatentDecoder:
                 raise ValueError(f"latent {self.latent}: non-finite features")
             out["latent"] = torch.from_numpy(feats.astype(np.float32))
             out["coords"] = torch.from_numpy(coords.astype(np.int32))
+        if self.concat_latent:
+            z2 = fmt.decode_npz(raw[fmt.latent_field(self.concat_latent)])
+            if not np.array_equal(z2["coords"], coords):
+                raise ValueError(f"latent {self.concat_latent}: coords differ from those of latent {self.latent}")
+            if z2["feats"].ndim != 2 or not np.isfinite(z2["feats"]).all():
+                raise ValueError(f"latent {self.concat_latent}: bad or non-finite features {z2['feats'].shape}")
+            out["shape_latent"] = torch.from_numpy(z2["feats"].astype(np.float32))
         if self.ss:
             out["ss"] = torch.from_numpy(np.asarray(fmt.decode_npy(raw[fmt.ss_field(self.ss)]), dtype=np.float32))
         view = None
@@ -320,6 +331,8 @@ def collate_latent(samples: list[dict]) -> dict:
     if "latent" in samples[0]:
         batch["latent"] = _sparse_parts([s["latent"] for s in samples], [s["coords"] for s in samples])
         batch["num_tokens"] = torch.tensor([len(s["coords"]) for s in samples], dtype=torch.int64)
+    if "shape_latent" in samples[0]:
+        batch["shape_latent"] = SparseParts(torch.cat([s["shape_latent"] for s in samples], 0), share="latent")
     for k in ("ss", "cond", "image"):
         if k in samples[0]:
             batch[k] = torch.stack([s[k] for s in samples])
@@ -526,8 +539,11 @@ class OVoxelDataModule(ShardDataModule):
 @DATAMODULES.register("latent")
 class LatentDataModule(ShardDataModule):
     """Latent shards for the flow models: sparse latents (``latent``), dense structure latents / grids
-    (``ss``), prompt features (``cond``) or prompt images (``image_size``). ``max_voxels`` is the token
-    budget of one micro-batch (each sample costs its latent token count, or 1 without sparse latents)."""
+    (``ss``), prompt features (``cond``) or prompt images (``image_size``); ``concat_latent`` names a second
+    sparse latent of each sample (``shape_latent``, on the same voxels: the material flow's shape). ``max_voxels``
+    is the token budget of one micro-batch (each sample costs its latent token count, or 1 without sparse
+    latents). ``synthetic`` (``{num, seed, resolution, kinds, num_views, view_size, ...}``, see
+    :func:`trellis2.data.latents.make_synthetic_latents`) makes the dataset on first use."""
 
     collate = staticmethod(collate_latent)
     sample_size = staticmethod(_num_tokens)
@@ -535,15 +551,19 @@ class LatentDataModule(ShardDataModule):
     def __init__(self, path: Optional[str] = None, datasets: Optional[Sequence[Any]] = None, *,
                  latent: Optional[str] = None, ss: Optional[str] = None, cond: Optional[str] = None,
                  image_size: Optional[int] = None, min_score: Optional[float] = None,
-                 max_tokens_per_sample: Optional[int] = None, **kwargs):
+                 max_tokens_per_sample: Optional[int] = None, concat_latent: Optional[str] = None, **kwargs):
         super().__init__(path, datasets, **kwargs)
         if not (latent or ss):
             raise ValueError("LatentDataModule needs latent=<name> and/or ss=<name>")
+        if concat_latent and not latent:
+            raise ValueError("LatentDataModule: concat_latent needs latent=<name>")
         self.latent, self.ss, self.cond, self.image_size = latent, ss, cond, image_size
+        self.concat_latent = concat_latent
         self.max_tokens_per_sample = max_tokens_per_sample
         required = tuple(k for k in ((f"num_tokens_{latent}" if latent else None),
                                      (f"has_ss_{ss}" if ss else None),
-                                     (f"has_cond_{cond}" if cond else None)) if k)
+                                     (f"has_cond_{cond}" if cond else None),
+                                     (f"num_tokens_{concat_latent}" if concat_latent else None)) if k)
         self._filter = SampleFilter(min_score=min_score, extra_keys=required)
 
     def sample_filter(self):
@@ -558,7 +578,21 @@ class LatentDataModule(ShardDataModule):
         return int(row[f"num_tokens_{self.latent}"]) if self.latent else 1
 
     def make_decoder(self, train: bool) -> LatentDecoder:
-        return LatentDecoder(self.latent, self.ss, self.cond, self.image_size, random_view=train, seed=self.seed)
+        return LatentDecoder(self.latent, self.ss, self.cond, self.image_size, random_view=train, seed=self.seed,
+                             concat_latent=self.concat_latent)
+
+    def prepare_data(self) -> None:
+        """With ``synthetic`` set, make the latent dataset when its folder has no manifest yet."""
+        if not self.synthetic:
+            return
+        if len(self.specs) != 1:
+            raise ValueError("synthetic latent generation needs exactly one dataset path")
+        out = Path(self.specs[0].path)
+        if (out / "manifest.parquet").is_file() or (out / "manifest.json").is_file():
+            return
+        from .latents import make_synthetic_latents
+
+        make_synthetic_latents(out, **self.synthetic)
 
 
 class _TokenLimit:
