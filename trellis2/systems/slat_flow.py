@@ -51,7 +51,7 @@ from torch import nn
 from trellis2 import sparse as sp
 from trellis2.callbacks.image_log import log_image
 from trellis2.metrics.geometry import mesh_distance
-from trellis2.metrics.image import psnr
+from trellis2.metrics.image import PSNR_CAP_DB
 from trellis2.models.conditioners import build_conditioner
 from trellis2.models.dit import LinearMemoryController
 from trellis2.models.scvae import SubdivisionGuide, VoxelBudgetExceeded
@@ -69,7 +69,7 @@ from trellis2.utils.weights import (
 )
 
 __all__ = ["OFFICIAL_LATENT_STATS", "SparseLatentNormalization", "resolve_latent_stats", "SLatFlowSystem",
-           "ShapeFlowSystem", "MaterialFlowSystem"]
+           "ShapeFlowSystem", "MaterialFlowSystem", "attribute_psnr"]
 
 log = logging.getLogger(__name__)
 
@@ -192,6 +192,14 @@ def load_frozen_module(spec: Optional[Mapping[str, Any]], weights: Optional[str]
     return module
 
 
+def _decoder_spec(spec: Optional[Mapping[str, Any]]) -> Optional[dict[str, Any]]:
+    """The decoder part of an SC-VAE model config ``{encoder, decoder}``, or a decoder config as it is."""
+    if spec is None:
+        return None
+    spec = dict(spec)
+    return dict(spec["decoder"]) if "decoder" in spec and "name" not in spec else spec
+
+
 def _tile(maps: torch.Tensor) -> np.ndarray:
     """(V, 3, H, W) in [0, 1] → (H, V·W, 3) float."""
     img = maps.detach().float().clamp(0, 1).cpu().permute(0, 2, 3, 1)
@@ -204,8 +212,9 @@ class SLatFlowSystem(FlowMatchingSystem):
     Args:
         model: the DiT config (``{name: shape_flow | material_flow, ...}``).
         conditioner: ``{name: dinov3 | dinov2, model, image_size, ...}``, or ``None`` with pre-computed ``cond``.
-        decoder: the frozen SC-VAE decoder's MODELS config (``scvae_shape_decoder`` / ``scvae_material_decoder``);
-            ``decoder_weights`` its weights. Without a decoder validation computes the loss only.
+        scvae: the SC-VAE model config ``{encoder, decoder}`` (as ``conf/model/scvae_*.yaml``; only the decoder
+            is built, frozen) or the decoder's MODELS config alone; ``scvae_weights`` the decoder's weights (an
+            SC-VAE training checkpoint or an exported decoder). Without it validation computes the loss only.
         latent_stats: the flow target's normalisation (see :func:`resolve_latent_stats`).
         val_samples: samples of the first validation batch generated and decoded (0: none).
         log_images: of those, how many rows go into the validation image (0: none).
@@ -221,17 +230,18 @@ class SLatFlowSystem(FlowMatchingSystem):
     kind = "shape"
 
     def __init__(self, model: Mapping[str, Any], conditioner: Optional[Mapping[str, Any]] = None,
-                 decoder: Optional[Mapping[str, Any]] = None, decoder_weights: Optional[str] = None,
+                 scvae: Optional[Mapping[str, Any]] = None, scvae_weights: Optional[str] = None,
                  latent_stats: StatsSpec = None, val_samples: int = 0, log_images: int = 0, image_size: int = 128,
                  val_points: int = 20000, val_max_voxels: Optional[int] = 2_000_000,
                  elastic: Optional[Mapping[str, Any]] = None, timestep_sampler: Any = "uniform", **flow: Any):
         super().__init__(model, timestep_sampler=timestep_sampler, **flow)
         self.frozen = _Frozen(
             conditioner=None if conditioner is None else build_conditioner(dict(conditioner)),
-            decoder=load_frozen_module(decoder, decoder_weights, f"{self.kind} SC-VAE decoder"),
+            decoder=load_frozen_module(_decoder_spec(scvae), scvae_weights, f"{self.kind} SC-VAE decoder"),
         )
-        self.normalization = SparseLatentNormalization(self.model.out_channels,
-                                                       resolve_latent_stats(latent_stats, self.kind))
+        self.normalization = SparseLatentNormalization(self.model.out_channels)
+        self._pending_stats: dict[str, tuple[StatsSpec, str]] = {}
+        self.set_stats("normalization", latent_stats, self.kind)
         self.val_samples, self.log_images = int(val_samples), int(log_images)
         self.image_size, self.val_points = int(image_size), int(val_points)
         self.val_max_voxels = val_max_voxels
@@ -242,6 +252,25 @@ class SLatFlowSystem(FlowMatchingSystem):
             if unknown:
                 raise ValueError(f"{self.kind}_flow.elastic: unknown keys {unknown}; known: {sorted(known)}")
         self._val_batch_done = False
+
+    def set_stats(self, attr: str, spec: StatsSpec, kind: str) -> None:
+        """Normalisation ``attr`` from ``spec``; a statistics file that does not exist yet (written by the data
+        module's ``prepare_data``) is read in :meth:`setup`."""
+        if isinstance(spec, str) and spec != "official" and not Path(spec).is_file():
+            self._pending_stats[attr] = (spec, kind)
+            return
+        current = getattr(self, attr)
+        setattr(self, attr, SparseLatentNormalization(current.mean.numel(), resolve_latent_stats(spec, kind),
+                                                      what=f"{kind} latent stats").to(current.mean.device))
+
+    def setup(self, stage: str) -> None:
+        super().setup(stage)
+        pending, self._pending_stats = self._pending_stats, {}
+        for attr, (spec, kind) in pending.items():
+            self.set_stats(attr, spec, kind)
+            if attr in self._pending_stats:
+                raise FileNotFoundError(f"{self.kind}_flow: latent stats file not found: {spec} (written beside the "
+                                        "latents by tools/encode_latents.py), or use latent_stats=official")
 
     # --- frozen helpers follow the system across devices/dtypes ----------------------------------------
     def _apply(self, fn, *args, **kwargs):
@@ -376,6 +405,12 @@ class SLatFlowSystem(FlowMatchingSystem):
         return _tile(maps["attrs"][:, :3])
 
 
+def attribute_psnr(pred: torch.Tensor, target: torch.Tensor) -> float:
+    """PSNR (dB, capped at ``PSNR_CAP_DB``) of voxel attributes in [0, 1] over all entries."""
+    mse = float((pred.float() - target.float()).square().mean())
+    return PSNR_CAP_DB if mse <= 10.0 ** (-PSNR_CAP_DB / 10.0) else -10.0 * float(np.log10(mse))
+
+
 def _image(rows: list[np.ndarray]) -> Optional[np.ndarray]:
     if not rows:
         return None
@@ -423,22 +458,22 @@ class MaterialFlowSystem(SLatFlowSystem):
     normalised shape latent (``batch["shape_latent"]``, ``shape_stats``) is the model's ``concat_cond``.
 
     Extra args: ``shape_stats`` (normalisation of the shape latent; official: the shape flow's statistics),
-    ``shape_decoder`` / ``shape_decoder_weights`` (the frozen shape SC-VAE decoder, for the fine voxels, the
-    subdivision guide and the mesh of the validation decode)."""
+    ``shape_scvae`` / ``shape_scvae_weights`` (the frozen shape SC-VAE decoder, for the fine voxels, the
+    subdivision guide and the mesh of the validation decode; as ``scvae``)."""
 
     kind = "material"
 
     def __init__(self, model: Mapping[str, Any], *, shape_stats: StatsSpec = None,
-                 shape_decoder: Optional[Mapping[str, Any]] = None, shape_decoder_weights: Optional[str] = None,
+                 shape_scvae: Optional[Mapping[str, Any]] = None, shape_scvae_weights: Optional[str] = None,
                  **kwargs: Any):
         super().__init__(model, **kwargs)
         shape_channels = self.model.in_channels - self.model.out_channels
         if shape_channels < 1:
             raise ValueError(f"material_flow: the model takes {self.model.in_channels} input channels for "
                              f"{self.model.out_channels} outputs; it needs the shape latent's channels on top")
-        self.shape_normalization = SparseLatentNormalization(shape_channels, resolve_latent_stats(shape_stats, "shape"),
-                                                             what="shape_stats")
-        shape_dec = load_frozen_module(shape_decoder, shape_decoder_weights, "shape SC-VAE decoder")
+        self.shape_normalization = SparseLatentNormalization(shape_channels)
+        self.set_stats("shape_normalization", shape_stats, "shape")
+        shape_dec = load_frozen_module(_decoder_spec(shape_scvae), shape_scvae_weights, "shape SC-VAE decoder")
         if shape_dec is not None:
             shape_dec.requires_grad_(False)
             shape_dec.eval()
@@ -459,7 +494,7 @@ class MaterialFlowSystem(SLatFlowSystem):
         """The shape decoder's output on the (de-normalised) shape latent: fine voxels, guide and heads."""
         decoder = self.frozen.get("shape_decoder")
         if decoder is None:
-            raise ValueError("material_flow: decoding materials needs shape_decoder")
+            raise ValueError("material_flow: decoding materials needs shape_scvae")
         return decoder(shape_latent.replace(shape_latent.feats.float()), max_voxels=self.val_max_voxels)
 
     @torch.no_grad()
@@ -479,8 +514,8 @@ class MaterialFlowSystem(SLatFlowSystem):
             return {}, None
         guide = shape_dec.guide
         ref, gen = self.decode_materials(truth, guide), self.decode_materials(generated, guide)
-        metrics = {"psnr_base_color": float(psnr(gen.feats[:, :3], ref.feats[:, :3])),
-                   "psnr": float(psnr(gen.feats, ref.feats))}
+        metrics = {"psnr_base_color": attribute_psnr(gen.feats[:, :3], ref.feats[:, :3]),
+                   "psnr": attribute_psnr(gen.feats, ref.feats)}
         rows = []
         if self.log_images:
             decoder = self.frozen.get("shape_decoder")

@@ -1,0 +1,77 @@
+# @package _global_
+# Image- and shape-conditioned material flow at 512³ (official `slat_flow_imgshape2tex_dit_1_3B_512_bf16`): the
+# 1.3 B sparse DiT on the material SC-VAE latents with the normalised shape latents concatenated
+# (32³ latent grid), conditioned on DINOv3 tokens of
+# one random rendered view; uniform t, CFG dropout 0.1, AdamW betas (0.9, 0.95) wd 0.01, EMA 0.9999,
+# adaptive clipping, bf16 autocast, elastic gradient checkpointing, lr 1e-4, 8 samples per GPU in 2 micro-batches.
+#   python -m trellis2.train +experiment=material_flow_512 data.path=data/latents_512 trainer.devices=8 \
+#     system.scvae_weights=outputs/scvae_material_stage2/runs/<run>/checkpoints/last.ckpt \
+#     system.shape_scvae_weights=outputs/scvae_stage2/runs/<run>/checkpoints/last.ckpt \
+#     system.conditioner.model=path/to/dinov3-vitl16-pretrain-lvd1689m
+# Data: tools/encode_latents.py --resolution 512 --name material_512 --kind material (and shape_512, joined with trellis2.data.latents.join_latents). Released weights: init_from=ckpts/slat_flow_imgshape2tex_dit_1_3B_512_bf16.safetensors with
+# system.latent_stats=official system.shape_stats=official (the released normalisation).
+# `debug=fast` (tests) swaps in the tiny presets, a tiny randomly initialised DINOv3 and 4 synthetic 64³
+# assets encoded by random tiny SC-VAE encoders, made on first use.
+defaults:
+  - /model_preset/material_flow@debug_overrides.fast.model: tiny
+  - /model/scvae_material_tiny@debug_overrides.fast.system.scvae
+  - /model/scvae_shape_tiny@debug_overrides.fast.system.shape_scvae
+  - override /data: material_flow
+  - override /model: material_flow
+  - override /system: material_flow
+  - override /trainer: gpu
+  - override /trainer/precision: bf16_mixed
+
+task_name: material_flow_512
+data:
+  path: ${oc.select:paths.data_dir,data}/latents_512
+  latent: material_512
+  concat_latent: shape_512
+  max_batch_size: 4             # official 8 per GPU in 2 micro-batches
+system:
+  shape_scvae:
+    decoder:
+      resolution: 512
+trainer:
+  max_steps: 1000000
+  accumulate_grad_batches: 2     # 2 micro-batches = the official 8 per GPU
+  val_check_interval: 10000
+  limit_val_batches: 4
+  log_every_n_steps: 100
+callbacks:
+  model_checkpoint:
+    every_n_train_steps: 10000
+debug_overrides:
+  fast:
+    data:
+      path: ${paths.data_dir}/synthetic_fast_slat64
+      latent: material_64
+      concat_latent: shape_64
+      image_size: 32
+      synthetic: {num: 4, seed: 0, resolution: 64, kinds: [shape, material], num_views: 2, view_size: 64,
+                  val_fraction: 0.5, workers: 1}
+      max_tokens_per_sample: null
+      max_voxels: 4096
+      num_workers: 0
+      shuffle_buffer: 2
+    model:
+      in_channels: 16             # the tiny SC-VAE's 8 latent channels (material: 8 noisy + 8 shape)
+      out_channels: 8
+      cond_channels: 32            # the tiny conditioner's width
+    system:
+      conditioner:
+        model: null
+        image_size: 32
+        random_init: {hidden_size: 32, intermediate_size: 64, num_hidden_layers: 2, num_attention_heads: 2,
+                      num_register_tokens: 4, patch_size: 16, image_size: 32}
+      shape_scvae:
+        decoder:
+          resolution: 64
+      elastic: null                # elastic checkpointing needs a CUDA device (or elastic.budget_bytes)
+      sampler:
+        steps: 2
+      val_samples: 1
+      log_images: 1
+      image_size: 32
+      val_points: 2000
+      val_max_voxels: 30000          # a random tiny decoder subdivides freely: bound the validation decode
