@@ -1,0 +1,190 @@
+"""Overfitting the tiny shape and material flows on 4 synthetic assets (``pytest -s`` prints the figures).
+
+Four procedural assets are prepared at 64³ with 2 rendered views each; tiny shape and material SC-VAEs are
+fitted to them (8 channels on the 4³ latent grid), and their latents are the flows' data. The condition is a
+tiny random DINOv3's tokens of the official crop of each view.
+
+* shape: generating on an asset's latent voxels from its training view 0 and decoding with the shape
+  SC-VAE (predicted structure and flags) gives a mesh whose mesh distance (MD) to that asset is at most
+  3× the SC-VAE's own reconstruction MD and smaller than its MD to each of the other assets;
+* material: given the asset's true (normalised) shape latents as ``concat_cond``, the generated material
+  latent decoded along the asset's true structure reaches base-colour PSNR ≥ 25 dB on the asset's voxels.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import torch
+import transformers
+from safetensors.torch import save_file
+
+from trellis2 import sparse as sp
+from trellis2.data.datamodules import OVoxelDecoder, collate_ovoxel, materialize
+from trellis2.data.prepare import PrepareConfig, prepare
+from trellis2.data.shards import list_shards
+from trellis2.data.stream import SkipStats, iter_shard_samples
+from trellis2.data.synthetic import generate
+from trellis2.data.views import ViewSampler
+from trellis2.metrics.geometry import mesh_distance
+from trellis2.models import preset_kwargs
+from trellis2.models.scvae import SubdivisionGuide, encode_shape_features
+from trellis2.models.scvae.presets import preset_kwargs as scvae_kwargs
+from trellis2.ovoxel import from_bytes, ovoxel_to_mesh
+from trellis2.data import format as fmt
+from trellis2.systems.flow import FlowInputs
+from trellis2.systems.scvae import MaterialVAE, ShapeVAE
+from trellis2.systems.slat_flow import MaterialFlowSystem, ShapeFlowSystem, attribute_psnr
+
+pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_torch_thread")]
+
+NUM_ASSETS, NUM_VIEWS, RES, VIEW_PX = 4, 2, 64, 64
+VAE_STEPS, FLOW_STEPS, MD_POINTS = 150, 600, 20000
+DINO = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2,
+        "num_register_tokens": 4, "patch_size": 16, "image_size": VIEW_PX}
+
+
+def _fit(system, batch, steps: int, lr: float) -> float:
+    opt = torch.optim.AdamW(system.parameters(), lr=lr, weight_decay=0.0)
+    for _ in range(steps):
+        loss = system.compute_losses(batch, train=True)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(system.parameters(), 1.0)
+        opt.step()
+    return float(loss)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """Shards, fitted tiny SC-VAEs, their latents of the 4 assets and the view tokens."""
+    start = time.perf_counter()
+    tmp = tmp_path_factory.mktemp("slat_overfit")
+    generate(tmp / "assets", NUM_ASSETS, 0, None)
+    prepare(PrepareConfig(inputs=[str(tmp / "assets")], output=str(tmp / "shards"), resolutions=[RES],
+                          num_views=NUM_VIEWS, view_size=VIEW_PX, store_mesh=False, val_fraction=0.0, progress=False))
+    raws = sorted(iter_shard_samples([str(p) for p in list_shards(tmp / "shards", "train")], SkipStats()),
+                  key=lambda r: r["__key__"])
+    assert len(raws) == NUM_ASSETS
+    decode = OVoxelDecoder(RES, with_material=True, with_mesh=False)
+    batch = materialize(collate_ovoxel([decode(r) for r in raws]))
+    meshes = [ovoxel_to_mesh(from_bytes(r[fmt.ovoxel_field(RES)])) for r in raws]  # each asset at 64³
+
+    torch.manual_seed(0)
+    enc = {"name": "scvae_encoder", **scvae_kwargs("tiny", "encoder")}
+    shape_vae = ShapeVAE({"encoder": enc, "decoder": {"name": "scvae_shape_decoder", "resolution": RES,
+                                                      **scvae_kwargs("tiny", "shape_decoder")}})
+    shape_loss = _fit(shape_vae, batch, VAE_STEPS, 5e-3)
+    material_vae = MaterialVAE({"encoder": enc, "decoder": {"name": "scvae_material_decoder", "out_channels": 6,
+                                                            **scvae_kwargs("tiny", "material_decoder")}})
+    material_loss = _fit(material_vae, batch, VAE_STEPS, 5e-3)
+    shape_vae.eval(), material_vae.eval()
+    with torch.no_grad():
+        x = batch["shape"]
+        shape_z = shape_vae.encoder(x.replace(encode_shape_features(x.feats[:, :3], x.feats[:, 3:6] > 0.5)),
+                                    sample_posterior=False).latent
+        m_enc = material_vae.encoder(batch["material"], sample_posterior=False)
+        material_z = m_enc.latent
+    assert torch.equal(shape_z.coords, material_z.coords)
+    save_file(shape_vae.decoder.state_dict(), str(tmp / "shape_dec.safetensors"))
+    save_file(material_vae.decoder.state_dict(), str(tmp / "material_dec.safetensors"))
+    transformers.DINOv3ViTModel(transformers.DINOv3ViTConfig(**DINO)).save_pretrained(tmp / "dino")
+    views = ViewSampler(VIEW_PX, random_view=False)
+    images = torch.stack([views(r, v)[1] for r in raws for v in range(NUM_VIEWS)])
+    print(f"\nfixture: SC-VAE losses shape {shape_loss:.4f} material {material_loss:.4f}; "
+          f"{shape_z.feats.shape[0]} latent tokens; {time.perf_counter() - start:.1f} s")
+    return {"tmp": tmp, "batch": batch, "meshes": meshes, "shape_z": shape_z, "material_z": material_z,
+            "material_guide": SubdivisionGuide.from_encoder(m_enc), "images": images}
+
+
+def _stats(z: sp.SparseTensor) -> dict:
+    return {"mean": z.feats.mean(0).tolist(), "std": z.feats.std(0).tolist()}
+
+
+def _per_view(z: sp.SparseTensor) -> sp.SparseTensor:
+    """Each asset's latent repeated once per view (sample order: asset-major, as the images)."""
+    return z.select([i for i in range(z.batch_size) for _ in range(NUM_VIEWS)])
+
+
+def _common(tmp) -> dict:
+    return dict(conditioner={"name": "dinov3", "model": str(tmp / "dino"), "image_size": VIEW_PX},
+                p_uncond=0.1, sampler={"name": "euler", "steps": 12, "rescale_t": 3.0})
+
+
+def _train_flow(system, inputs: FlowInputs) -> float:
+    opt = torch.optim.AdamW(system.model.parameters(), lr=2e-3, betas=(0.9, 0.95), weight_decay=0.0)
+    gen = torch.Generator().manual_seed(0)
+    system.train()
+    for _ in range(FLOW_STEPS):
+        loss = system.flow_loss(inputs, gen, train=True)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(system.model.parameters(), 1.0)
+        opt.step()
+    system.eval()
+    return float(loss)
+
+
+def test_tiny_shape_flow_overfits_four_assets_and_uses_the_condition(world):
+    start = time.perf_counter()
+    tmp, z = world["tmp"], world["shape_z"]
+    system = ShapeFlowSystem(
+        {"name": "shape_flow", **dict(preset_kwargs("shape_flow", "tiny"), in_channels=8, out_channels=8,
+                                      cond_channels=32)},
+        scvae={"name": "scvae_shape_decoder", "resolution": RES, **scvae_kwargs("tiny", "shape_decoder")},
+        scvae_weights=str(tmp / "shape_dec.safetensors"), latent_stats=_stats(z), **_common(tmp))
+    with torch.no_grad():
+        inputs = system.flow_inputs({"latent": _per_view(z), "image": world["images"]})
+    loss = _train_flow(system, inputs)
+
+    view0 = inputs.cond.view(NUM_ASSETS, NUM_VIEWS, *inputs.cond.shape[1:])[:, 0]
+    generated = system.sample_latents(z, view0, generator=torch.Generator().manual_seed(1))
+    gen_meshes, rec_meshes = system.decode_meshes(generated), system.decode_meshes(z)
+    gt = [(v.numpy(), f.numpy()) for v, f in world["meshes"]]
+
+    def md(mesh, j):
+        return mesh_distance(mesh[0].numpy(), mesh[1].numpy(), *gt[j], n_points=MD_POINTS, seed=j).reported
+
+    recon = [md(rec_meshes[i], i) for i in range(NUM_ASSETS)]
+    table = np.array([[md(gen_meshes[i], j) for j in range(NUM_ASSETS)] for i in range(NUM_ASSETS)])
+    print(f"\nshape flow: final loss {loss:.4f}; SC-VAE reconstruction MD (×1e6) {np.round(recon, 2).tolist()}")
+    print("generated-vs-asset MD ×1e6 (rows: conditioning asset, columns: asset):")
+    for row in table:
+        print("  " + "  ".join(f"{v:9.2f}" for v in row))
+    print(f"{time.perf_counter() - start:.1f} s")
+    for i in range(NUM_ASSETS):
+        assert table[i, i] <= 3.0 * recon[i], (i, table, recon)
+        assert all(table[i, i] < table[i, j] for j in range(NUM_ASSETS) if j != i), table
+
+
+def test_tiny_material_flow_reaches_25db_base_colour_given_the_shape(world):
+    start = time.perf_counter()
+    tmp, shape_z, z = world["tmp"], world["shape_z"], world["material_z"]
+    system = MaterialFlowSystem(
+        {"name": "material_flow", **dict(preset_kwargs("material_flow", "tiny"), in_channels=16, out_channels=8,
+                                         cond_channels=32)},
+        scvae={"name": "scvae_material_decoder", "out_channels": 6, **scvae_kwargs("tiny", "material_decoder")},
+        scvae_weights=str(tmp / "material_dec.safetensors"), latent_stats=_stats(z), shape_stats=_stats(shape_z),
+        **_common(tmp))
+    batch = {"latent": _per_view(z), "shape_latent": _per_view(shape_z), "image": world["images"]}
+    with torch.no_grad():
+        inputs = system.flow_inputs(batch)
+    assert inputs.model_kwargs["concat_cond"].feats.shape == (inputs.x0.feats.shape[0], 8)
+    loss = _train_flow(system, inputs)
+
+    keep = [i * NUM_VIEWS for i in range(NUM_ASSETS)]  # view 0 of each asset
+    kwargs = {"concat_cond": inputs.model_kwargs["concat_cond"].select(keep)}
+    generated = system.sample_latents(z, inputs.cond[keep], generator=torch.Generator().manual_seed(1),
+                                      model_kwargs=kwargs)
+    guide = world["material_guide"]
+    truth = world["batch"]["material"]
+    gen_attrs, rec_attrs = system.decode_materials(generated, guide), system.decode_materials(z, guide)
+    target = truth.feats.float() * 0.5 + 0.5  # the asset's voxels, in [0, 1]
+    gen_db = [attribute_psnr(gen_attrs.feats[sl, :3], target[sl, :3]) for sl in truth.layout]
+    rec_db = [attribute_psnr(rec_attrs.feats[sl, :3], target[sl, :3]) for sl in truth.layout]
+    print(f"\nmaterial flow: final loss {loss:.4f}; base-colour PSNR on the asset voxels: generated "
+          f"{np.round(gen_db, 2).tolist()} dB, SC-VAE reconstruction {np.round(rec_db, 2).tolist()} dB; "
+          f"{time.perf_counter() - start:.1f} s")
+    assert all(db >= 25.0 for db in gen_db), gen_db
