@@ -1,10 +1,10 @@
-"""Structured-latent datasets for the shape and material flows: encoding, joining, synthetic data.
+"""Structured-latent datasets for the shape and material flows: joining latent folders, synthetic data.
 
-* :func:`encode_dataset` runs a frozen SC-VAE encoder over prepared O-Voxel shards and writes latent
-  shards (``latent_<name>.npz``: ``feats`` (L, C) float32 on ``coords`` (L, 3) = ``unique(coords // 16)``,
-  ``ss_<name>.npy`` occupancy, the prompt views) with ``latent_<name>_stats.json`` beside them: per-channel
-  mean and standard deviation over the training split, the normalisation of the flows
-  (``tools/encode_latents.py`` is its command line).
+Latent folders come from :func:`trellis2.data.encode.encode_dataset` (``tools/encode_latents.py``):
+``latent_<name>.npz`` (``feats`` (L, C) float32 on ``coords`` (L, 3) = ``unique(coords // 16)``), the prompt
+views, and ``latent_<name>_stats.json`` beside them (per-channel mean and standard deviation over the
+training split, the normalisation of the flows).
+
 * :func:`join_latents` merges the latents of several such folders (same source, same keys) into one, e.g.
   ``shape_512`` and ``material_512`` for the material flow, which reads both per sample (its coords must
   be equal). The statistics files are copied.
@@ -18,22 +18,18 @@ from __future__ import annotations
 
 import json
 import logging
-import re
 import shutil
-import time
 from pathlib import Path
-from typing import Iterator, Mapping, Optional, Sequence
+from typing import Iterator, Optional, Sequence
 
-import numpy as np
 import torch
 
 from . import format as fmt
-from .datamodules import OVoxelDecoder, collate_ovoxel, materialize
+from .encode import encode_dataset
 from .shards import ShardWriter, list_shards, read_manifest, write_manifest
 from .stream import SkipStats, iter_shard_samples
-from trellis2.models.scvae import SCVAEEncoder, encode_shape_features
 
-__all__ = ["LatentStats", "encode_dataset", "join_latents", "make_synthetic_latents", "stats_path"]
+__all__ = ["join_latents", "make_synthetic_latents", "stats_path"]
 
 log = logging.getLogger(__name__)
 
@@ -41,146 +37,6 @@ log = logging.getLogger(__name__)
 def stats_path(folder: str | Path, name: str) -> Path:
     """The statistics file of latent ``name`` in a latent dataset folder."""
     return Path(folder) / f"latent_{name}_stats.json"
-
-
-class LatentStats:
-    """Running per-channel sums (float64) for mean / standard deviation."""
-
-    def __init__(self, channels: int):
-        self.count = 0
-        self.sum = np.zeros(channels, np.float64)
-        self.sq = np.zeros(channels, np.float64)
-
-    def update(self, feats: np.ndarray) -> None:
-        f = feats.astype(np.float64)
-        self.count += len(f)
-        self.sum += f.sum(0)
-        self.sq += (f * f).sum(0)
-
-    def result(self) -> dict:
-        if self.count == 0:
-            raise ValueError("no latents were encoded in the statistics split")
-        mean = self.sum / self.count
-        var = np.maximum(self.sq / self.count - mean * mean, 0.0)
-        return {"count": int(self.count), "mean": mean.tolist(), "std": np.sqrt(var).tolist()}
-
-
-def _occupancy(coords: torch.Tensor, resolution: int, grid: int) -> np.ndarray:
-    if resolution % grid:
-        raise ValueError(f"--ss-resolution {grid} must divide the O-Voxel resolution {resolution}")
-    cell = torch.div(coords.to(torch.int64), resolution // grid, rounding_mode="floor")
-    occ = np.zeros((grid, grid, grid), np.uint8)
-    c = cell.numpy()
-    occ[c[:, 0], c[:, 1], c[:, 2]] = 1
-    return occ
-
-
-def _batches(raws: Iterator[dict], decode: OVoxelDecoder, max_voxels: int, stats: SkipStats) -> Iterator[list]:
-    group, size = [], 0
-    for raw in raws:
-        try:
-            sample = decode(raw)
-        except Exception as exc:  # noqa: BLE001 - a corrupt sample is counted and skipped
-            stats.note("sample", f"{type(exc).__name__}: {str(exc)[:200]}")
-            continue
-        n = int(sample["coords"].shape[0])
-        if group and size + n > max_voxels:
-            yield group
-            group, size = [], 0
-        group.append((raw, sample))
-        size += n
-    if group:
-        yield group
-
-
-@torch.no_grad()
-def encode_dataset(
-    encoder: SCVAEEncoder,
-    data: str | Path,
-    output: str | Path,
-    name: str,
-    resolution: int,
-    *,
-    kind: str = "shape",
-    splits: tuple[str, ...] = ("train", "val"),
-    stats_split: str = "train",
-    ss_resolution: Optional[int] = None,
-    max_voxels: int = 1_000_000,
-    copy_views: bool = True,
-    device: str = "cpu",
-    progress: bool = True,
-) -> dict:
-    """Encode every sample of ``splits``; returns a summary (counts, stats path, seconds)."""
-    from tqdm import tqdm
-
-    if kind not in ("shape", "material"):
-        raise ValueError(f"kind must be 'shape' or 'material', got {kind!r}")
-    if not re.fullmatch(r"[A-Za-z0-9_]+", name):
-        raise ValueError(f"latent name must be alphanumeric/underscore (it becomes a field name), got {name!r}")
-    data, output = Path(data), Path(output)
-    if (output / "manifest.json").exists() or (output / "manifest.parquet").exists():
-        raise FileExistsError(f"{output} already holds a manifest; choose another --output or delete it")
-    factor = encoder.downsample_factor
-    if resolution % factor:
-        raise ValueError(f"resolution {resolution} is not divisible by the encoder's downsampling factor {factor}")
-    ss_resolution = ss_resolution or resolution // factor
-    rows_by_key = {r["key"]: r for r in read_manifest(data)}
-    encoder = encoder.to(device).eval()
-    decode = OVoxelDecoder(resolution, with_material=kind == "material", with_mesh=False)
-    latent_stats = LatentStats(encoder.latent_channels)
-    records, counts, skipped = [], {}, 0
-    start = time.perf_counter()
-    for split in splits:
-        shards = [str(p) for p in list_shards(data, split)]
-        if not shards:
-            continue
-        total = sum(1 for r in rows_by_key.values() if r.get("split") == split)
-        stats = SkipStats()
-        bar = tqdm(total=total, desc=f"encode {split}", unit="sample", disable=not progress)
-        with ShardWriter(output, split) as writer:
-            for group in _batches(iter_shard_samples(shards, stats), decode, max_voxels, stats):
-                batch = materialize(collate_ovoxel([s for _, s in group]))
-                x = batch["material"] if kind == "material" else batch["shape"]
-                x = x.to(device)
-                if kind == "shape":
-                    x = x.replace(encode_shape_features(x.feats[:, :3], x.feats[:, 3:6] > 0.5))
-                latent = encoder(x, sample_posterior=False).latent
-                for (raw, sample), sl in zip(group, latent.layout):
-                    feats = latent.feats[sl].float().cpu().numpy()
-                    coords = latent.coords[sl, 1:].cpu().numpy().astype(np.int32)
-                    members = {
-                        fmt.latent_field(name): fmt.encode_npz({"feats": feats, "coords": coords}),
-                        fmt.ss_field(name): fmt.encode_npy(_occupancy(sample["coords"], resolution, ss_resolution)),
-                    }
-                    row = dict(rows_by_key.get(raw["__key__"], {}))
-                    meta = json.loads(raw[fmt.META]) if fmt.META in raw else {}
-                    meta.update({f"num_tokens_{name}": len(feats), f"has_ss_{name}": True})
-                    members[fmt.META] = fmt.encode_json(meta)
-                    if copy_views:
-                        for field in fmt.view_fields(raw) + ([fmt.VIEWS] if fmt.VIEWS in raw else []):
-                            members[field] = raw[field]
-                    for k in ("shard", "split", "sample_bytes", "key"):
-                        row.pop(k, None)
-                    row.update({f"num_tokens_{name}": len(feats), f"has_ss_{name}": True})
-                    writer.write(raw["__key__"], members, row)
-                    if split == stats_split:
-                        latent_stats.update(feats)
-                    counts[split] = counts.get(split, 0) + 1
-                bar.update(len(group))
-        # the writer commits its last shard on close: read the manifest rows from the shard indexes after it
-        records += [r for path in writer.committed for r in json.loads(path.with_name(path.name[:-4] + ".index.json").read_text())["samples"]]
-        bar.close()
-        skipped += stats.samples + stats.shard_errors
-    if not records:
-        raise ValueError(f"no samples were encoded from {data} (splits {list(splits)})")
-    write_manifest(output, records)
-    stats_file = stats_path(output, name)
-    payload = {"name": name, "kind": kind, "resolution": resolution, "latent_resolution": resolution // factor,
-               "ss_resolution": ss_resolution, "split": stats_split}
-    if stats_split in counts:
-        payload.update(latent_stats.result())
-    stats_file.write_text(json.dumps(payload, indent=2))
-    return {"samples": counts, "skipped": skipped, "stats": str(stats_file), "seconds": time.perf_counter() - start}
 
 
 def _pending_lookup(stream: Iterator[dict], pending: dict, key: str, where: str) -> dict:
