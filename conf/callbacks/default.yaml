@@ -23,6 +23,8 @@ skip_non_finite:
   name: skip_non_finite
   max_consecutive: 100
   min_loss_scale: 1.0
+validation_images:       # images a system draws in validation (e.g. the flows' generated samples) to the loggers
+  name: validation_images
 throughput:
   name: throughput
   log_every_n_steps: ${trainer.log_every_n_steps}

@@ -14,6 +14,7 @@
 
 from trellis2.callbacks.ema import EMA
 from trellis2.callbacks.grad_clip import AdaptiveGradClip
+from trellis2.callbacks.image_log import ValidationImages
 from trellis2.callbacks.metrics import ReconstructionMetrics
 from trellis2.callbacks.non_finite import NonFiniteTrainingError, SkipNonFinite
 from trellis2.callbacks.preemption import PreemptionCheckpoint, TrainingPreempted
@@ -24,6 +25,7 @@ from trellis2.callbacks.throughput import Throughput
 __all__ = [
     "EMA",
     "AdaptiveGradClip",
+    "ValidationImages",
     "SkipNonFinite",
     "NonFiniteTrainingError",
     "Throughput",

@@ -5,6 +5,9 @@ from __future__ import annotations
 import logging
 
 import numpy as np
+from lightning.pytorch import Callback
+
+from trellis2.registry import CALLBACKS
 
 log = logging.getLogger(__name__)
 
@@ -20,3 +23,18 @@ def log_image(trainer, key: str, image: np.ndarray) -> None:
                 logger.experiment.add_image(key, image, trainer.global_step, dataformats="HWC")
         except Exception as exc:  # noqa: BLE001 - a logger that cannot take images must not stop training
             log.debug("logger %s did not take image %s: %s", type(logger).__name__, key, exc)
+
+
+@CALLBACKS.register("validation_images")
+class ValidationImages(Callback):
+    """Sends the images a system made during validation to the loggers (rank 0), after each validation run.
+
+    Contract: a system that draws validation pictures keeps them in ``validation_images`` (a dict
+    ``{key: (H, W, 3) uint8}``, filled in ``validation_step``); the callback logs and clears it."""
+
+    def on_validation_epoch_end(self, trainer, pl_module) -> None:
+        images = getattr(pl_module, "validation_images", None) or {}
+        if trainer.is_global_zero:
+            for key, image in images.items():
+                log_image(trainer, key, image)
+        images.clear()

@@ -32,6 +32,9 @@ decoder, next to the decode of the true latent (the SC-VAE reconstruction, the r
   and ``val/psnr`` (all 6 attributes, in [0, 1]) of the generated to the reference; the image rows are the
   base colour rendered on the decoded mesh, reference | generated.
 
+The image is kept in ``validation_images`` for the ``validation_images`` callback, which sends it to every
+logger that takes images.
+
 Frozen parts (conditioner, SC-VAE decoders) are outside the module tree: not trained, not in checkpoints,
 rebuilt from their weights (``*_weights``: an exported ``<name>.safetensors`` with its ``.json``, an SC-VAE
 training checkpoint (its ``decoder`` export, EMA weights) or a plain state-dict file).
@@ -49,7 +52,6 @@ import torch
 from torch import nn
 
 from trellis2 import sparse as sp
-from trellis2.callbacks.image_log import log_image
 from trellis2.metrics.geometry import mesh_distance
 from trellis2.metrics.image import PSNR_CAP_DB
 from trellis2.models.conditioners import build_conditioner
@@ -252,6 +254,7 @@ class SLatFlowSystem(FlowMatchingSystem):
             if unknown:
                 raise ValueError(f"{self.kind}_flow.elastic: unknown keys {unknown}; known: {sorted(known)}")
         self._val_batch_done = False
+        self.validation_images: dict[str, np.ndarray] = {}
 
     def set_stats(self, attr: str, spec: StatsSpec, kind: str) -> None:
         """Normalisation ``attr`` from ``spec``; a statistics file that does not exist yet (written by the data
@@ -387,8 +390,8 @@ class SLatFlowSystem(FlowMatchingSystem):
         metrics, image = self.evaluate_generation(batch, keep, truth, generated)
         for key, value in metrics.items():
             self.log(f"val/{key}", float(value), on_epoch=True, batch_size=n, sync_dist=True)
-        if image is not None and self.log_images and self._trainer is not None and self.trainer.is_global_zero:
-            log_image(self.trainer, f"val/{self.kind}_generated", image)
+        if image is not None and self.log_images:
+            self.validation_images[f"val/{self.kind}_generated"] = image  # logged by the validation_images callback
 
     def evaluate_generation(self, batch, keep, truth, generated) -> tuple[dict[str, float], Optional[np.ndarray]]:
         raise NotImplementedError  # pragma: no cover - per kind
