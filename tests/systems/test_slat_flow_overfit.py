@@ -41,7 +41,7 @@ from trellis2.systems.slat_flow import MaterialFlowSystem, ShapeFlowSystem, attr
 pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_torch_thread")]
 
 NUM_ASSETS, NUM_VIEWS, RES, VIEW_PX = 4, 2, 64, 64
-VAE_STEPS, FLOW_STEPS, MD_POINTS = 150, 600, 20000
+SHAPE_VAE_STEPS, MATERIAL_VAE_STEPS, FLOW_STEPS, MD_POINTS = 60, 80, 400, 10000
 DINO = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2,
         "num_register_tokens": 4, "patch_size": 16, "image_size": VIEW_PX}
 
@@ -54,7 +54,7 @@ def _fit(system, batch, steps: int, lr: float) -> float:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(system.parameters(), 1.0)
         opt.step()
-    return float(loss)
+    return float(loss.detach())
 
 
 @pytest.fixture(scope="module")
@@ -76,10 +76,10 @@ def world(tmp_path_factory):
     enc = {"name": "scvae_encoder", **scvae_kwargs("tiny", "encoder")}
     shape_vae = ShapeVAE({"encoder": enc, "decoder": {"name": "scvae_shape_decoder", "resolution": RES,
                                                       **scvae_kwargs("tiny", "shape_decoder")}})
-    shape_loss = _fit(shape_vae, batch, VAE_STEPS, 5e-3)
+    shape_loss = _fit(shape_vae, batch, SHAPE_VAE_STEPS, 5e-3)
     material_vae = MaterialVAE({"encoder": enc, "decoder": {"name": "scvae_material_decoder", "out_channels": 6,
                                                             **scvae_kwargs("tiny", "material_decoder")}})
-    material_loss = _fit(material_vae, batch, VAE_STEPS, 5e-3)
+    material_loss = _fit(material_vae, batch, MATERIAL_VAE_STEPS, 5e-3)
     shape_vae.eval(), material_vae.eval()
     with torch.no_grad():
         x = batch["shape"]
@@ -124,7 +124,7 @@ def _train_flow(system, inputs: FlowInputs) -> float:
         torch.nn.utils.clip_grad_norm_(system.model.parameters(), 1.0)
         opt.step()
     system.eval()
-    return float(loss)
+    return float(loss.detach())
 
 
 def test_tiny_shape_flow_overfits_four_assets_and_uses_the_condition(world):
