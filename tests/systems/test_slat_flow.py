@@ -27,8 +27,6 @@ C = 8
 
 def _latent(n=(5, 7), channels=C, seed=0):
     g = torch.Generator().manual_seed(seed)
-    coords = torch.cat([torch.cat([torch.full((k, 1), b), torch.randperm(64, generator=g)[:k].view(-1, 1).repeat(1, 3) % 4],
-                                  1) for b, k in enumerate(n)]).int()
     # distinct voxels per sample
     coords = torch.cat([torch.cat([torch.full((k, 1), b), torch.stack(torch.unravel_index(
         torch.randperm(64, generator=g)[:k], (4, 4, 4)), 1)], 1) for b, k in enumerate(n)]).int()
