@@ -41,7 +41,7 @@ from trellis2.systems.slat_flow import MaterialFlowSystem, ShapeFlowSystem, attr
 pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_torch_thread")]
 
 NUM_ASSETS, NUM_VIEWS, RES, VIEW_PX = 4, 2, 64, 64
-SHAPE_VAE_STEPS, MATERIAL_VAE_STEPS, FLOW_STEPS, MD_POINTS = 60, 80, 400, 10000
+SHAPE_VAE_STEPS, MATERIAL_VAE_STEPS, FLOW_STEPS, MD_POINTS = 60, 150, 2500, 10000
 DINO = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2,
         "num_register_tokens": 4, "patch_size": 16, "image_size": VIEW_PX}
 
@@ -79,7 +79,7 @@ def world(tmp_path_factory):
     shape_loss = _fit(shape_vae, batch, SHAPE_VAE_STEPS, 5e-3)
     material_vae = MaterialVAE({"encoder": enc, "decoder": {"name": "scvae_material_decoder", "out_channels": 6,
                                                             **scvae_kwargs("tiny", "material_decoder")}})
-    material_loss = _fit(material_vae, batch, MATERIAL_VAE_STEPS, 5e-3)
+    material_loss = _fit(material_vae, batch, MATERIAL_VAE_STEPS, 1e-2)
     shape_vae.eval(), material_vae.eval()
     with torch.no_grad():
         x = batch["shape"]
