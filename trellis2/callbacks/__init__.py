@@ -31,6 +31,7 @@ __all__ = [
     "DataStatsLogger",
     "EMA",
     "AdaptiveGradClip",
+    "ValidationImages",
     "SkipNonFinite",
     "NonFiniteTrainingError",
     "Throughput",
@@ -41,5 +42,4 @@ __all__ = [
     "Reconstruction",
     "ReplicaDivergenceError",
     "ReconstructionMetrics",
-    "ValidationImages",
 ]

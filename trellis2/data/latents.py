@@ -1,0 +1,150 @@
+"""Structured-latent datasets for the shape and material flows: joining latent folders, synthetic data.
+
+Latent folders come from :func:`trellis2.data.encode.encode_dataset` (``tools/encode_latents.py``):
+``latent_<name>.npz`` (``feats`` (L, C) float32 on ``coords`` (L, 3) = ``unique(coords // 16)``), the prompt
+views, and ``latent_<name>_stats.json`` beside them (per-channel mean and standard deviation over the
+training split, the normalisation of the flows).
+
+* :func:`join_latents` merges the latents of several such folders (same source, same keys) into one, e.g.
+  ``shape_512`` and ``material_512`` for the material flow, which reads both per sample (its coords must
+  be equal). The statistics files are copied.
+* :func:`make_synthetic_latents` makes a small latent dataset from procedural assets and randomly
+  initialised SC-VAE encoders (smoke runs and ``debug=fast``).
+
+The ``latent`` data module (:class:`~trellis2.data.datamodules.LatentDataModule`) reads the result.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from pathlib import Path
+from typing import Iterator, Optional, Sequence
+
+import torch
+
+from . import format as fmt
+from .encode import encode_dataset
+from .shards import ShardWriter, list_shards, read_manifest, write_manifest
+from .stream import SkipStats, iter_shard_samples
+
+__all__ = ["join_latents", "make_synthetic_latents", "stats_path"]
+
+log = logging.getLogger(__name__)
+
+
+def stats_path(folder: str | Path, name: str) -> Path:
+    """The statistics file of latent ``name`` in a latent dataset folder."""
+    return Path(folder) / f"latent_{name}_stats.json"
+
+
+def _pending_lookup(stream: Iterator[dict], pending: dict, key: str, where: str) -> dict:
+    """The sample ``key`` of an aligned stream (samples met on the way are kept in ``pending``)."""
+    if key in pending:
+        return pending.pop(key)
+    for raw in stream:
+        if raw["__key__"] == key:
+            return raw
+        pending[raw["__key__"]] = raw
+    raise KeyError(f"join_latents: {where} has no sample {key!r}")
+
+
+def join_latents(primary: str | Path, others: Sequence[str | Path], output: str | Path, *,
+                 splits: Sequence[str] = ("train", "val"), progress: bool = True) -> dict:
+    """One latent dataset holding every latent of ``primary`` and ``others`` per sample.
+
+    Each sample of ``primary`` keeps its fields (latents, occupancy, views, meta) and gets the ``latent_*``
+    fields of the sample with the same key in each other folder; manifest rows get their
+    ``num_tokens_*`` / ``has_ss_*`` columns; the ``latent_*_stats.json`` files are copied. Folders encoded
+    from the same source keep its order, so the walk is a streaming zip (out-of-order samples are buffered).
+    Samples missing from any other folder are left out (counted in the summary)."""
+    from tqdm import tqdm
+
+    primary, output = Path(primary), Path(output)
+    others = [Path(o) for o in others]
+    if (output / "manifest.json").exists() or (output / "manifest.parquet").exists():
+        raise FileExistsError(f"{output} already holds a manifest; choose another output or delete it")
+    rows = {r["key"]: r for r in read_manifest(primary)}
+    other_rows = [{r["key"]: r for r in read_manifest(o)} for o in others]
+    records, counts, missing = [], {}, 0
+    for split in splits:
+        shards = [str(p) for p in list_shards(primary, split)]
+        if not shards:
+            continue
+        stats = SkipStats()
+        streams = [iter_shard_samples([str(p) for p in list_shards(o, split)], stats) for o in others]
+        pending: list[dict] = [{} for _ in others]
+        bar = tqdm(desc=f"join {split}", unit="sample", disable=not progress)
+        with ShardWriter(output, split) as writer:
+            for raw in iter_shard_samples(shards, stats):
+                key = raw["__key__"]
+                members = {k: v for k, v in raw.items() if not k.startswith("__")}
+                meta = json.loads(raw[fmt.META]) if fmt.META in raw else {}
+                row = dict(rows.get(key, {}))
+                try:
+                    extra = [_pending_lookup(s, p, key, str(o)) for s, p, o in zip(streams, pending, others)]
+                except KeyError as exc:
+                    log.warning("%s", exc)
+                    missing += 1
+                    continue
+                for raw_o, rows_o in zip(extra, other_rows):
+                    members.update({k: v for k, v in raw_o.items() if k.startswith("latent_")})
+                    cols = {k: v for k, v in rows_o.get(key, {}).items() if k.startswith(("num_tokens_", "has_ss_"))}
+                    row.update(cols)
+                    meta.update(cols)
+                members[fmt.META] = fmt.encode_json(meta)
+                for k in ("shard", "split", "sample_bytes", "key"):
+                    row.pop(k, None)
+                writer.write(key, members, row)
+                counts[split] = counts.get(split, 0) + 1
+                bar.update(1)
+        records += [r for path in writer.committed
+                    for r in json.loads(path.with_name(path.name[:-4] + ".index.json").read_text())["samples"]]
+        bar.close()
+    if not records:
+        raise ValueError(f"join_latents: no samples joined from {primary} and {[str(o) for o in others]}")
+    write_manifest(output, records)
+    for folder in [primary, *others]:
+        for stats_file in folder.glob("latent_*_stats.json"):
+            shutil.copyfile(stats_file, output / stats_file.name)
+    return {"samples": counts, "missing": missing}
+
+
+def make_synthetic_latents(output: str | Path, *, num: int = 4, seed: int = 0, resolution: int = 64,
+                           kinds: Sequence[str] = ("shape",), encoder_preset: str = "tiny", num_views: int = 2,
+                           view_size: int = 64, val_fraction: float = 0.5, workers: int = 1,
+                           asset_kinds: Optional[Sequence[str]] = None, progress: bool = False) -> dict:
+    """A latent dataset at ``output`` from ``num`` procedural assets (:mod:`trellis2.data.synthetic`),
+    prepared at ``resolution`` with ``num_views`` prompt views and encoded by randomly initialised (seeded)
+    ``encoder_preset`` SC-VAE encoders; latent names ``<kind>_<resolution>`` for each of ``kinds``."""
+    from trellis2.models.build import build
+
+    from .prepare import PrepareConfig, prepare
+    from .synthetic import generate
+
+    output = Path(output)
+    unknown = sorted(set(kinds) - {"shape", "material"})
+    if not kinds or unknown:
+        raise ValueError(f"make_synthetic_latents: kinds must be shape and/or material, got {list(kinds)}")
+    assets = output.parent / (output.name + "_assets")
+    ovoxels = output.parent / (output.name + "_ovoxel")
+    if not (ovoxels / "manifest.json").is_file():
+        generate(assets, int(num), int(seed), asset_kinds)
+        summary = prepare(PrepareConfig(inputs=[str(assets)], output=str(ovoxels), resolutions=[int(resolution)],
+                                        num_views=int(num_views), view_size=int(view_size),
+                                        val_fraction=float(val_fraction), workers=int(workers), progress=progress))
+        if summary["total_samples"] == 0:
+            raise RuntimeError(f"synthetic data preparation produced no samples; see {ovoxels / 'failures.jsonl'}")
+    folders = []
+    for i, kind in enumerate(kinds):
+        folder = output if len(kinds) == 1 else output.parent / f"{output.name}_{kind}"
+        if not (folder / "manifest.json").is_file():
+            torch.manual_seed(int(seed) + i)
+            encoder = build("scvae_encoder", encoder_preset)
+            encode_dataset(encoder, ovoxels, folder, f"{kind}_{resolution}", int(resolution), kind=kind,
+                           progress=progress)
+        folders.append(folder)
+    if len(folders) > 1:
+        return join_latents(folders[0], folders[1:], output, progress=progress)
+    return {"samples": {}, "missing": 0}
