@@ -94,8 +94,8 @@ def test_latent_decoder_image_and_per_view_features_share_the_view():
     raw[fmt.cond_field("f")] = fmt.encode_npy(feats)
     dec = LatentDecoder(ss="occ", cond="f", image_size=16, random_view=True, seed=1)
     seen = set()
-    for _ in range(40):
-        out = dec(raw)
+    for epoch in range(40):  # the random view is a function of (seed, key, epoch)
+        out = dec({**raw, "__epoch__": epoch})
         v = out["view"]
         seen.add(v)
         assert torch.all(out["cond"] == v)
