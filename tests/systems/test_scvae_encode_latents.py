@@ -23,7 +23,7 @@ def _tool(repo_root):
 @pytest.mark.slow
 def test_encode_latents_end_to_end(tmp_path, repo_root):
     previous = torch.get_num_threads()
-    torch.set_num_threads(1)  # see tests/systems/test_scvae_system.py::_one_thread
+    torch.set_num_threads(1)  # as the one_torch_thread fixture of tests/conftest.py
     try:
         _encode_latents_end_to_end(tmp_path, repo_root)
     finally:

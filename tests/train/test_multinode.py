@@ -109,7 +109,7 @@ def test_two_nodes_on_loopback_train_identical_replicas_into_one_directory(tmp_p
     assert [p.name for p in (run_dir / "csv").iterdir()] == ["version_0"]
     ckpt = torch.load(run_dir / "checkpoints" / "last.ckpt", weights_only=True)
     assert ckpt["global_step"] == 6
-    # each rank trained on its own half of the data: the DDP gradient is the mean over both shards
+    # the run validated (rank 0 wrote the validation loss into the summary)
     assert "val/loss" in summary["metrics"]
 
 

@@ -4,8 +4,8 @@ A backend is a class registered in :data:`trellis2.registry.SPARSE_CONV_BACKENDS
 implement :meth:`SparseConvBackend.submanifold_conv3d`. Selection order for a module or call:
 
 1. an explicit ``backend=`` name (``SubMConv3d(..., backend="triton")``),
-2. the process default set by :func:`set_default_backend` / :func:`use_backend` (e.g. from the
-   training config),
+2. the process default set by :func:`set_default_backend` / :func:`use_backend` (for scripts; a
+   training run sets each model's backend explicitly from the config key ``sparse.backend``),
 3. the environment variable ``TRELLIS2_SPARSE_BACKEND``,
 4. ``"torch"``.
 
