@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from trellis2.data import format as fmt
-from trellis2.data.datamodules import LatentDataModule
+from trellis2.data.latents import LatentDataModule
 from trellis2.data.shards import ShardWriter, scan_shards, write_manifest
 from trellis2.registry import DATAMODULES
 

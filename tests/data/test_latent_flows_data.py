@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from trellis2.data import format as fmt
-from trellis2.data.datamodules import LatentDataModule
+from trellis2.data.latents import LatentDataModule
 from trellis2.data.encode import LatentStats
 from trellis2.data.latents import join_latents, stats_path
 from trellis2.data.shards import ShardWriter, write_manifest

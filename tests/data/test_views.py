@@ -9,7 +9,8 @@ import torch
 import transformers
 
 from trellis2.data import format as fmt
-from trellis2.data.datamodules import LatentDataModule, LatentDecoder
+from trellis2.data.datamodules import LatentDecoder
+from trellis2.data.latents import LatentDataModule
 from trellis2.data.shards import ShardWriter, read_manifest, scan_shards, write_manifest
 from trellis2.data.view_features import encode_view_features, view_tokens
 from trellis2.data.views import EmptyViewError, ViewSampler, alpha_bbox, crop_view, square_crop_box

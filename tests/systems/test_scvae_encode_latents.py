@@ -32,7 +32,8 @@ def test_encode_latents_end_to_end(tmp_path, repo_root):
 
 def _encode_latents_end_to_end(tmp_path, repo_root):
     from trellis2.data import format as fmt
-    from trellis2.data.datamodules import LatentDataModule, OVoxelDecoder, collate_ovoxel, materialize
+    from trellis2.data.datamodules import OVoxelDecoder, collate_ovoxel, materialize
+    from trellis2.data.latents import LatentDataModule
     from trellis2.data.shards import list_shards, read_manifest
     from trellis2.data.stream import SkipStats, iter_shard_samples
     from trellis2.models.scvae import encode_shape_features

@@ -48,7 +48,8 @@ def official_encoder(tmp_path_factory):
 
 @pytest.mark.usefixtures("one_torch_thread")
 def test_ss_latents_and_their_statistics(shards, official_encoder, tmp_path):
-    from trellis2.data.datamodules import LatentDataModule, OVoxelDecoder
+    from trellis2.data.datamodules import OVoxelDecoder
+    from trellis2.data.latents import LatentDataModule
     from trellis2.data.occupancy import dense_occupancy, occupancy_cells
     from trellis2.data.shards import list_shards, read_manifest
     from trellis2.data.stream import SkipStats, iter_shard_samples

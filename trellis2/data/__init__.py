@@ -8,11 +8,11 @@ Lightning DataModules registered in ``DATAMODULES`` (``ovoxel``, ``latent``).
 from .datamodules import (
     MATERIAL_ATTRS,
     DatasetSpec,
-    LatentDataModule,
     OVoxelDataModule,
     ShardDataModule,
 )
 from .filters import SampleFilter
+from .latents import LatentDataModule
 from .occupancy import OccupancyDataModule  # noqa: F401  (registers the `occupancy` data module)
 from .occupancy_views import OccupancyViewDataModule  # noqa: F401  (registers `occupancy_views`)
 from .shards import ShardWriter, list_shards, read_manifest, scan_shards

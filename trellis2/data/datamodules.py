@@ -34,7 +34,6 @@ __all__ = [
     "DatasetSpec",
     "ShardDataModule",
     "OVoxelDataModule",
-    "LatentDataModule",
     "OVoxelDecoder",
     "collate_ovoxel",
     "LatentDecoder",
@@ -520,68 +519,3 @@ class OVoxelDataModule(ShardDataModule):
         return OVoxelDecoder(self.resolution, self.with_material, self.with_mesh)
 
 
-@DATAMODULES.register("latent")
-class LatentDataModule(ShardDataModule):
-    """Latent shards for the flow models: sparse latents (``latent``), dense structure latents / grids
-    (``ss``), prompt features (``cond``) or prompt images (``image_size``); ``concat_latent`` names a second
-    sparse latent of each sample (``shape_latent``, on the same voxels: the material flow's shape). ``max_voxels``
-    is the token budget of one micro-batch (each sample costs its latent token count, or 1 without sparse
-    latents). ``synthetic`` (``{num, seed, resolution, kinds, num_views, view_size, ...}``, see
-    :func:`trellis2.data.latents.make_synthetic_latents`) makes the dataset on first use."""
-
-    collate = staticmethod(collate_latent)
-    sample_size = staticmethod(_num_tokens)
-
-    def __init__(self, path: Optional[str] = None, datasets: Optional[Sequence[Any]] = None, *,
-                 latent: Optional[str] = None, ss: Optional[str] = None, cond: Optional[str] = None,
-                 image_size: Optional[int] = None, min_score: Optional[float] = None,
-                 max_tokens_per_sample: Optional[int] = None, concat_latent: Optional[str] = None, **kwargs):
-        super().__init__(path, datasets, **kwargs)
-        if not (latent or ss):
-            raise ValueError("LatentDataModule needs latent=<name> and/or ss=<name>")
-        if concat_latent and not latent:
-            raise ValueError("LatentDataModule: concat_latent needs latent=<name>")
-        self.latent, self.ss, self.cond, self.image_size = latent, ss, cond, image_size
-        self.concat_latent = concat_latent
-        self.max_tokens_per_sample = max_tokens_per_sample
-        required = tuple(k for k in ((f"num_tokens_{latent}" if latent else None),
-                                     (f"has_ss_{ss}" if ss else None),
-                                     (f"has_cond_{cond}" if cond else None),
-                                     (f"num_tokens_{concat_latent}" if concat_latent else None)) if k)
-        self._filter = SampleFilter(min_score=min_score, extra_keys=required)
-
-    def sample_filter(self):
-        base = self._filter
-        limit, key = self.max_tokens_per_sample, f"num_tokens_{self.latent}"
-
-        if limit is None or not self.latent:
-            return base
-        return _TokenLimit(base, key, int(limit))
-
-    def row_size(self, row: Mapping) -> int:
-        return int(row[f"num_tokens_{self.latent}"]) if self.latent else 1
-
-    def make_decoder(self, train: bool) -> LatentDecoder:
-        return LatentDecoder(self.latent, self.ss, self.cond, self.image_size, random_view=train, seed=self.seed,
-                             concat_latent=self.concat_latent)
-
-    def prepare_data(self) -> None:
-        """With ``synthetic`` set, make the latent dataset when its folder has no manifest yet."""
-        if not self.synthetic:
-            return
-        if len(self.specs) != 1:
-            raise ValueError("synthetic latent generation needs exactly one dataset path")
-        out = Path(self.specs[0].path)
-        if (out / "manifest.parquet").is_file() or (out / "manifest.json").is_file():
-            return
-        from .latents import make_synthetic_latents
-
-        make_synthetic_latents(out, **self.synthetic)
-
-
-class _TokenLimit:
-    def __init__(self, base: SampleFilter, key: str, limit: int):
-        self.base, self.key, self.limit = base, key, limit
-
-    def __call__(self, row: Mapping) -> bool:
-        return self.base(row) and int(row.get(self.key) or 0) <= self.limit
