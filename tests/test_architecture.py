@@ -19,12 +19,13 @@ LAYERS = {
     "ovoxel": 1, "sparse": 1, "render": 1, "metrics": 1,
     "models": 2, "flow": 2,
     "data": 3, "systems": 3, "callbacks": 3,
-    "train": 4, "pipelines": 4, "generate": 4, "app": 4,
+    "config": 4, "train": 4, "pipelines": 4, "generate": 4, "app": 4,
 }
 # Edges inside a layer, all one way (documented there): metrics → render → ovoxel, metrics → ovoxel;
-# utils → registry; generate → pipelines.
+# utils → registry; callbacks → data; train → config; generate → pipelines.
 SAME_LAYER_EDGES = {("metrics", "render"), ("metrics", "ovoxel"), ("render", "ovoxel"), ("utils", "registry"),
-                    ("callbacks", "data"), ("generate", "pipelines")}
+                    ("callbacks", "data"), ("train", "config"),
+                    ("generate", "pipelines")}
 
 
 def _module_name(path: Path) -> str:

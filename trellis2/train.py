@@ -15,27 +15,61 @@ lists the known names); ``128 + signal`` when preempted by SIGTERM/SIGUSR1 after
 
 from __future__ import annotations
 
-import csv
-import difflib
-import hashlib
-import inspect
-import json
-import logging
-import os
-import shlex
 import sys
-import warnings
-from pathlib import Path
-from typing import Any, Mapping, Optional, Sequence
 
-import hydra
-import torch
-from omegaconf import DictConfig, ListConfig, OmegaConf
-from omegaconf.errors import OmegaConfBaseException
+from trellis2.config import (
+    CONFIG_DIR,
+    CONFIG_NAME,
+    EXIT_CONFIG_ERROR,
+    HYDRA_FLAGS_WITHOUT_RUN,
+    ConfigError,
+    amp_device,
+    check_top_level_keys,
+    compose_config,
+    finalize_config,
+    normalize_overrides,
+    open_struct,
+    precheck,
+)
 
-from trellis2.models.build import preset_kwargs
-from trellis2.models.dit import DiTBlock, FlowDiT
-from trellis2.registry import (
+
+def exit_on_config_error(argv: Sequence[str]) -> list[str]:
+    """The command line's overrides, normalised; exit with status 2 when they do not compose."""
+    argv = normalize_overrides(argv)
+    if not any(flag in argv for flag in HYDRA_FLAGS_WITHOUT_RUN):
+        error = precheck(argv)
+        if error is not None:
+            print(f"trellis2.train: configuration error: {error}", file=sys.stderr)
+            sys.exit(EXIT_CONFIG_ERROR)
+    return argv
+
+
+if __name__ == "__main__":
+    # `python -m trellis2.train`: a command line that does not compose (a typo, an unknown key) stops here,
+    # before torch, Lightning and the plugins load, in about two seconds rather than ten.
+    sys.argv[1:] = exit_on_config_error(sys.argv[1:])
+
+# The training stack: loaded after the check above (hence not at the very top of the file).
+
+import csv  # noqa: E402
+import difflib  # noqa: E402
+import hashlib  # noqa: E402
+import inspect  # noqa: E402
+import json  # noqa: E402
+import logging  # noqa: E402
+import os  # noqa: E402
+import shlex  # noqa: E402
+import warnings  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any, Mapping, Optional, Sequence  # noqa: E402
+
+import hydra  # noqa: E402
+import torch  # noqa: E402
+from omegaconf import DictConfig, ListConfig, OmegaConf  # noqa: E402
+from omegaconf.errors import OmegaConfBaseException  # noqa: E402
+
+from trellis2.models.dit import DiTBlock, FlowDiT  # noqa: E402
+from trellis2.registry import (  # noqa: E402
     ATTENTION_BACKENDS,
     CALLBACKS,
     DATAMODULES,
@@ -44,18 +78,12 @@ from trellis2.registry import (
     SYSTEMS,
     UnknownPluginError,
 )
-from trellis2.render.losses import _candidate_paths as lpips_weight_paths
-from trellis2.sparse.backends import DEFAULT_BACKEND as DEFAULT_SPARSE_BACKEND
-from trellis2.sparse.backends import ENV_VAR as SPARSE_BACKEND_ENV_VAR
-from trellis2.utils.cpu import cpu_model, matmul_gflops
-from trellis2.utils.launch_env import (
-    MultiProcessRunIdError,
-    env_devices_per_node,
-    env_is_rank_zero,
-    env_num_nodes,
-    env_run_id,
-)
-from trellis2.callbacks.preemption import TrainingPreempted
+from trellis2.render.losses import _candidate_paths as lpips_weight_paths  # noqa: E402
+from trellis2.sparse.backends import DEFAULT_BACKEND as DEFAULT_SPARSE_BACKEND  # noqa: E402
+from trellis2.sparse.backends import ENV_VAR as SPARSE_BACKEND_ENV_VAR  # noqa: E402
+from trellis2.utils.cpu import cpu_model, matmul_gflops  # noqa: E402
+from trellis2.utils.launch_env import MultiProcessRunIdError, env_is_rank_zero  # noqa: E402
+from trellis2.callbacks.preemption import TrainingPreempted  # noqa: E402
 
 __all__ = [
     "CONFIG_DIR",
@@ -69,138 +97,8 @@ __all__ = [
 
 log = logging.getLogger("trellis2.train")
 
-CONFIG_DIR = Path(__file__).resolve().parent / "conf"
-CONFIG_NAME = "train"
-EXIT_CONFIG_ERROR = 2
 # Lightning's own objects may be built from `_target_`; everything of trellis2 goes through a registry.
 _TARGET_PREFIXES = ("lightning.", "pytorch_lightning.", "torch.")
-
-
-class ConfigError(ValueError):
-    """The configuration is unusable; the message says which key and why."""
-
-
-# --- OmegaConf resolvers used by conf/ (registered on import, before Hydra composes) ----------------
-def _amp_device(accelerator: Any = "auto") -> str:
-    accelerator = str(accelerator)
-    if accelerator in ("gpu", "cuda"):
-        return "cuda"
-    if accelerator == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    return "cpu"
-
-
-def _stable_id(path: Any) -> str:
-    return hashlib.sha1(str(Path(str(path)).resolve()).encode()).hexdigest()[:16]
-
-
-_process_run_id: Optional[str] = None
-
-
-def _run_id() -> str:
-    """The run id of this process, computed once: Hydra re-resolves ``hydra.run.dir`` on every access
-    (Lightning's launcher reads it after it set WORLD_SIZE for its children), and a timestamp must not
-    change between accesses."""
-    global _process_run_id
-    if _process_run_id is None:
-        _process_run_id = env_run_id()
-    return _process_run_id
-
-
-_RESOLVERS = {
-    "trellis2.run_id": _run_id,
-    "trellis2.rank_zero": lambda value: value if env_is_rank_zero() else None,
-    "trellis2.rank_zero_path": lambda path: path if env_is_rank_zero() else os.devnull,
-    "trellis2.num_nodes": lambda: env_num_nodes(),
-    "trellis2.devices_per_node": lambda default="auto": env_devices_per_node(default=default),
-    "trellis2.amp_device": _amp_device,
-    "trellis2.stable_id": _stable_id,
-    # one value of a model preset file (conf/model_preset/<name>/<preset>.yaml), e.g. for a debug setup
-    "trellis2.model_preset": lambda name, preset, key: preset_kwargs(str(name), str(preset))[str(key)],
-}
-for _name, _fn in _RESOLVERS.items():
-    if not OmegaConf.has_resolver(_name):
-        OmegaConf.register_new_resolver(_name, _fn)
-
-
-# --- composition ---------------------------------------------------------------------------------
-def normalize_overrides(overrides: Sequence[str]) -> list[str]:
-    """``+experiment=NAME`` → ``experiment=NAME``: ``train.yaml`` lists the ``experiment`` group before
-    ``debug`` (so a debug preset is applied after the recipe), and Hydra refuses to append a group that
-    is already in the defaults list. Both spellings select the same recipe."""
-    return [f"experiment={o[len('+experiment='):]}" if o.startswith("+experiment=") else o for o in overrides]
-
-
-def compose_config(
-    overrides: Sequence[str] = (),
-    *,
-    output_dir: Optional[str | Path] = None,
-    config_dir: Optional[str | Path] = None,
-) -> DictConfig:
-    """Compose ``train.yaml`` with ``overrides`` outside a Hydra run (tests, notebooks, tools).
-
-    ``paths.output_dir`` normally comes from Hydra's run directory; pass ``output_dir`` here instead.
-    Raises :class:`ConfigError` naming the key for an override Hydra cannot apply.
-    """
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-    from hydra.errors import HydraException
-
-    overrides = normalize_overrides(overrides)
-    if output_dir is not None:
-        overrides.append(f"paths.output_dir={Path(output_dir).resolve()}")
-    directory = Path(config_dir or CONFIG_DIR).resolve()
-    if GlobalHydra.instance().is_initialized():
-        GlobalHydra.instance().clear()
-    try:
-        with initialize_config_dir(config_dir=str(directory), version_base="1.3", job_name="trellis2_train"):
-            cfg = compose(config_name=CONFIG_NAME, overrides=overrides)
-    except (HydraException, OmegaConfBaseException) as exc:
-        raise ConfigError(_composition_message(exc)) from None
-    return finalize_config(cfg)
-
-
-def _composition_message(exc: BaseException) -> str:
-    text = str(exc).strip()
-    cause = exc.__cause__ or exc.__context__
-    if cause is not None and str(cause).strip() and str(cause).strip() not in text:
-        text += f" ({str(cause).strip().splitlines()[0]})"
-    return text
-
-
-def finalize_config(cfg: DictConfig) -> DictConfig:
-    """Drop what a debug preset patched into callbacks or loggers the run does not have.
-
-    A preset (``conf/debug/*.yaml``) tunes e.g. ``callbacks.model_checkpoint.every_n_train_steps``; when
-    the run disabled that callback (``callbacks.model_checkpoint=null`` or ``callbacks=none``) the patch
-    is a bare fragment (no ``name``/``_target_``) and must not revive it. Idempotent.
-    """
-    cfg = cfg.copy()
-    if not cfg.get("debug_preset"):
-        return cfg
-    with _open_struct(cfg):
-        for group in ("callbacks", "logger"):
-            node = cfg.get(group)
-            if not isinstance(node, DictConfig):
-                continue
-            for key in list(node.keys()):
-                spec = node.get(key)
-                if isinstance(spec, DictConfig) and "name" not in spec and "_target_" not in spec:
-                    log.info("debug=%s: %s.%s is not part of this run; the preset's patch is dropped",
-                             cfg.debug_preset, group, key)
-                    node.pop(key)
-    return cfg
-
-
-class _open_struct:
-    def __init__(self, cfg: DictConfig):
-        self.cfg, self.was_struct = cfg, OmegaConf.is_struct(cfg)
-
-    def __enter__(self):
-        OmegaConf.set_struct(self.cfg, False)
-
-    def __exit__(self, *exc):
-        OmegaConf.set_struct(self.cfg, self.was_struct)
 
 
 # --- validation and construction -----------------------------------------------------------------
@@ -244,38 +142,7 @@ def _model_names(model_cfg: Mapping[str, Any]) -> list[tuple[str, str]]:
     return [(f"model.{k}.name", v["name"]) for k, v in model_cfg.items() if isinstance(v, Mapping) and "name" in v]
 
 
-_GLOBAL_GROUPS = ("experiment", "debug", "debug_setup")  # `# @package _global_` groups: no key of their own
 MANIFEST_NAMES = ("manifest.parquet", "manifest.json")
-
-
-def known_top_level_keys(config_dir: Optional[Path] = None) -> list[str]:
-    """Top-level keys a run may have: those of ``train.yaml`` and its config groups (an experiment or
-    preset adds values under these; a new top-level key must be declared in ``train.yaml``)."""
-    raw = OmegaConf.load(Path(config_dir or CONFIG_DIR) / f"{CONFIG_NAME}.yaml")
-    keys = {str(k) for k in raw.keys() if k not in ("defaults", "hydra")}
-    for entry in raw.get("defaults") or []:
-        if not isinstance(entry, (dict, DictConfig)):
-            continue
-        for item in entry:
-            words = str(item).split()
-            group = words[-1].split("@")[0].split("/")[0]
-            if group not in _GLOBAL_GROUPS and "@_global_" not in str(item):
-                keys.add(group)
-    return sorted(keys)
-
-
-def _check_top_level_keys(cfg: DictConfig) -> None:
-    known = set(known_top_level_keys())
-    for key in cfg.keys():
-        if key == "hydra" or key in known:
-            continue
-        close = difflib.get_close_matches(str(key).replace("_", "."), known, n=1, cutoff=0.5)
-        close = close or difflib.get_close_matches(str(key).split("_")[0], known, n=1, cutoff=0.6)
-        hint = f"; did you mean `{close[0]}`?" if close else ""
-        raise ConfigError(
-            f"unknown top-level key `{key}`{hint} Known keys: {', '.join(sorted(known))} "
-            "(a new key must be declared in conf/train.yaml)"
-        )
 
 
 def _lightning_class(key: str, spec: Mapping[str, Any]):
@@ -370,7 +237,7 @@ def resolve_backends(cfg: DictConfig) -> DictConfig:
                 f"{group}.per_model.{unknown[0]}: this run has no model `{unknown[0]}`; its models: {', '.join(sorted(model_parts))}"
             )
         resolved[group] = {"backend": default, "per_model": per_model}
-    with _open_struct(cfg):
+    with open_struct(cfg):
         cfg.sparse = resolved["sparse"]
         cfg.attention = resolved["attention"]
         if resolved["attention"]["backend"] is not None or resolved["attention"]["per_model"]:
@@ -385,7 +252,7 @@ def resolve_backends(cfg: DictConfig) -> DictConfig:
 
 
 def _validate(cfg: DictConfig) -> None:
-    _check_top_level_keys(cfg)
+    check_top_level_keys(cfg)
     try:
         OmegaConf.to_container(cfg.paths, resolve=True)
     except OmegaConfBaseException as exc:
@@ -608,7 +475,7 @@ def config_hash(cfg: DictConfig) -> str:
     """A hash of the resolved config with the run directory left out: the same command (same task,
     same values) hashes the same in any run directory."""
     cfg = cfg.copy()
-    with _open_struct(cfg):
+    with open_struct(cfg):
         cfg.paths.output_dir = RUN_PLACEHOLDER
         cfg.pop("hydra", None)
         cfg.pop("ckpt_path", None)
@@ -704,7 +571,7 @@ def _warn_slow_bf16(cfg: DictConfig) -> Optional[str]:
     """On a CPU run with a bf16 preset, measure bf16 and fp32 matrix products and warn when bf16 is much
     slower (CPUs without native bf16 arithmetic emulate it)."""
     trainer = cfg.trainer
-    if str(trainer.get("precision")) not in BF16_PRECISIONS or _amp_device(trainer.get("accelerator", "auto")) != "cpu":
+    if str(trainer.get("precision")) not in BF16_PRECISIONS or amp_device(trainer.get("accelerator", "auto")) != "cpu":
         return None
     fp32, bf16 = matmul_gflops(torch.float32), matmul_gflops(torch.bfloat16)
     if bf16 >= 0.5 * fp32:
@@ -746,7 +613,7 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     if runs_root is not None and cfg.get("ckpt_path") == "auto":
         previous = find_preempted_run(runs_root, digest, exclude=Path(cfg.paths.output_dir))
         if previous is not None:
-            with _open_struct(cfg):
+            with open_struct(cfg):
                 cfg.paths.output_dir = str(previous)
             _console(f"resuming the preempted run {previous} (same task and config, hash {digest})")
     _announce_debug_data(cfg)
@@ -849,48 +716,10 @@ def _hydra_main(cfg: DictConfig) -> None:
         sys.exit(code)
 
 
-_HYDRA_FLAGS_WITHOUT_RUN = ("--help", "-h", "--hydra-help", "--info", "-i", "--shell-completion", "-sc", "-m", "--multirun",
-                            "--config-path", "-cp", "--config-name", "-cn", "--config-dir", "-cd", "--experimental-rerun")
-_HYDRA_FLAGS_WITH_VALUE = ("--cfg", "-c", "--package", "-p")
-
-
-def precheck(overrides: Sequence[str]) -> Optional[str]:
-    """Compose the command line's overrides once before Hydra starts the job, so that a key Hydra
-    cannot apply (a typo, a missing `+`) is a configuration error (exit 2) rather than Hydra's exit 1.
-    Returns the error message or ``None``."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-
-    values, skip = [], False
-    for arg in overrides:
-        if skip:
-            skip = False
-        elif arg in _HYDRA_FLAGS_WITH_VALUE:
-            skip = True
-        elif not arg.startswith("-"):
-            values.append(arg)
-    try:
-        parsed = OverridesParser.create().parse_overrides(values)
-    except Exception as exc:  # noqa: BLE001 - a malformed override
-        return str(exc)
-    if any(o.is_sweep_override() for o in parsed):
-        return None  # a sweep: Hydra checks each job itself
-    try:
-        compose_config([v for v in values if not v.startswith("hydra.")], output_dir=os.devnull)
-    except ConfigError as exc:
-        return str(exc)
-    return None
-
-
-def main() -> None:
-    argv = normalize_overrides(sys.argv[1:])
-    if not any(flag in argv for flag in _HYDRA_FLAGS_WITHOUT_RUN):
-        error = precheck(argv)
-        if error is not None:
-            print(f"trellis2.train: configuration error: {error}", file=sys.stderr)
-            sys.exit(EXIT_CONFIG_ERROR)
-    sys.argv[1:] = argv
+def main(argv: Optional[Sequence[str]] = None) -> None:
+    sys.argv[1:] = exit_on_config_error(sys.argv[1:] if argv is None else argv)
     _hydra_main()
 
 
 if __name__ == "__main__":
-    main()
+    _hydra_main()  # the command line was checked at the top of the file

@@ -54,15 +54,16 @@ def test_debug_preset_does_not_revive_a_disabled_callback(tmp_path):
     assert finalize_config(cfg) == cfg  # idempotent
 
 
-def _cli(args, tmp_path, timeout=120):
+def _cli(args, tmp_path, timeout=120, python_only=False):
     import subprocess
     import sys
 
     from spine_helpers import subprocess_env
 
     start = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "trellis2.train", *args], cwd=tmp_path, env=subprocess_env(),
-                          capture_output=True, text=True, timeout=timeout)
+    command = [sys.executable, *args] if python_only else [sys.executable, "-m", "trellis2.train", *args]
+    proc = subprocess.run(command, cwd=tmp_path, env=subprocess_env(), capture_output=True, text=True,
+                          timeout=timeout)
     return proc, time.perf_counter() - start
 
 
@@ -89,6 +90,19 @@ def test_config_errors_exit_2_before_any_work(override, expected, tmp_path):
     for text in expected:
         assert text in proc.stderr, (text, proc.stderr[-2000:])
     assert not (tmp_path / "outputs").exists() or not list((tmp_path / "outputs").rglob("*.ckpt"))
+
+
+@pytest.mark.parametrize("override", ["trainer.max_step=5", "+sparse_backend=triton"])
+def test_a_typo_stops_before_torch_and_lightning_load(override, tmp_path):
+    """The check runs before the training stack is imported: it costs Hydra's composition, not ~10 s of
+    imports (``-X importtime`` lists every module the process loaded)."""
+    proc, elapsed = _cli(["-X", "importtime", "-m", "trellis2.train", "+experiment=quickstart", override], tmp_path,
+                         python_only=True)
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
+    loaded = {line.split("|")[-1].strip() for line in proc.stderr.splitlines() if line.startswith("import time:")}
+    heavy = sorted(m for m in loaded if m.split(".")[0] in ("torch", "lightning", "numpy"))
+    assert not heavy, heavy[:10]
+    print(f"\n{override}: status 2 in {elapsed:.2f} s, {len(loaded)} modules loaded")
 
 
 def test_missing_data_path_is_a_config_error_naming_the_key(tmp_path):

@@ -21,10 +21,13 @@ Subclasses turn a batch into a :class:`FlowInputs` (``x0``, ``cond``, model kwar
 from __future__ import annotations
 
 import inspect
+import logging
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Mapping, Optional, Sequence, Union
 
 import torch
+from torch import nn
 
 from trellis2.flow import (
     DEFAULT_NUM_BINS,
@@ -45,8 +48,17 @@ from trellis2.flow import (
 )
 from trellis2.registry import FLOW_SAMPLERS, SYSTEMS
 from trellis2.systems.base import TrainingSystem
+from trellis2.utils.weights import (
+    CHECKPOINT_META_KEY,
+    load_exported_model,
+    module_state_from_checkpoint,
+    read_checkpoint,
+    read_state_dict,
+)
 
-__all__ = ["FlowInputs", "FlowMatchingSystem"]
+__all__ = ["FlowInputs", "FlowMatchingSystem", "FrozenModules", "load_frozen_module"]
+
+log = logging.getLogger(__name__)
 
 _NULL_KINDS = ("zeros", "learned")
 # sample() arguments that are not per-config sampler parameters
@@ -63,6 +75,54 @@ class FlowInputs:
 
 
 @SYSTEMS.register("flow_matching")
+class FrozenModules:
+    """Frozen helper modules of a flow system (image conditioner, VAE encoders/decoders), kept out of its
+    module tree, so out of its state dict, optimizer and EMA. :class:`FlowMatchingSystem` moves them with
+    itself (device, dtype) and keeps them in eval mode."""
+
+    def __init__(self, **modules: Optional[nn.Module]):
+        self.modules = {k: m for k, m in modules.items() if m is not None}
+        for m in self.modules.values():
+            m.requires_grad_(False)
+            m.eval()
+
+    def get(self, name: str) -> Optional[nn.Module]:
+        return self.modules.get(name)
+
+
+def load_frozen_module(spec: Optional[Mapping[str, Any]], weights: Optional[str], what: str,
+                       export: str = "decoder") -> Optional[nn.Module]:
+    """A frozen module from its MODELS config and a weights file (exported ``.safetensors`` + ``.json``, a
+    training checkpoint holding the ``export`` module, or a plain state dict); no weights: random init."""
+    if spec is None and not weights:
+        return None
+    path = Path(weights) if weights else None
+    if path is not None and not path.is_file():
+        raise FileNotFoundError(f"{what} weights not found: {path}")
+    if path is not None and path.suffix == ".safetensors" and path.with_suffix(".json").is_file():
+        return load_exported_model(path)
+    if spec is None:
+        raise ValueError(f"{what}: {path} needs a model config (or an exported .json next to it)")
+    module = TrainingSystem.build_model(spec)
+    if path is None:
+        log.warning("%s: no weights given; it keeps its random initialisation", what)
+        return module
+    if path.suffix in (".ckpt", ".pt", ".pth"):
+        ckpt = read_checkpoint(path)
+        exports = (ckpt.get(CHECKPOINT_META_KEY) or {}).get("exports") or {}
+        if export not in exports:
+            raise KeyError(f"{path} exports no {export!r} (it exports {sorted(exports)})")
+        state, _ = module_state_from_checkpoint(ckpt, exports[export]["prefix"], use_ema=True)
+    else:
+        state = read_state_dict(path)
+    own = module.state_dict()
+    missing = sorted(set(own) - set(state))
+    if missing:
+        raise KeyError(f"{path} lacks {len(missing)} {what} keys, e.g. {missing[:3]}")
+    module.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items() if k in own})
+    return module
+
+
 class FlowMatchingSystem(TrainingSystem):
     """Generic flow-matching system.
 
@@ -118,6 +178,20 @@ class FlowMatchingSystem(TrainingSystem):
         self.loss_bins = int(loss_bins)
         self._train_bins = BinAccumulator(self.loss_bins)
         self._val_bins = BinAccumulator(self.loss_bins)
+        self.frozen = FrozenModules()  # subclasses set their conditioner / VAE parts
+
+    # --- frozen helpers follow the system across devices/dtypes -------------------------------------
+    def _apply(self, fn, *args, **kwargs):
+        super()._apply(fn, *args, **kwargs)
+        for m in self.frozen.modules.values():
+            m._apply(fn, *args, **kwargs)
+        return self
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        for m in self.frozen.modules.values():
+            m.eval()
+        return self
 
     # --- hooks for subclasses -----------------------------------------------------------------------
     def flow_inputs(self, batch: Any) -> FlowInputs:

@@ -60,15 +60,7 @@ from trellis2.models.scvae import SubdivisionGuide, VoxelBudgetExceeded
 from trellis2.models.scvae.mesh import decoded_ovoxels, ovoxel_meshes
 from trellis2.registry import SYSTEMS
 from trellis2.render import VoxelAttributes, eval_cameras, render_mesh
-from trellis2.systems.base import TrainingSystem
-from trellis2.systems.flow import FlowInputs, FlowMatchingSystem
-from trellis2.utils.weights import (
-    CHECKPOINT_META_KEY,
-    load_exported_model,
-    module_state_from_checkpoint,
-    read_checkpoint,
-    read_state_dict,
-)
+from trellis2.systems.flow import FlowInputs, FlowMatchingSystem, FrozenModules, load_frozen_module
 
 __all__ = ["OFFICIAL_LATENT_STATS", "SparseLatentNormalization", "resolve_latent_stats", "SLatFlowSystem",
            "ShapeFlowSystem", "MaterialFlowSystem", "attribute_psnr"]
@@ -148,52 +140,6 @@ class SparseLatentNormalization(nn.Module):
         return z.replace(f * self.std.to(f.device) + self.mean.to(f.device))
 
 
-class _Frozen:
-    """Frozen helpers kept out of the module tree (so out of the state dict, optimizer and EMA)."""
-
-    def __init__(self, **modules: Optional[nn.Module]):
-        self.modules = {k: m for k, m in modules.items() if m is not None}
-        for m in self.modules.values():
-            m.requires_grad_(False)
-            m.eval()
-
-    def get(self, name: str) -> Optional[nn.Module]:
-        return self.modules.get(name)
-
-
-def load_frozen_module(spec: Optional[Mapping[str, Any]], weights: Optional[str], what: str,
-                       export: str = "decoder") -> Optional[nn.Module]:
-    """A frozen module from its MODELS config and a weights file (exported ``.safetensors`` + ``.json``, a
-    training checkpoint holding the ``export`` module, or a plain state dict); no weights: random init."""
-    if spec is None and not weights:
-        return None
-    path = Path(weights) if weights else None
-    if path is not None and not path.is_file():
-        raise FileNotFoundError(f"{what} weights not found: {path}")
-    if path is not None and path.suffix == ".safetensors" and path.with_suffix(".json").is_file():
-        return load_exported_model(path)
-    if spec is None:
-        raise ValueError(f"{what}: {path} needs a model config (or an exported .json next to it)")
-    module = TrainingSystem.build_model(spec)
-    if path is None:
-        log.warning("%s: no weights given; it keeps its random initialisation", what)
-        return module
-    if path.suffix in (".ckpt", ".pt", ".pth"):
-        ckpt = read_checkpoint(path)
-        exports = (ckpt.get(CHECKPOINT_META_KEY) or {}).get("exports") or {}
-        if export not in exports:
-            raise KeyError(f"{path} exports no {export!r} (it exports {sorted(exports)})")
-        state, _ = module_state_from_checkpoint(ckpt, exports[export]["prefix"], use_ema=True)
-    else:
-        state = read_state_dict(path)
-    own = module.state_dict()
-    missing = sorted(set(own) - set(state))
-    if missing:
-        raise KeyError(f"{path} lacks {len(missing)} {what} keys, e.g. {missing[:3]}")
-    module.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items() if k in own})
-    return module
-
-
 def _decoder_spec(spec: Optional[Mapping[str, Any]]) -> Optional[dict[str, Any]]:
     """The decoder part of an SC-VAE model config ``{encoder, decoder}``, or a decoder config as it is."""
     if spec is None:
@@ -237,7 +183,7 @@ class SLatFlowSystem(FlowMatchingSystem):
                  val_points: int = 20000, val_max_voxels: Optional[int] = 2_000_000,
                  elastic: Optional[Mapping[str, Any]] = None, timestep_sampler: Any = "uniform", **flow: Any):
         super().__init__(model, timestep_sampler=timestep_sampler, **flow)
-        self.frozen = _Frozen(
+        self.frozen = FrozenModules(
             conditioner=None if conditioner is None else build_conditioner(dict(conditioner)),
             decoder=load_frozen_module(_decoder_spec(scvae), scvae_weights, f"{self.kind} SC-VAE decoder"),
         )
@@ -274,19 +220,6 @@ class SLatFlowSystem(FlowMatchingSystem):
             if attr in self._pending_stats:
                 raise FileNotFoundError(f"{self.kind}_flow: latent stats file not found: {spec} (written beside the "
                                         "latents by tools/encode_latents.py), or use latent_stats=official")
-
-    # --- frozen helpers follow the system across devices/dtypes ----------------------------------------
-    def _apply(self, fn, *args, **kwargs):
-        super()._apply(fn, *args, **kwargs)
-        for m in self.frozen.modules.values():
-            m._apply(fn, *args, **kwargs)
-        return self
-
-    def train(self, mode: bool = True):
-        super().train(mode)
-        for m in self.frozen.modules.values():
-            m.eval()
-        return self
 
     # --- elastic checkpointing ---------------------------------------------------------------------------
     def on_fit_start(self) -> None:

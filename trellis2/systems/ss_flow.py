@@ -30,7 +30,6 @@ takes the official ``ss_flow_img_dit_1_3B_64_bf16.safetensors`` directly (same k
 from __future__ import annotations
 
 import logging
-from pathlib import Path
 from typing import Any, Mapping, Optional, Sequence
 
 import numpy as np
@@ -39,10 +38,8 @@ from torch import nn
 
 from trellis2.models.conditioners import build_conditioner
 from trellis2.registry import SYSTEMS
-from trellis2.systems.base import TrainingSystem
-from trellis2.systems.flow import FlowInputs, FlowMatchingSystem
+from trellis2.systems.flow import FlowInputs, FlowMatchingSystem, FrozenModules, load_frozen_module
 from trellis2.systems.ss_vae import occupancy_iou, occupancy_views
-from trellis2.utils.weights import read_state_dict
 
 __all__ = ["SSFlowSystem", "LatentNormalization"]
 
@@ -79,39 +76,6 @@ class LatentNormalization(nn.Module):
         return z * std + mean
 
 
-class _Frozen:
-    """Frozen helper modules kept out of the system's module tree (so out of its state dict, optimizer and
-    EMA); :meth:`SSFlowSystem._apply` moves them with the system."""
-
-    def __init__(self, **modules: Optional[nn.Module]):
-        self.modules = {k: m for k, m in modules.items() if m is not None}
-        for m in self.modules.values():
-            m.requires_grad_(False)
-            m.eval()
-
-    def get(self, name: str) -> Optional[nn.Module]:
-        return self.modules.get(name)
-
-
-def _load_frozen(spec: Optional[Mapping[str, Any]], weights: Optional[str], what: str) -> Optional[nn.Module]:
-    if spec is None:
-        return None
-    module = TrainingSystem.build_model(spec)
-    if weights:
-        path = Path(weights)
-        if not path.is_file():
-            raise FileNotFoundError(f"ss_flow: {what} weights not found: {path}")
-        state = read_state_dict(path)
-        own = module.state_dict()
-        missing = sorted(set(own) - set(state))
-        if missing:
-            raise KeyError(f"ss_flow: {path} lacks {len(missing)} {what} keys, e.g. {missing[:3]}")
-        module.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items() if k in own})
-    else:
-        log.warning("ss_flow: no %s weights given; the frozen %s keeps its random initialisation", what, what)
-    return module
-
-
 @SYSTEMS.register("ss_flow")
 class SSFlowSystem(FlowMatchingSystem):
     """Image-conditioned SS flow: :class:`~trellis2.systems.flow.FlowMatchingSystem` (t sampler, CFG dropout,
@@ -140,10 +104,11 @@ class SSFlowSystem(FlowMatchingSystem):
         if unknown:
             raise ValueError(f"ss_flow.ss_vae: unknown keys {sorted(unknown)}; known: encoder, decoder, "
                              "encoder_weights, decoder_weights")
-        self.frozen = _Frozen(
+        self.frozen = FrozenModules(
             conditioner=None if conditioner is None else build_conditioner(dict(conditioner)),
-            encoder=_load_frozen(ss_vae.get("encoder"), ss_vae.get("encoder_weights"), "SS VAE encoder"),
-            decoder=_load_frozen(ss_vae.get("decoder"), ss_vae.get("decoder_weights"), "SS VAE decoder"),
+            encoder=load_frozen_module(ss_vae.get("encoder"), ss_vae.get("encoder_weights"), "ss_flow: SS VAE encoder",
+                                       export="encoder"),
+            decoder=load_frozen_module(ss_vae.get("decoder"), ss_vae.get("decoder_weights"), "ss_flow: SS VAE decoder"),
         )
         stats = dict(latent_stats or {})
         if set(stats) - {"mean", "std"}:
@@ -152,19 +117,6 @@ class SSFlowSystem(FlowMatchingSystem):
         self.val_samples, self.log_images = int(val_samples), int(log_images)
         self._val_batch_done = False
         self.validation_images: dict[str, np.ndarray] = {}  # logged by the `validation_images` callback
-
-    # --- frozen helpers follow the system across devices/dtypes -------------------------------------
-    def _apply(self, fn, *args, **kwargs):
-        super()._apply(fn, *args, **kwargs)
-        for m in self.frozen.modules.values():
-            m._apply(fn, *args, **kwargs)
-        return self
-
-    def train(self, mode: bool = True):
-        super().train(mode)
-        for m in self.frozen.modules.values():
-            m.eval()
-        return self
 
     # --- inputs ---------------------------------------------------------------------------------------
     def latents(self, batch: Mapping[str, Any]) -> torch.Tensor:

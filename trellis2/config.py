@@ -1,0 +1,239 @@
+"""The training configuration: composing ``conf/`` (shipped as ``trellis2/conf``) and the checks that need
+nothing but the configuration itself.
+
+Light on purpose (Hydra and OmegaConf only, no torch, no Lightning, no plugins): ``python -m
+trellis2.train`` runs :func:`precheck` before the training stack loads, so a misspelled or unknown key
+stops with status 2 in about two seconds. The checks that need the plugins (names, signatures, data
+paths, weights files) are in :mod:`trellis2.train`.
+"""
+
+from __future__ import annotations
+
+import difflib
+import hashlib
+import logging
+import os
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from trellis2.utils.launch_env import env_devices_per_node, env_is_rank_zero, env_num_nodes, env_run_id
+from trellis2.utils.presets import preset_kwargs
+
+__all__ = [
+    "CONFIG_DIR",
+    "CONFIG_NAME",
+    "EXIT_CONFIG_ERROR",
+    "ConfigError",
+    "compose_config",
+    "finalize_config",
+    "normalize_overrides",
+    "known_top_level_keys",
+    "check_top_level_keys",
+    "open_struct",
+    "precheck",
+    "HYDRA_FLAGS_WITHOUT_RUN",
+]
+
+log = logging.getLogger("trellis2.train")
+
+CONFIG_DIR = Path(__file__).resolve().parent / "conf"
+CONFIG_NAME = "train"
+EXIT_CONFIG_ERROR = 2
+
+
+class ConfigError(ValueError):
+    """The configuration is unusable; the message says which key and why."""
+
+
+# --- OmegaConf resolvers used by conf/ (registered on import, before Hydra composes) ----------------
+def amp_device(accelerator: Any = "auto") -> str:
+    accelerator = str(accelerator)
+    if accelerator in ("gpu", "cuda"):
+        return "cuda"
+    if accelerator == "auto":
+        import torch  # only when a config asks: composing a config must not load torch (fast config errors)
+
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return "cpu"
+
+
+def _stable_id(path: Any) -> str:
+    return hashlib.sha1(str(Path(str(path)).resolve()).encode()).hexdigest()[:16]
+
+
+_process_run_id: Optional[str] = None
+
+
+def _run_id() -> str:
+    """The run id of this process, computed once: Hydra re-resolves ``hydra.run.dir`` on every access
+    (Lightning's launcher reads it after it set WORLD_SIZE for its children), and a timestamp must not
+    change between accesses."""
+    global _process_run_id
+    if _process_run_id is None:
+        _process_run_id = env_run_id()
+    return _process_run_id
+
+
+_RESOLVERS = {
+    "trellis2.run_id": _run_id,
+    "trellis2.rank_zero": lambda value: value if env_is_rank_zero() else None,
+    "trellis2.rank_zero_path": lambda path: path if env_is_rank_zero() else os.devnull,
+    "trellis2.num_nodes": lambda: env_num_nodes(),
+    "trellis2.devices_per_node": lambda default="auto": env_devices_per_node(default=default),
+    "trellis2.amp_device": amp_device,
+    "trellis2.stable_id": _stable_id,
+    # one value of a model preset file (conf/model_preset/<name>/<preset>.yaml), e.g. for a debug setup
+    "trellis2.model_preset": lambda name, preset, key: preset_kwargs(str(name), str(preset))[str(key)],
+}
+for _name, _fn in _RESOLVERS.items():
+    if not OmegaConf.has_resolver(_name):
+        OmegaConf.register_new_resolver(_name, _fn)
+
+
+# --- composition ---------------------------------------------------------------------------------
+def normalize_overrides(overrides: Sequence[str]) -> list[str]:
+    """``+experiment=NAME`` → ``experiment=NAME``: ``train.yaml`` lists the ``experiment`` group before
+    ``debug`` (so a debug preset is applied after the recipe), and Hydra refuses to append a group that
+    is already in the defaults list. Both spellings select the same recipe."""
+    return [f"experiment={o[len('+experiment='):]}" if o.startswith("+experiment=") else o for o in overrides]
+
+
+def compose_config(
+    overrides: Sequence[str] = (),
+    *,
+    output_dir: Optional[str | Path] = None,
+    config_dir: Optional[str | Path] = None,
+) -> DictConfig:
+    """Compose ``train.yaml`` with ``overrides`` outside a Hydra run (tests, notebooks, tools).
+
+    ``paths.output_dir`` normally comes from Hydra's run directory; pass ``output_dir`` here instead.
+    Raises :class:`ConfigError` naming the key for an override Hydra cannot apply.
+    """
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import HydraException
+
+    overrides = normalize_overrides(overrides)
+    if output_dir is not None:
+        overrides.append(f"paths.output_dir={Path(output_dir).resolve()}")
+    directory = Path(config_dir or CONFIG_DIR).resolve()
+    if GlobalHydra.instance().is_initialized():
+        GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=str(directory), version_base="1.3", job_name="trellis2_train"):
+            cfg = compose(config_name=CONFIG_NAME, overrides=overrides)
+    except (HydraException, OmegaConfBaseException) as exc:
+        raise ConfigError(_composition_message(exc)) from None
+    return finalize_config(cfg)
+
+
+def _composition_message(exc: BaseException) -> str:
+    text = str(exc).strip()
+    cause = exc.__cause__ or exc.__context__
+    if cause is not None and str(cause).strip() and str(cause).strip() not in text:
+        text += f" ({str(cause).strip().splitlines()[0]})"
+    return text
+
+
+def finalize_config(cfg: DictConfig) -> DictConfig:
+    """Drop what a debug preset patched into callbacks or loggers the run does not have.
+
+    A preset (``conf/debug/*.yaml``) tunes e.g. ``callbacks.model_checkpoint.every_n_train_steps``; when
+    the run disabled that callback (``callbacks.model_checkpoint=null`` or ``callbacks=none``) the patch
+    is a bare fragment (no ``name``/``_target_``) and must not revive it. Idempotent.
+    """
+    cfg = cfg.copy()
+    if not cfg.get("debug_preset"):
+        return cfg
+    with open_struct(cfg):
+        for group in ("callbacks", "logger"):
+            node = cfg.get(group)
+            if not isinstance(node, DictConfig):
+                continue
+            for key in list(node.keys()):
+                spec = node.get(key)
+                if isinstance(spec, DictConfig) and "name" not in spec and "_target_" not in spec:
+                    log.info("debug=%s: %s.%s is not part of this run; the preset's patch is dropped",
+                             cfg.debug_preset, group, key)
+                    node.pop(key)
+    return cfg
+
+
+class open_struct:
+    def __init__(self, cfg: DictConfig):
+        self.cfg, self.was_struct = cfg, OmegaConf.is_struct(cfg)
+
+    def __enter__(self):
+        OmegaConf.set_struct(self.cfg, False)
+
+    def __exit__(self, *exc):
+        OmegaConf.set_struct(self.cfg, self.was_struct)
+
+
+_GLOBAL_GROUPS = ("experiment", "debug", "debug_setup")  # `# @package _global_` groups: no key of their own
+
+
+def known_top_level_keys(config_dir: Optional[Path] = None) -> list[str]:
+    """Top-level keys a run may have: those of ``train.yaml`` and its config groups (an experiment or
+    preset adds values under these; a new top-level key must be declared in ``train.yaml``)."""
+    raw = OmegaConf.load(Path(config_dir or CONFIG_DIR) / f"{CONFIG_NAME}.yaml")
+    keys = {str(k) for k in raw.keys() if k not in ("defaults", "hydra")}
+    for entry in raw.get("defaults") or []:
+        if not isinstance(entry, (dict, DictConfig)):
+            continue
+        for item in entry:
+            words = str(item).split()
+            group = words[-1].split("@")[0].split("/")[0]
+            if group not in _GLOBAL_GROUPS and "@_global_" not in str(item):
+                keys.add(group)
+    return sorted(keys)
+
+
+def check_top_level_keys(cfg: DictConfig) -> None:
+    known = set(known_top_level_keys())
+    for key in cfg.keys():
+        if key == "hydra" or key in known:
+            continue
+        close = difflib.get_close_matches(str(key).replace("_", "."), known, n=1, cutoff=0.5)
+        close = close or difflib.get_close_matches(str(key).split("_")[0], known, n=1, cutoff=0.6)
+        hint = f"; did you mean `{close[0]}`?" if close else ""
+        raise ConfigError(
+            f"unknown top-level key `{key}`{hint} Known keys: {', '.join(sorted(known))} "
+            "(a new key must be declared in conf/train.yaml)"
+        )
+
+
+HYDRA_FLAGS_WITHOUT_RUN = ("--help", "-h", "--hydra-help", "--info", "-i", "--shell-completion", "-sc", "-m", "--multirun",
+                            "--config-path", "-cp", "--config-name", "-cn", "--config-dir", "-cd", "--experimental-rerun")
+_HYDRA_FLAGS_WITH_VALUE = ("--cfg", "-c", "--package", "-p")
+
+
+def precheck(overrides: Sequence[str]) -> Optional[str]:
+    """Compose the command line's overrides once before Hydra starts the job, so that a key Hydra
+    cannot apply (a typo, a missing `+`) is a configuration error (exit 2) rather than Hydra's exit 1.
+    Returns the error message or ``None``."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    values, skip = [], False
+    for arg in overrides:
+        if skip:
+            skip = False
+        elif arg in _HYDRA_FLAGS_WITH_VALUE:
+            skip = True
+        elif not arg.startswith("-"):
+            values.append(arg)
+    try:
+        parsed = OverridesParser.create().parse_overrides(values)
+    except Exception as exc:  # noqa: BLE001 - a malformed override
+        return str(exc)
+    if any(o.is_sweep_override() for o in parsed):
+        return None  # a sweep: Hydra checks each job itself
+    try:
+        cfg = compose_config([v for v in values if not v.startswith("hydra.")], output_dir=os.devnull)
+        check_top_level_keys(cfg)
+    except ConfigError as exc:
+        return str(exc)
+    return None
