@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -37,6 +36,7 @@ if str(REPO_ROOT) not in sys.path:
 from trellis2.models import build  # noqa: E402
 from trellis2.models.dit import SavedTensorMeter  # noqa: E402
 from trellis2.sparse import SparseTensor  # noqa: E402
+from trellis2.utils.cpu import cpu_model, matmul_gflops  # noqa: E402
 
 try:
     from tqdm import tqdm
@@ -44,16 +44,6 @@ except ImportError:  # pragma: no cover
     tqdm = None
 
 COND_TOKENS = 1029  # DINOv3 tokens at 512 px
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def sparse_input(tokens: int, channels: int, device: torch.device, seed: int = 0, grid: int = 64) -> SparseTensor:
@@ -67,15 +57,18 @@ def sparse_input(tokens: int, channels: int, device: torch.device, seed: int = 0
     return SparseTensor(torch.randn(coords.shape[0], channels, generator=g), coords).to(device)
 
 
-def make_step(name: str, preset: str, tokens: int, attn: str, ckpt: bool, dtype: torch.dtype,
+def make_step(name: str, preset: str, tokens: int, attn: str, ckpt: bool | int, dtype: torch.dtype,
               device: torch.device) -> tuple[Callable[[], None], torch.nn.Module, int]:
-    """A closure running one forward + backward, the model, and the step's token count."""
+    """A closure running one forward + backward, the model, and the step's token count. ``ckpt``: True
+    checkpoints every block, an int k the first k blocks (elastic checkpointing at a fixed k)."""
     model = build(name, preset=preset, attn_backend=attn).to(device).train()
     with torch.no_grad():  # non-degenerate weights: the official init zeroes the head
         model.out_layer.weight.normal_(std=0.02)
         model.adaLN_modulation[1].weight.normal_(std=0.02)
-    if ckpt:
+    if ckpt is True:
         model.set_grad_checkpointing(True)
+    elif ckpt:
+        model.checkpoint_blocks = min(int(ckpt), model.num_blocks)
     g = torch.Generator().manual_seed(1)
     if name == "ss_flow":
         R = model.resolution
@@ -129,8 +122,10 @@ CHANGES = {
 }
 
 
-def cases(models: list[str], presets: list[str], tokens: list[int], changes: list[str]) -> list[dict]:
-    """Per (model, preset, tokens) group: the baseline, then one row per other change."""
+def cases(models: list[str], presets: list[str], tokens: list[int], changes: list[str],
+          elastic_k: list[int] = ()) -> list[dict]:
+    """Per (model, preset, tokens) group: the baseline, then one row per other change, then one row per
+    elastic k (the first k blocks checkpointed)."""
     out = []
     workloads = [(m, 4096) for m in models if m == "ss_flow"] + \
         [(m, n) for m in models if m != "ss_flow" for n in tokens]
@@ -139,6 +134,7 @@ def cases(models: list[str], presets: list[str], tokens: list[int], changes: lis
             base = dict(group=f"{name} {preset} {n}", name=name, preset=preset, tokens=n, attn="sdpa",
                         ckpt=False, dtype=torch.float32)
             out.extend({**base, **CHANGES[c]} for c in ["baseline"] + [c for c in changes if c != "baseline"])
+            out.extend({**base, "ckpt": k, "change": f"first {k} blocks checkpointed"} for k in elastic_k if k > 0)
     return out
 
 
@@ -148,6 +144,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--presets", nargs="+", default=["tiny"], help="e.g. tiny small (small: minutes per step on CPU)")
     ap.add_argument("--tokens", nargs="+", type=int, default=[1024, 4096], help="sparse tokens per sample")
     ap.add_argument("--changes", nargs="+", default=list(CHANGES), choices=list(CHANGES))
+    ap.add_argument("--elastic-k", nargs="*", type=int, default=[],
+                    help="also time k checkpointed blocks (elastic checkpointing), e.g. 1 2 3: memory against k")
     ap.add_argument("--repeats", type=int, default=1, help="timed steps per case after the warm-up (min)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1: steadiest on a shared CPU)")
     ap.add_argument("--device", default="cpu")
@@ -159,7 +157,11 @@ def main(argv: list[str] | None = None) -> int:
           f"{torch.get_num_threads()} threads, device {device}"
           + (f" ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else "")
           + f", load average {load:.1f}")
-    todo = cases(args.models, args.presets, args.tokens, args.changes)
+    if device.type == "cpu":
+        rates = {dt: matmul_gflops(dt, threads=args.threads) for dt in (torch.float32, torch.bfloat16)}
+        print(f"{cpu_model()}: torch.mm fp32 {rates[torch.float32]:.1f} GFLOP/s, bf16 {rates[torch.bfloat16]:.1f} "
+              f"GFLOP/s at {args.threads} thread(s) (the bf16 rows run at this rate)")
+    todo = cases(args.models, args.presets, args.tokens, args.changes, args.elastic_k)
     rows, baseline = [], {}
     it = tqdm(todo, desc="flow bench", file=sys.stderr) if tqdm is not None else todo
     for c in it:
