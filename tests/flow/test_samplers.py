@@ -36,9 +36,10 @@ def gaussian_velocity(mu: float, s: float, sigma: float = SIGMA_MIN):
     return model_fn
 
 
-def _affine_result(sampler, steps: int, mu: float = MU, s: float = S) -> tuple[float, float]:
+def _affine_result(sampler, steps: int, mu: float = MU, s: float = S, **kw) -> tuple[float, float]:
     """The sampler's map on an affine field is affine: mean and std of its image of N(0, 1), exactly."""
-    out = sampler.sample(gaussian_velocity(mu, s), torch.tensor([0.0, 1.0], dtype=torch.float64), steps=steps).samples
+    out = sampler.sample(gaussian_velocity(mu, s), torch.tensor([0.0, 1.0], dtype=torch.float64), steps=steps,
+                         **kw).samples
     return float(out[0]), float(out[1] - out[0])
 
 
@@ -72,6 +73,22 @@ def test_euler_and_heun_reproduce_a_gaussian_target():
     # first-order error: on this path Euler's std comes out ≥ 1.27/steps low (target stds 0.05 to 10)
     assert abs(std_err) < 0.015 and abs(exact_std / s - 1) < 0.015
     assert abs(heun_mean - mu) < 1e-9 and abs(heun_std / s - 1) < 1e-4
+
+
+def test_euler_std_error_is_a_property_of_the_path_and_within_1_percent_from_128_steps():
+    """Euler's std comes out at least 1.277/steps low for every Gaussian target and time shift tried (the
+    least at target std 1 without shift): 1.28 % at 100 steps, within 1 % from 128 steps on."""
+    worst_best = []
+    for s in (0.1, 0.5, 1.0, 2.0, 10.0):
+        for r in (0.5, 1.0, 3.0):
+            _, std = _affine_result(EulerSampler(), 100, 1.0, s, rescale_t=r)
+            worst_best.append(100 * (1 - std / np.hypot(s, SIGMA_MIN)))
+    least = min(worst_best)
+    at_128 = 1 - _affine_result(EulerSampler(), 128, 1.0, 1.0)[1]
+    print(f"\neuler, 100 steps: std low by {least:.3f}/steps at the least (target std 1, no shift); "
+          f"128 steps: {at_128:.3%}")
+    assert 1.27 < least < 1.29
+    assert 0 < at_128 < 0.01
 
 
 def test_error_falls_linearly_for_euler_and_quadratically_for_heun():
