@@ -152,9 +152,9 @@ SHARD_RUNS = {
 @pytest.mark.parametrize("experiment", sorted(SHARD_RUNS))
 def test_resume_is_exact_for_shard_experiments(experiment, tmp_path):
     args = [*SHARD_RUNS[experiment], "trainer.max_steps=5", "callbacks.ema.decay=0.9"]
-    # the synthetic data exists before the runs start, as in a real rerun (a run that made the data in its
-    # own process first has been seen to differ from the others by ~1e-4: see docs/training.md)
-    build(compose_config(args, output_dir=tmp_path / "prepare"))["datamodule"].prepare_data()
+    # the first run makes the synthetic data in its own process (as quickstart's first run does); the
+    # interrupted run and its rerun find it made: all three must end in the same state
+    args.append(f"data.path={tmp_path / 'data'}")
     interrupted, reference = tmp_path / "interrupted", tmp_path / "reference"
     ref_proc = start_with_hooks([*args, f"hydra.run.dir={reference}"], cwd=tmp_path)
     assert ref_proc.wait(timeout=600) == 0, ref_proc.communicate()[0][-3000:]
