@@ -32,13 +32,11 @@ and is timed (``info["timings_s"]``).
 
 from __future__ import annotations
 
-import contextlib
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Optional, Union
+from typing import Any, Mapping, Optional, Union
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from PIL import Image
@@ -46,23 +44,18 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from trellis2.models.conditioners import ImageConditioner
-from trellis2.models.scvae import decode_material_features
 from trellis2.models.scvae.mesh import decoded_ovoxels
 from trellis2.ovoxel import OVoxel, ovoxel_to_glb, ovoxel_to_mesh
 from trellis2.pipelines.background import BackgroundRemover
 from trellis2.pipelines.mesh import DEFAULT_MAX_HOLE_PERIMETER, fill_holes
-from trellis2.pipelines.preprocess import preprocess_image, read_image
 from trellis2.pipelines.release import CASCADE_STEP, MAX_NUM_TOKENS, MODEL_KEYS, PIPELINE_TYPES, STAGES
 from trellis2.pipelines.spec import PipelineSpec, SamplerSpec, load_pipeline_models, read_pipeline_spec
+from trellis2.pipelines.stages import FlowStages, GenerationError, StageClock
 from trellis2.sparse import SparseTensor
 
 __all__ = ["GenerationError", "GenerationResult", "ImageTo3DPipeline", "requantize_coords", "DEFAULT_SS_FALLBACK_TOPK"]
 
 DEFAULT_SS_FALLBACK_TOPK = 64
-
-
-class GenerationError(RuntimeError):
-    """A generation could not finish (e.g. the decoded shape has no faces)."""
 
 
 @dataclass
@@ -84,27 +77,7 @@ def requantize_coords(coords: torch.Tensor, fine_resolution: int, grid: int) -> 
     return torch.unique(q, dim=0)
 
 
-class _StageClock:
-    """Wall time and a tqdm bar per stage."""
-
-    def __init__(self, device: torch.device, progress: bool):
-        self.device, self.progress, self.timings = device, progress, {}
-
-    @contextlib.contextmanager
-    def stage(self, name: str, total: int = 1) -> Iterator[tqdm]:
-        bar = tqdm(total=total, desc=name, disable=not self.progress, leave=False)
-        t0 = time.perf_counter()
-        try:
-            yield bar
-        finally:
-            if self.device.type == "cuda":
-                torch.cuda.synchronize(self.device)
-            self.timings[name] = round(time.perf_counter() - t0, 4)
-            bar.update(bar.total - bar.n)
-            bar.close()
-
-
-class ImageTo3DPipeline:
+class ImageTo3DPipeline(FlowStages):
     """The image-to-3D pipeline over the eight models of :data:`~trellis2.pipelines.release.MODEL_KEYS`.
 
     Args:
@@ -136,30 +109,17 @@ class ImageTo3DPipeline:
         missing = [s for s in STAGES if s not in samplers]
         if missing:
             raise ValueError(f"ImageTo3DPipeline: samplers lacks {missing}")
-        for key in ("shape", "tex"):
-            if normalization.get(key) is None:
-                raise ValueError(f"ImageTo3DPipeline: normalization lacks {key!r} (mean, std)")
         if default_pipeline_type not in PIPELINE_TYPES:
             raise ValueError(f"pipeline type {default_pipeline_type!r} is not one of {list(PIPELINE_TYPES)}")
-        if precision not in ("fp32", "bf16"):
-            raise ValueError(f"precision must be fp32 or bf16, got {precision!r}")
-        self.device = torch.device(device)
         self.models = {k: models[k].eval() for k in MODEL_KEYS}
         self.samplers = dict(samplers)
-        self.normalization = {k: (torch.tensor(v[0], dtype=torch.float32), torch.tensor(v[1], dtype=torch.float32))
-                              for k, v in normalization.items() if v is not None}
-        self.conditioner = conditioner.eval()
-        self.background_remover = background_remover
         self.default_pipeline_type = default_pipeline_type
-        self.low_vram = bool(low_vram) and self.device.type == "cuda"
         self.max_num_tokens = int(max_num_tokens)
         self.ss_fallback_topk = max(1, int(ss_fallback_topk))
         self.max_decoded_voxels = max_decoded_voxels
-        self.precision = precision
         self.max_hole_perimeter = float(max_hole_perimeter)
-        home = torch.device("cpu") if self.low_vram else self.device
-        for m in (*self.models.values(), self.conditioner):
-            m.to(home)
+        self._setup(normalization, conditioner, background_remover, self.models.values(), low_vram=low_vram,
+                    device=device, precision=precision)
 
     # -- loading -------------------------------------------------------------------------------------
     @classmethod
@@ -178,61 +138,6 @@ class ImageTo3DPipeline:
         """A pipeline folder in the official layout (``pipeline.json`` + ``ckpts/``), trellis2's own
         (``pipeline.yaml`` + exported modules) or a mix (see :mod:`trellis2.pipelines.spec`)."""
         return cls.from_spec(read_pipeline_spec(path), **kwargs)
-
-    # -- helpers -------------------------------------------------------------------------------------
-    @contextlib.contextmanager
-    def _on_device(self, module: nn.Module) -> Iterator[nn.Module]:
-        if not self.low_vram:
-            yield module
-            return
-        module.to(self.device)
-        try:
-            yield module
-        finally:
-            module.to("cpu")
-            torch.cuda.empty_cache()
-
-    def _autocast(self):
-        return torch.autocast(self.device.type, dtype=torch.bfloat16,
-                              enabled=self.precision == "bf16" and self.device.type == "cuda")
-
-    def sampler_for(self, stage: str, overrides: Optional[Mapping[str, Any]] = None) -> SamplerSpec:
-        return self.samplers[stage].with_overrides(overrides, where=f"{stage} sampler override")
-
-    def _sample(self, spec: SamplerSpec, model: nn.Module, noise: Any, cond: torch.Tensor, bar: tqdm,
-                **model_kwargs: Any) -> Any:
-        last = {"t": None}
-
-        def model_fn(x, t, c, **kw):
-            tv = float(t.reshape(-1)[0])
-            if last["t"] != tv:
-                last["t"] = tv
-                if bar.n < bar.total:
-                    bar.update(1)
-            with self._autocast():
-                out = model(x, t, c, **kw)
-            return out.float() if isinstance(out, torch.Tensor) else out.replace(out.feats.float())
-
-        out = spec.build().sample(model_fn, noise, cond, torch.zeros_like(cond), model_kwargs=model_kwargs,
-                                  **spec.params)
-        return out.samples
-
-    def _denormalize(self, x: SparseTensor, key: str) -> SparseTensor:
-        mean, std = (t.to(x.device) for t in self.normalization[key])
-        return x.replace(x.feats * std + mean)
-
-    def _normalize(self, x: SparseTensor, key: str) -> SparseTensor:
-        mean, std = (t.to(x.device) for t in self.normalization[key])
-        return x.replace((x.feats - mean) / std)
-
-    def _condition(self, image: Image.Image, size: int) -> torch.Tensor:
-        img = image.convert("RGB").resize((size, size), Image.Resampling.LANCZOS)
-        x = torch.from_numpy(np.asarray(img, dtype=np.float32) / 255.0).permute(2, 0, 1)[None]
-        with self._on_device(self.conditioner):
-            return self.conditioner(x.to(self.device)).float()
-
-    def _noise(self, gen: torch.Generator, *shape: int) -> torch.Tensor:
-        return torch.randn(*shape, generator=gen).to(self.device)
 
     # -- the run -------------------------------------------------------------------------------------
     @torch.no_grad()
@@ -253,16 +158,14 @@ class ImageTo3DPipeline:
             raise ValueError(f"sampler_params: unknown stage(s) {unknown}; known: {list(STAGES)}")
         specs = {s: self.sampler_for(s, sampler_params.get(s)) for s in STAGES}
         cap = self.max_num_tokens if max_num_tokens is None else int(max_num_tokens)
-        clock = _StageClock(self.device, progress)
+        clock = StageClock(self.device, progress)
         tokens: dict[str, int] = {}
         fallbacks: dict[str, Any] = {}
         gen = torch.Generator("cpu").manual_seed(int(seed))
         cascade = ptype.endswith("_cascade")
 
         with clock.stage("preprocess"):
-            if isinstance(image, (str, Path)):
-                image = read_image(image)
-            cond_image = preprocess_image(image, self.background_remover) if preprocess else image.convert("RGB")
+            cond_image = self._prepare_image(image, preprocess)
         with clock.stage("condition", total=2):
             size = self.conditioner.image_size
             cond_512 = self._condition(cond_image, size)
@@ -336,22 +239,9 @@ class ImageTo3DPipeline:
 
         # material
         key = "tex_slat_flow_model_512" if ptype == "512" else "tex_slat_flow_model_1024"
-        cond = cond_512 if ptype == "512" else cond_1024
-        flow = self.models[key]
-        spec = specs["tex_slat"]
-        with clock.stage("material", total=int(spec.params["steps"])) as bar:
-            noise = slat.replace(self._noise(gen, slat.num_voxels, flow.out_channels))
-            with self._on_device(flow):
-                tex = self._sample(spec, flow, noise, cond, bar, concat_cond=self._normalize(slat, "shape"))
-            tex = self._denormalize(tex, "tex")
-        with clock.stage("material_decode"), self._on_device(self.models["tex_slat_decoder"]) as tdec, \
-                self._autocast():
-            tout = tdec(tex, guide=guide)
-            if not torch.equal(tout.out.coords, out.out.coords):
-                raise GenerationError("the material decoder did not land on the shape decoder's voxels")
-            attrs = decode_material_features(tout.out.feats)
-            u8 = (attrs * 255.0).round().to(torch.uint8).cpu()
-            ov.attrs = {"base_color": u8[:, 0:3], "metallic": u8[:, 3:4], "roughness": u8[:, 4:5], "alpha": u8[:, 5:6]}
+        ov.attrs = self._material(self.models[key], self.models["tex_slat_decoder"], slat,
+                                  cond_512 if ptype == "512" else cond_1024, specs["tex_slat"], gen, clock, guide,
+                                  out.out.coords)
 
         with clock.stage("mesh"):
             ov = ov.cpu()
@@ -370,7 +260,7 @@ class ImageTo3DPipeline:
         return GenerationResult(ov, verts, faces, cond_image, info)
 
     def _shape_flow(self, key: str, coords: torch.Tensor, cond: torch.Tensor, spec: SamplerSpec,
-                    gen: torch.Generator, clock: _StageClock, stage: str) -> SparseTensor:
+                    gen: torch.Generator, clock: StageClock, stage: str) -> SparseTensor:
         flow = self.models[key]
         with clock.stage(stage, total=int(spec.params["steps"])) as bar:
             c = torch.cat([torch.zeros_like(coords[:, :1]), coords], 1).to(self.device)

@@ -8,6 +8,10 @@
 * :data:`PAPER_MODEL_CONFIGS` — each released checkpoint's ``ckpts/<x>.json`` (``{name, args}``), so a
   paper-size pipeline can be built (e.g. on the meta device) without the weights. The two ``*_1024`` flows
   share the architecture of the ``*_512`` ones (only their weights differ).
+* :data:`TEXTURING_MODEL_KEYS` / :data:`TEXTURING_STAGES` — the models and sampler block of the release's
+  ``texturing_pipeline.json`` (mesh + image → PBR textures): the shape SC-VAE encoder
+  (:data:`PAPER_SHAPE_ENCODER_CONFIG`, ``ckpts/shape_enc_next_dc_f16c32_fp16``), the two texture flows and the
+  texture decoder; :data:`TEXTURING_RESOLUTION` is its O-Voxel resolution.
 """
 
 from __future__ import annotations
@@ -27,6 +31,11 @@ __all__ = [
     "PAPER_MODEL_FILES",
     "PAPER_MODEL_CONFIGS",
     "paper_pipeline_args",
+    "TEXTURING_MODEL_KEYS",
+    "TEXTURING_STAGES",
+    "TEXTURING_RESOLUTION",
+    "PAPER_SHAPE_ENCODER_FILE",
+    "PAPER_SHAPE_ENCODER_CONFIG",
 ]
 
 MODEL_KEYS = (
@@ -42,6 +51,20 @@ MODEL_KEYS = (
 
 STAGES = ("sparse_structure", "shape_slat", "tex_slat")
 """Sampler blocks: ``pipeline.json`` keys ``<stage>_sampler``."""
+
+TEXTURING_MODEL_KEYS = (
+    "shape_slat_encoder",
+    "tex_slat_flow_model_512",
+    "tex_slat_flow_model_1024",
+    "tex_slat_decoder",
+)
+"""Model entries of ``texturing_pipeline.json`` (``args.models``)."""
+
+TEXTURING_STAGES = ("tex_slat",)
+"""The texturing pipeline's one sampler block."""
+
+TEXTURING_RESOLUTION = 1024
+"""O-Voxel resolution of the given mesh (the official texturing pipeline's)."""
 
 OFFICIAL_SIGMA_MIN = 1e-5
 
@@ -108,6 +131,14 @@ PAPER_MODEL_CONFIGS: dict[str, dict[str, Any]] = {
     "tex_slat_decoder": {"name": "SparseUnetVaeDecoder", "args": {"out_channels": 6, "pred_subdiv": False,
                                                                   **_SC_DEC}},
 }
+
+
+PAPER_SHAPE_ENCODER_FILE = "ckpts/shape_enc_next_dc_f16c32_fp16"
+PAPER_SHAPE_ENCODER_CONFIG: dict[str, Any] = {"name": "FlexiDualGridVaeEncoder", "args": {
+    "model_channels": [64, 128, 256, 512, 1024], "latent_channels": 32, "num_blocks": [0, 4, 8, 16, 4],
+    "block_type": _CNX, "down_block_type": ["SparseResBlockS2C3d"] * 4,
+    "block_args": [{"use_checkpoint": True}] * 2 + [{"use_checkpoint": False}] * 3, "use_fp16": True}}
+"""The released shape SC-VAE encoder (``ckpts/shape_enc_next_dc_f16c32_fp16.json``), used by texturing."""
 
 
 def paper_pipeline_args() -> dict[str, Any]:

@@ -16,6 +16,11 @@ Sampler names may be official class names or ``FLOW_SAMPLERS`` names; ``image_co
 ``none``). Relative paths are taken from the pipeline folder; a model entry with a Hugging Face repo prefix
 (``microsoft/TRELLIS-image-large/ckpts/ss_dec_conv3d_16l8_fp16``, as the release's SS decoder) falls back to
 ``ckpts/<file name>`` of the folder.
+
+Texturing (mesh + image → PBR textures) reads ``texturing_pipeline.yaml`` or the release's
+``texturing_pipeline.json`` of the same folder (:func:`read_texturing_spec`): the same keys, with the models of
+:data:`~trellis2.pipelines.release.TEXTURING_MODEL_KEYS`, the one ``tex_slat_sampler`` block and an optional
+``resolution`` (the O-Voxel resolution of the given mesh; 1024 when absent, as the release).
 """
 
 from __future__ import annotations
@@ -36,14 +41,16 @@ from trellis2.models.conditioners import ImageConditioner, build_conditioner
 from trellis2.models.official import read_official_config
 from trellis2.pipelines.background import BackgroundRemover, ModelFileNotFoundError, build_background_remover
 from trellis2.pipelines.release import (DEFAULT_PIPELINE_TYPE, MODEL_KEYS, OFFICIAL_SAMPLER_NAMES,
-                                        OFFICIAL_SAMPLER_PARAMS, OFFICIAL_SIGMA_MIN, PIPELINE_TYPES, STAGES)
+                                        OFFICIAL_SAMPLER_PARAMS, OFFICIAL_SIGMA_MIN, PIPELINE_TYPES, STAGES,
+                                        TEXTURING_MODEL_KEYS, TEXTURING_STAGES)
 from trellis2.registry import FLOW_SAMPLERS, MODELS
 from trellis2.utils.weights import EXPORT_FORMAT, read_state_dict
 
-__all__ = ["PipelineConfigError", "SamplerSpec", "PipelineSpec", "read_pipeline_spec", "load_pipeline_model",
-           "build_pipeline_model", "PIPELINE_FILES"]
+__all__ = ["PipelineConfigError", "SamplerSpec", "PipelineSpec", "read_pipeline_spec", "read_texturing_spec",
+           "load_pipeline_model", "build_pipeline_model", "PIPELINE_FILES", "TEXTURING_FILES"]
 
 PIPELINE_FILES = ("pipeline.yaml", "pipeline.json")
+TEXTURING_FILES = ("texturing_pipeline.yaml", "texturing_pipeline.json")
 _CONDITIONER_NAMES = {"DinoV3FeatureExtractor": "dinov3", "DinoV2FeatureExtractor": "dinov2"}
 _REMOVER_NAMES = {"BiRefNet": "birefnet"}
 _SAMPLER_PARAM_KEYS = {"steps", "guidance_strength", "guidance_rescale", "guidance_interval", "rescale_t"}
@@ -188,22 +195,24 @@ def _normalization(args: Mapping[str, Any], key: str, source: str) -> Optional[t
     return mean, std
 
 
-def spec_from_args(args: Mapping[str, Any], root: Optional[Path] = None, source: str = "<args>") -> PipelineSpec:
-    """A :class:`PipelineSpec` from an ``args`` block (official or own)."""
+def spec_from_args(args: Mapping[str, Any], root: Optional[Path] = None, source: str = "<args>", *,
+                   model_keys: tuple = MODEL_KEYS, stages: tuple = STAGES) -> PipelineSpec:
+    """A :class:`PipelineSpec` from an ``args`` block (official or own) that needs the models ``model_keys``
+    and the sampler blocks ``stages`` (the image-to-3D ones by default); other keys go to ``extra``."""
     models = args.get("models")
     if not isinstance(models, Mapping):
-        raise PipelineConfigError(f"{source}: 'models' must map the model keys {list(MODEL_KEYS)} to checkpoint paths")
-    missing = [k for k in MODEL_KEYS if k not in models]
+        raise PipelineConfigError(f"{source}: 'models' must map the model keys {list(model_keys)} to checkpoint paths")
+    missing = [k for k in model_keys if k not in models]
     if missing:
         raise PipelineConfigError(f"{source}: models lacks {missing}")
     ptype = str(args.get("default_pipeline_type", DEFAULT_PIPELINE_TYPE))
     if ptype not in PIPELINE_TYPES:
         raise PipelineConfigError(f"{source}: default_pipeline_type {ptype!r} is not one of {list(PIPELINE_TYPES)}")
     known = {"models", "default_pipeline_type", "low_vram", "image_cond_model", "rembg_model",
-             "shape_slat_normalization", "tex_slat_normalization", *(f"{s}_sampler" for s in STAGES)}
+             "shape_slat_normalization", "tex_slat_normalization", *(f"{s}_sampler" for s in stages)}
     return PipelineSpec(
         root=root, source=source, models={k: str(v) for k, v in models.items()},
-        samplers={s: _sampler(args, s, source) for s in STAGES},
+        samplers={s: _sampler(args, s, source) for s in stages},
         normalization={"shape": _normalization(args, "shape_slat_normalization", source),
                        "tex": _normalization(args, "tex_slat_normalization", source)},
         image_cond_model=dict(args["image_cond_model"]) if args.get("image_cond_model") else None,
@@ -212,19 +221,30 @@ def spec_from_args(args: Mapping[str, Any], root: Optional[Path] = None, source:
         extra={k: v for k, v in args.items() if k not in known})
 
 
+def _pipeline_file(path: Path, names: tuple) -> tuple[Path, Path]:
+    """``(file, folder)`` of a pipeline folder (the first of ``names`` found there) or of a pipeline file."""
+    if path.is_file():
+        return path, path.parent
+    if path.is_dir():
+        found = [path / n for n in names if (path / n).is_file()]
+        if not found:
+            raise FileNotFoundError(f"{path}: no pipeline file ({' or '.join(names)}) in the folder")
+        return found[0], path
+    raise FileNotFoundError(f"pipeline folder not found: {path}")
+
+
 def read_pipeline_spec(path: Union[str, Path]) -> PipelineSpec:
     """Parse a pipeline folder (``pipeline.yaml`` preferred over ``pipeline.json``) or one of those files."""
-    path = Path(path)
-    if path.is_file():
-        file, root = path, path.parent
-    elif path.is_dir():
-        found = [path / n for n in PIPELINE_FILES if (path / n).is_file()]
-        if not found:
-            raise FileNotFoundError(f"{path}: no pipeline file ({' or '.join(PIPELINE_FILES)}) in the folder")
-        file, root = found[0], path
-    else:
-        raise FileNotFoundError(f"pipeline folder not found: {path}")
+    file, root = _pipeline_file(Path(path), PIPELINE_FILES)
     return spec_from_args(_read_args(file), root=root, source=str(file))
+
+
+def read_texturing_spec(path: Union[str, Path]) -> PipelineSpec:
+    """Parse the texturing pipeline of a folder (``texturing_pipeline.yaml`` preferred over the release's
+    ``texturing_pipeline.json``) or such a file; ``extra["resolution"]`` is its optional O-Voxel resolution."""
+    file, root = _pipeline_file(Path(path), TEXTURING_FILES)
+    return spec_from_args(_read_args(file), root=root, source=str(file), model_keys=TEXTURING_MODEL_KEYS,
+                          stages=TEXTURING_STAGES)
 
 
 def build_pipeline_model(name: str, args: Mapping[str, Any]) -> nn.Module:

@@ -2,7 +2,10 @@
 
 :func:`make_tiny_pipeline` writes ``pipeline.json`` (official keys and sampler blocks), ``ckpts/<x>.json`` +
 ``ckpts/<x>.safetensors`` for the eight models (official class names and argument names, tiny sizes) and a
-tiny random DINOv3 ViT (``save_pretrained``) as the conditioner. Its outputs carry no meaning; it exercises
+tiny random DINOv3 ViT (``save_pretrained``) as the conditioner; and, for mesh texturing,
+``texturing_pipeline.json`` (as the release's) over the shape encoder ``ckpts/shape_slat_encoder_tiny`` and
+the same texture flows, texture decoder and conditioner, with the O-Voxel ``resolution`` lowered from the
+release's 1024 (``texturing_resolution``) to keep CPU runs short. Its outputs carry no meaning; it exercises
 every stage end to end.
 
 The random weights are shaped so the stages stay small and non-degenerate (documented, not hidden):
@@ -28,11 +31,12 @@ import transformers
 from safetensors.torch import save_file
 from torch import nn
 
-from trellis2.pipelines.release import MODEL_KEYS, OFFICIAL_SAMPLER_PARAMS, OFFICIAL_SIGMA_MIN, STAGES
+from trellis2.pipelines.release import (MODEL_KEYS, OFFICIAL_SAMPLER_PARAMS, OFFICIAL_SIGMA_MIN, STAGES,
+                                        TEXTURING_MODEL_KEYS, TEXTURING_STAGES)
 from trellis2.pipelines.spec import build_pipeline_model
 from trellis2.sparse import SparseTensor
 
-__all__ = ["TINY_MODEL_CONFIGS", "TINY_CONDITIONER", "make_tiny_pipeline"]
+__all__ = ["TINY_MODEL_CONFIGS", "TINY_SHAPE_ENCODER_CONFIG", "TINY_CONDITIONER", "make_tiny_pipeline"]
 
 _COND = 64  # conditioner width = the flows' cond_channels
 
@@ -63,6 +67,11 @@ TINY_MODEL_CONFIGS: dict[str, dict[str, Any]] = {
         resolution=64, in_channels=64, out_channels=32)},
     "tex_slat_decoder": {"name": "SparseUnetVaeDecoder", "args": {"out_channels": 6, "pred_subdiv": False, **_SC}},
 }
+
+TINY_SHAPE_ENCODER_CONFIG = {"name": "FlexiDualGridVaeEncoder", "args": {
+    "model_channels": _SC["model_channels"][::-1], "latent_channels": 32, "num_blocks": [0, 1, 1, 1, 1],
+    "block_type": ["SparseConvNeXtBlock3d"] * 5, "down_block_type": ["SparseResBlockS2C3d"] * 4}}
+"""The shape SC-VAE encoder of texturing (the decoder's stages mirrored, as the release's)."""
 
 TINY_CONDITIONER = {"hidden_size": _COND, "num_hidden_layers": 2, "num_attention_heads": 2, "intermediate_size": 128,
                     "patch_size": 16, "num_register_tokens": 4, "image_size": 64}
@@ -109,11 +118,12 @@ def _save(model: nn.Module, config: dict, base: Path) -> None:
 
 @torch.no_grad()
 def make_tiny_pipeline(out_dir: Union[str, Path], *, seed: int = 0, ss_occupancy: float = 0.0004,
-                       subdivision_keep: float = 0.5, steps: int = 12) -> Path:
+                       subdivision_keep: float = 0.5, steps: int = 12, texturing_resolution: int = 64) -> Path:
     """Write the tiny random pipeline to ``out_dir`` (official layout); returns the folder.
 
     ``steps``: sampling steps of every stage (the other sampler parameters are the official ones). The
     complex RoPE buffer of the SS flow is not stored (it is recomputed; loading is non-strict, as official).
+    ``texturing_resolution``: the O-Voxel resolution of ``texturing_pipeline.json`` (a multiple of 16).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -152,4 +162,17 @@ def make_tiny_pipeline(out_dir: Union[str, Path], *, seed: int = 0, ss_occupancy
         "low_vram": True,
     }
     (out / "pipeline.json").write_text(json.dumps({"name": "Trellis2ImageTo3DPipeline", "args": args}, indent=2) + "\n")
+    # the shape encoder after everything else (its own generator), so the image-to-3D models stay as they were
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(seed) + 1)
+        cfg = TINY_SHAPE_ENCODER_CONFIG
+        encoder = build_pipeline_model(cfg["name"], cfg["args"]).eval()
+        _fill_zero_weights(encoder, torch.Generator().manual_seed(int(seed) + 1))
+        _save(encoder, cfg, out / "ckpts" / "shape_slat_encoder_tiny")
+    models["shape_slat_encoder"] = "ckpts/shape_slat_encoder_tiny"
+    tex_args = {**{k: v for k, v in args.items() if k not in ("models", "default_pipeline_type")
+                   and not (k.endswith("_sampler") and k[:-len("_sampler")] not in TEXTURING_STAGES)},
+                "models": {k: models[k] for k in TEXTURING_MODEL_KEYS}, "resolution": int(texturing_resolution)}
+    (out / "texturing_pipeline.json").write_text(
+        json.dumps({"name": "Trellis2TexturingPipeline", "args": tex_args}, indent=2) + "\n")
     return out
