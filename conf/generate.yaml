@@ -1,17 +1,23 @@
 # python -m trellis2.generate image=PATH|DIR pipeline=DIR output=DIR [key=value ...]
 # Image → textured 3D: writes <name>.glb, <name>.png (4 views, shaded and normals) and <name>.json per image.
+# python -m trellis2.generate mesh=PATH image=PATH pipeline=DIR output=DIR [key=value ...]
+# Mesh + image → the mesh with baked PBR textures (texturing_pipeline.json|yaml of the folder): <mesh name>.glb,
+# .png and .json.
 # `null` means: the pipeline folder's own value (pipeline.json / pipeline.yaml), else the code's default
 # (the official release values, trellis2/pipelines/release.py).
 image: ???                 # an image file or a folder of images (png, jpg, jpeg, webp, bmp, tif, tiff)
+mesh: null                 # texturing: the mesh file to texture after `image` (glb, gltf, obj, ply, stl, off)
 pipeline: ???              # a pipeline folder: official layout (pipeline.json + ckpts/) or trellis2's own
 output: outputs/generate   # the output folder
 type: null                 # 512 | 1024 | 1024_cascade | 1536_cascade (null: the pipeline's default_pipeline_type)
+resolution: null           # texturing: the mesh's O-Voxel resolution (null: the texturing pipeline's, else 1024)
 seed: 0
 device: auto               # auto (cuda when available) | cpu | cuda | cuda:N
 low_vram: null             # on CUDA: each model on the GPU only for its stage (null: the pipeline's low_vram)
 precision: fp32            # fp32 | bf16 (autocast on CUDA)
 background_remover: null   # null: the pipeline's rembg_model; none | rembg | birefnet, or {name: ..., model: PATH}
-samplers:                  # per-stage overrides of the sampler (null: the pipeline's, else the official value)
+samplers:                  # per-stage overrides of the sampler (null: the pipeline's, else the official value;
+                           # texturing: tex_slat only)
   sparse_structure: &sampler
     name: null             # a FLOW_SAMPLERS name (euler, heun) or an official sampler class
     sigma_min: null
@@ -24,8 +30,8 @@ samplers:                  # per-stage overrides of the sampler (null: the pipel
   tex_slat: *sampler
 max_num_tokens: null       # the 1536 cascade's token cap (null: 49152)
 ss_fallback_topk: null     # occupancy cells kept when none is > 0 (null: 64)
-decimation_target: null    # GLB face budget (null: 1,000,000)
-texture_size: null         # baked texture side, a power of two (null: 4096)
+decimation_target: null    # GLB face budget (null: 1,000,000; texturing keeps the mesh's faces)
+texture_size: null         # baked texture side, a power of two (null: 4096; texturing: 2048 per mesh part)
 preview: true              # write <name>.png
 preview_resolution: 512    # side of each of the 8 preview tiles
 threads: null              # torch CPU threads (null: torch's default)

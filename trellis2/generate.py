@@ -1,4 +1,5 @@
-"""``python -m trellis2.generate image=PATH|DIR pipeline=DIR output=DIR [type=1024_cascade seed=0 ...]``.
+"""``python -m trellis2.generate image=PATH|DIR pipeline=DIR output=DIR [type=1024_cascade seed=0 ...]``, or
+``python -m trellis2.generate mesh=PATH image=PATH pipeline=DIR output=DIR [resolution=1024 seed=0 ...]``.
 
 Composes ``conf/generate.yaml`` (shipped inside the package as ``trellis2/conf``) with Hydra, loads the
 pipeline folder once (:meth:`trellis2.pipelines.ImageTo3DPipeline.from_pretrained`) and generates every
@@ -7,8 +8,15 @@ image: ``<output>/<name>.glb`` (textured PBR), ``<name>.png`` (4 views: shaded a
 is reported for that image (``<name>.json`` with ``"status": "failed"`` and the error) and the others
 still run.
 
-Exit status: 0 all images done; 1 at least one image failed; 2 bad configuration or pipeline (a missing
-model file names the file and where to put it).
+With ``mesh=PATH`` it textures that mesh after the one image ``image=PATH`` instead
+(:class:`trellis2.pipelines.TexturingPipeline` over the folder's ``texturing_pipeline.json`` or
+``texturing_pipeline.yaml``): ``<output>/<mesh name>.glb`` keeps the mesh's geometry and UVs with baked PBR
+textures, beside ``<mesh name>.png`` (4 views of the GLB fitted to the unit cube) and ``<mesh name>.json``;
+only the ``tex_slat`` sampler applies.
+
+Exit status: 0 all images done; 1 at least one image failed (texturing: the run failed); 2 bad
+configuration, pipeline or input file (a missing model file names the file and where to put it; a bad mesh
+or image is one line naming the file and the problem).
 """
 
 from __future__ import annotations
@@ -26,11 +34,14 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from trellis2.pipelines import PIPELINE_TYPES, ImageTo3DPipeline, PipelineConfigError, read_pipeline_spec
+from trellis2.ovoxel import AssetLoadError, MeshInputError
+from trellis2.pipelines import (PIPELINE_TYPES, ImageTo3DPipeline, PipelineConfigError, TexturingPipeline,
+                                load_texturing_mesh, read_pipeline_spec, read_texturing_spec)
+from trellis2.pipelines.preprocess import ImageReadError, read_image
 from trellis2.pipelines.preview import render_preview
 from trellis2.registry import UnknownPluginError
 
-__all__ = ["IMAGE_SUFFIXES", "list_images", "generate", "main"]
+__all__ = ["IMAGE_SUFFIXES", "list_images", "generate", "texture", "main"]
 
 log = logging.getLogger("trellis2.generate")
 
@@ -58,10 +69,76 @@ def _drop_none(d: dict) -> dict:
     return {k: v for k, v in d.items() if v is not None}
 
 
+def _sampler_overrides(cfg: DictConfig) -> dict[str, dict]:
+    return {k: _drop_none(dict(v)) for k, v in OmegaConf.to_container(cfg.samplers, resolve=True).items()}
+
+
+def _remover(cfg: DictConfig) -> Any:
+    return OmegaConf.to_container(cfg.background_remover, resolve=True) \
+        if isinstance(cfg.background_remover, DictConfig) else cfg.background_remover
+
+
+_CONFIG_ERRORS = (FileNotFoundError, PipelineConfigError, UnknownPluginError, ImportError, ValueError, KeyError)
+
+
+def texture(cfg: DictConfig) -> int:
+    """Texture ``cfg.mesh`` after ``cfg.image``; returns the exit status."""
+    try:
+        if cfg.type is not None:
+            raise ValueError("type: applies to image-to-3D only; texturing takes resolution=")
+        image_path, mesh_path = Path(str(cfg.image)), Path(str(cfg.mesh))
+        if image_path.is_dir():
+            raise ValueError(f"image: texturing takes one image file, got the folder {image_path}")
+        image = read_image(image_path)
+        mesh = load_texturing_mesh(mesh_path)
+        samplers = _sampler_overrides(cfg)
+        other = sorted(k for k, v in samplers.items() if v and k != "tex_slat")
+        if other:
+            raise ValueError(f"samplers.{other[0]}: texturing samples tex_slat only")
+        spec = read_texturing_spec(str(cfg.pipeline))
+        spec.samplers["tex_slat"] = spec.samplers["tex_slat"].with_overrides(samplers.get("tex_slat"),
+                                                                            where="samplers.tex_slat")
+        pipe = TexturingPipeline.from_spec(spec, device=_device(str(cfg.device)), background_remover=_remover(cfg),
+                                           low_vram=cfg.low_vram, precision=str(cfg.precision),
+                                           resolution=cfg.resolution)
+    except (ImageReadError, AssetLoadError, MeshInputError, *_CONFIG_ERRORS) as exc:
+        print(f"trellis2.generate: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_CONFIG_ERROR
+    out_dir = Path(str(cfg.output))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    name = mesh_path.stem
+    record: dict[str, Any] = {"mesh": str(mesh_path), "image": str(image_path), "pipeline": str(cfg.pipeline)}
+    t0 = time.perf_counter()
+    try:
+        result = pipe.run(mesh, image, seed=int(cfg.seed), progress=bool(cfg.progress),
+                          **_drop_none({"texture_size": cfg.texture_size}))
+        glb = out_dir / f"{name}.glb"
+        pipe.export_glb(result, glb, progress=bool(cfg.progress))
+        record.update(result.info)
+        record["outputs"] = {"glb": glb.name}
+        if cfg.preview:
+            t1 = time.perf_counter()
+            render_preview(glb, out_dir / f"{name}.png", int(cfg.preview_resolution), normalize=True,
+                           z_up=result.mesh.converted_from_y_up)
+            record["timings_s"]["preview"] = round(time.perf_counter() - t1, 4)
+            record["outputs"]["preview"] = f"{name}.png"
+        record["status"] = "ok"
+    except Exception as exc:  # noqa: BLE001 - reported in <name>.json and as one line
+        record.update({"status": "failed", "error": f"{type(exc).__name__}: {exc}"})
+        log.debug("%s failed:\n%s", mesh_path, traceback.format_exc())
+        print(f"trellis2.generate: {mesh_path}: {type(exc).__name__}: {exc}", file=sys.stderr)
+    record["total_s"] = round(time.perf_counter() - t0, 4)
+    (out_dir / f"{name}.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
+    print(f"{mesh_path.name}: {record['status']} ({record['total_s']:.1f} s)")
+    return 0 if record["status"] == "ok" else EXIT_FAILED
+
+
 def generate(cfg: DictConfig) -> int:
-    """Run the configured generation; returns the exit status."""
+    """Run the configured generation (texturing when ``cfg.mesh`` is set); returns the exit status."""
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg.threads))
+    if cfg.get("mesh") is not None:
+        return texture(cfg)
     try:
         ptype = None if cfg.type is None else str(cfg.type)
         if ptype is not None and ptype not in PIPELINE_TYPES:
@@ -70,16 +147,13 @@ def generate(cfg: DictConfig) -> int:
         if not images:
             raise FileNotFoundError(f"image: no image files ({', '.join(IMAGE_SUFFIXES)}) in {cfg.image}")
         spec = read_pipeline_spec(str(cfg.pipeline))
-        samplers = {k: _drop_none(dict(v)) for k, v in OmegaConf.to_container(cfg.samplers, resolve=True).items()}
-        for stage, params in samplers.items():
+        for stage, params in _sampler_overrides(cfg).items():
             spec.samplers[stage] = spec.samplers[stage].with_overrides(params, where=f"samplers.{stage}")
-        remover = OmegaConf.to_container(cfg.background_remover, resolve=True) \
-            if isinstance(cfg.background_remover, DictConfig) else cfg.background_remover
         pipe = ImageTo3DPipeline.from_spec(
-            spec, device=_device(str(cfg.device)), background_remover=remover, low_vram=cfg.low_vram,
+            spec, device=_device(str(cfg.device)), background_remover=_remover(cfg), low_vram=cfg.low_vram,
             precision=str(cfg.precision),
             **_drop_none({"max_num_tokens": cfg.max_num_tokens, "ss_fallback_topk": cfg.ss_fallback_topk}))
-    except (FileNotFoundError, PipelineConfigError, UnknownPluginError, ImportError, ValueError, KeyError) as exc:
+    except _CONFIG_ERRORS as exc:
         print(f"trellis2.generate: {type(exc).__name__}: {exc}", file=sys.stderr)
         return EXIT_CONFIG_ERROR
     out_dir = Path(str(cfg.output))

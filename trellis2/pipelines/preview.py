@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Union
+from typing import Optional, Union
 
 import numpy as np
 import torch
@@ -15,10 +15,13 @@ __all__ = ["render_preview"]
 
 
 def render_preview(glb_path: Union[str, Path], out_path: Union[str, Path], resolution: int = 256,
-                   background: float = 1.0) -> Path:
+                   background: float = 1.0, *, normalize: bool = False, z_up: Optional[bool] = None) -> Path:
     """Render the GLB (re-loaded into the Z-up world frame, not re-normalised) from the four evaluation
-    cameras and write a 2 × 4 PNG: shaded PBR views (row 1), world normals as ``(n + 1) / 2`` (row 2)."""
-    mesh = load_textured_mesh(glb_path, normalize=False)
+    cameras and write a 2 × 4 PNG: shaded PBR views (row 1), world normals as ``(n + 1) / 2`` (row 2).
+
+    ``normalize=True`` fits the mesh into the unit cube first (a textured input mesh keeps its own scale);
+    ``z_up`` as in :func:`trellis2.render.load_textured_mesh` (None: glTF is Y-up)."""
+    mesh = load_textured_mesh(glb_path, normalize=normalize, z_up=z_up)
     with torch.no_grad():
         maps = render_textured(mesh, eval_cameras(int(resolution)), background=(background,) * 3)
     rgb = maps["rgba"][:, :3].clamp(0, 1)
