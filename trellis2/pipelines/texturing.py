@@ -174,8 +174,8 @@ class TexturedPart:
     """A part ready for export: ``vertices`` / ``faces`` / ``normals`` / ``uvs`` (the input's own, or
     xatlas's with the vertices duplicated along its seams: ``vertex_map[i]`` is the input vertex of output
     vertex ``i``), its node transform and its baked ``base_color`` (H, W, 4) and ``metallic_roughness``
-    (H, W, 3) uint8 textures; ``uv_source``: ``mesh`` or ``xatlas``; ``coverage``: the UV islands' share of
-    the texels."""
+    (H, W, 3) uint8 textures; ``uv_source``: ``mesh`` or ``xatlas``; ``covered`` (H, W) bool: the texels
+    inside the UV islands (sampled; the others are inpainted)."""
 
     name: str
     node: str
@@ -187,8 +187,13 @@ class TexturedPart:
     base_color: np.ndarray
     metallic_roughness: np.ndarray
     uv_source: str
-    coverage: float
+    covered: np.ndarray
     vertex_map: Optional[np.ndarray] = None
+
+    @property
+    def coverage(self) -> float:
+        """The UV islands' share of the texels."""
+        return float(self.covered.mean())
 
 
 @dataclass
@@ -228,7 +233,19 @@ def _bake_part(ov: OVoxel, part: MeshPart, positions: np.ndarray, texture_size: 
     pos, covered = rasterize_uv(corner_uv, corner_faces, corner_pos, int(texture_size))
     tex = bake_textures(ov, pos, covered)
     return TexturedPart(part.name, part.node, vertices, faces, normals, uvs, part.transform, tex["base_color"],
-                        tex["metallic_roughness"], source, float(covered.mean()), vmap)
+                        tex["metallic_roughness"], source, covered, vmap)
+
+
+def _check_resolution(resolution: Any, encoder: nn.Module) -> int:
+    """``resolution`` as an int, if it is a positive multiple of the encoder's downsampling factor."""
+    factor = encoder.downsample_factor
+    try:
+        res = int(resolution)
+    except (TypeError, ValueError):
+        res = -1
+    if res < factor or res % factor or res != resolution:
+        raise ValueError(f"resolution must be a positive multiple of the shape encoder's ×{factor}, got {resolution!r}")
+    return res
 
 
 class TexturingPipeline(FlowStages):
@@ -253,20 +270,9 @@ class TexturingPipeline(FlowStages):
             raise ValueError(f"TexturingPipeline: models lacks {missing}")
         self.models = {k: models[k].eval() for k in TEXTURING_MODEL_KEYS}
         self.samplers = {"tex_slat": sampler}
-        self.resolution = self._check_resolution(resolution)
+        self.resolution = _check_resolution(resolution, self.models["shape_slat_encoder"])
         self._setup(normalization, conditioner, background_remover, self.models.values(), low_vram=low_vram,
                     device=device, precision=precision)
-
-    def _check_resolution(self, resolution: Any) -> int:
-        factor = self.models["shape_slat_encoder"].downsample_factor
-        try:
-            res = int(resolution)
-        except (TypeError, ValueError):
-            res = -1
-        if res < factor or res % factor or res != resolution:
-            raise ValueError(f"resolution must be a positive multiple of the shape encoder's ×{factor}, "
-                             f"got {resolution!r}")
-        return res
 
     # -- loading -------------------------------------------------------------------------------------
     @classmethod
@@ -280,6 +286,7 @@ class TexturingPipeline(FlowStages):
         if resolution is None:
             resolution = spec.extra.get("resolution", TEXTURING_RESOLUTION)
         models = load_pipeline_models(spec, TEXTURING_MODEL_KEYS)
+        _check_resolution(resolution, models["shape_slat_encoder"])  # before the conditioner loads
         return cls(models, spec.samplers["tex_slat"], spec.normalization, spec.build_conditioner(),
                    spec.build_remover(background_remover), resolution=resolution,
                    low_vram=spec.low_vram if low_vram is None else low_vram, device=device, **kwargs)
@@ -310,7 +317,7 @@ class TexturingPipeline(FlowStages):
         texture_size = int(texture_size)
         if texture_size < 8 or texture_size & (texture_size - 1):
             raise ValueError(f"texture_size must be a power of two >= 8, got {texture_size}")
-        res = self.resolution if resolution is None else self._check_resolution(resolution)
+        res = self.resolution if resolution is None else _check_resolution(resolution, self.models["shape_slat_encoder"])
         clock = StageClock(self.device, progress)
         gen = torch.Generator("cpu").manual_seed(int(seed))
 
