@@ -2,7 +2,8 @@
 
     python tools/make_tiny_pipeline.py OUT_DIR [--seed 0] [--steps 12]
 
-then ``python -m trellis2.generate image=IMG pipeline=OUT_DIR output=OUT``. See
+then ``python -m trellis2.generate image=IMG pipeline=OUT_DIR output=OUT``, or for texturing
+``python -m trellis2.generate mesh=MESH image=IMG pipeline=OUT_DIR output=OUT``. See
 :mod:`trellis2.pipelines.tiny`.
 """
 
@@ -18,8 +19,11 @@ def main(argv=None) -> int:
     parser.add_argument("out_dir")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--steps", type=int, default=12, help="sampling steps of every stage")
+    parser.add_argument("--texturing-resolution", type=int, default=None,
+                        help="O-Voxel resolution of texturing_pipeline.json (default: the tiny pipeline's)")
     args = parser.parse_args(argv)
-    print(make_tiny_pipeline(args.out_dir, seed=args.seed, steps=args.steps))
+    extra = {} if args.texturing_resolution is None else {"texturing_resolution": args.texturing_resolution}
+    print(make_tiny_pipeline(args.out_dir, seed=args.seed, steps=args.steps, **extra))
     return 0
 
 

@@ -15,6 +15,7 @@ from trellis2.models.official import build_official
 from trellis2.ovoxel import (AssetLoadError, AssetNotFoundError, EmptyMeshError, NonFiniteVerticesError, load_asset,
                              y_up_to_z_up)
 from trellis2.pipelines import TexturingPipeline, load_texturing_mesh, read_texturing_spec
+from trellis2.pipelines.texturing import part_texture_sizes
 from trellis2.pipelines.release import PAPER_SHAPE_ENCODER_CONFIG, TEXTURING_MODEL_KEYS
 from trellis2.pipelines.spec import PipelineConfigError
 
@@ -37,14 +38,14 @@ def _nodes(scene: trimesh.Scene) -> dict:
     return {str(n): (scene.graph[n][0], scene.geometry[scene.graph[n][1]]) for n in scene.graph.nodes_geometry}
 
 
-def _pbr(geom):
+def _pbr(geom, size=TEXTURE):
     mat = geom.visual.material
     assert isinstance(mat, trimesh.visual.material.PBRMaterial)
-    assert mat.baseColorTexture.size == (TEXTURE, TEXTURE) and mat.metallicRoughnessTexture.size == (TEXTURE, TEXTURE)
+    assert mat.baseColorTexture.size == (size, size) and mat.metallicRoughnessTexture.size == (size, size)
     return mat
 
 
-@pytest.mark.parametrize("name", ["Duck.glb", "BoxTextured.glb"])
+@pytest.mark.parametrize("name", ["Duck.glb", "BoxTextured.glb", "nested.glb"])  # nested: 3 nodes, 3 transforms
 def test_mesh_with_uvs_keeps_scene_vertices_faces_and_uvs(texturing_pipeline, shared_meshes, generated_image, tmp_path,
                                                           name, one_torch_thread):
     src = shared_meshes / name
@@ -54,15 +55,17 @@ def test_mesh_with_uvs_keeps_scene_vertices_faces_and_uvs(texturing_pipeline, sh
     assert r.info["mesh"]["uv_sources"] == ["mesh"] * len(r.parts)
     assert all(v.shape[0] == r.ovoxel.num_voxels for v in r.ovoxel.attrs.values())
     a, b = _nodes(trimesh.load(src, process=False)), _nodes(trimesh.load(out, process=False))
-    assert set(a) == set(b)
+    assert set(a) == set(b) == {p.node for p in r.parts}
+    sizes = {p.node: p.base_color.shape[0] for p in r.parts}
+    assert max(sizes.values()) == TEXTURE  # the largest part; the others scale with their surface
     for node, (ta, ga) in a.items():
         tb, gb = b[node]
         np.testing.assert_array_equal(tb, ta)                                 # node transform
         np.testing.assert_array_equal(gb.vertices, ga.vertices)               # the same array, bit for bit
         np.testing.assert_array_equal(gb.faces, ga.faces)
         np.testing.assert_array_equal(gb.visual.uv, ga.visual.uv)             # existing UVs kept (tiling too)
-        base = np.asarray(_pbr(gb).baseColorTexture)
-        assert base.shape == (TEXTURE, TEXTURE, 4) and base[..., :3].std() > 1.0   # voxels were sampled
+        base = np.asarray(_pbr(gb, sizes[node]).baseColorTexture)
+        assert base.shape[2] == 4 and base[..., :3].std() > 1.0   # voxels were sampled
 
 
 def test_normalisation_is_the_documented_one_and_undoes_exactly(shared_meshes):
@@ -211,3 +214,15 @@ def test_cli_textures_a_mesh_and_reports_bad_inputs_in_one_line(tiny_pipeline_di
         assert run(_compose(*override.split(), *common)) == 2
         err = capsys.readouterr().err.strip()
         assert needle in err and len(err.splitlines()) == 1, err
+
+
+def test_part_texture_sizes_follow_the_parts_surfaces(tmp_path):
+    scene = trimesh.Scene()
+    for k, edge in enumerate((1.0, 0.3, 0.1, 0.01)):  # areas ∝ edge²: sizes ∝ edge, powers of two
+        scene.add_geometry(trimesh.creation.box(extents=[edge] * 3), node_name=f"box{k}", geom_name=f"box{k}",
+                           transform=trimesh.transformations.translation_matrix([2.0 * k, 0, 0]))
+    scene.export(str(tmp_path / "boxes.glb"))
+    mesh = load_texturing_mesh(tmp_path / "boxes.glb")
+    sizes = dict(zip((p.node for p in mesh.parts), part_texture_sizes(mesh, 1024)))
+    assert sizes == {"box0": 1024, "box1": 512, "box2": 128, "box3": 64}  # 1024·(1, 0.3, 0.1, 0.01) rounded up, ≥ 64
+    assert part_texture_sizes(mesh, 32) == [32] * 4                          # never above the requested size

@@ -26,7 +26,9 @@ Stages (the official ``Trellis2TexturingPipeline``):
 :meth:`TexturingPipeline.export_glb` writes a GLB with the input's scene graph: each part keeps its node
 transform, its vertex array (the same values, never re-derived from the normalised ones), its faces and its
 UVs; a part without UVs has its vertices duplicated along the xatlas seams (same positions, same triangles).
-Its material is glTF metallic-roughness (baseColor RGBA; metallicRoughness G = roughness, B = metallic).
+Its material is glTF metallic-roughness, double-sided as the official export (baseColor RGBA; metallicRoughness
+G = roughness, B = metallic). Each part has its own textures: ``texture_size`` for the largest part, smaller
+ones in proportion to the square root of their surface.
 
 Every noise tensor is drawn from one CPU generator seeded with ``seed``, so a run is reproducible.
 """
@@ -59,10 +61,10 @@ from trellis2.pipelines.stages import FlowStages, GenerationError, StageClock
 from trellis2.sparse import SparseTensor
 
 __all__ = ["MeshPart", "TexturingMesh", "TexturedPart", "TexturingResult", "TexturingPipeline",
-           "load_texturing_mesh", "DEFAULT_TEXTURE_SIZE"]
+           "load_texturing_mesh", "part_texture_sizes", "DEFAULT_TEXTURE_SIZE"]
 
 DEFAULT_TEXTURE_SIZE = 2048
-"""Side of each part's baked textures (the official texturing pipeline's)."""
+"""Side of the baked textures of the largest part (the official texturing pipeline's texture size)."""
 
 
 @dataclass
@@ -164,7 +166,10 @@ def load_texturing_mesh(path: Union[str, Path], *, z_up: Optional[bool] = None) 
     world = np.concatenate(placed, axis=0)
     if z_up:
         world = y_up_to_z_up(world) + 0.0
-    normalized, center, scale = normalize_vertices(world)
+    try:
+        normalized, center, scale = normalize_vertices(world)
+    except MeshInputError as exc:
+        raise type(exc)(f"{path}: {exc}") from exc
     splits = np.cumsum([p.vertices.shape[0] for p in parts])[:-1]
     return TexturingMesh(parts, list(np.split(normalized, splits)), center, float(scale), bool(z_up), str(path))
 
@@ -212,6 +217,23 @@ class TexturingResult:
 def _tile_local(uv_corners: np.ndarray) -> np.ndarray:
     """Per-triangle UVs (F, 3, 2) shifted by whole tiles so each triangle starts in [0, 1) (REPEAT tiling)."""
     return uv_corners - np.floor(uv_corners.min(axis=1, keepdims=True))
+
+
+def part_texture_sizes(mesh: TexturingMesh, texture_size: int, min_size: int = 64) -> list[int]:
+    """Texture side per part: ``texture_size`` for the part with the largest surface, smaller powers of two
+    for the others in proportion to the square root of their surface (at least ``min_size``), so a scene of
+    many parts keeps about one texture's texel density and memory."""
+    areas = []
+    for part, v in zip(mesh.parts, mesh.normalized):
+        tri = v.astype(np.float64)[part.faces]
+        areas.append(0.5 * float(np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()))
+    top = max(areas)
+    floor = min(int(min_size), int(texture_size))
+    sizes = []
+    for a in areas:
+        want = texture_size * np.sqrt(a / top) if top > 0 else texture_size
+        sizes.append(int(np.clip(1 << int(np.ceil(np.log2(max(want, 1.0)))), floor, texture_size)))
+    return sizes
 
 
 def _bake_part(ov: OVoxel, part: MeshPart, positions: np.ndarray, texture_size: int) -> TexturedPart:
@@ -306,7 +328,8 @@ class TexturingPipeline(FlowStages):
         """Texture ``mesh`` (a file path or a loaded :class:`TexturingMesh`) after ``image``.
 
         ``sampler_params``: overrides of the sampler, ``{"tex_slat": {steps, guidance_strength, ...}}``;
-        ``texture_size``: side of each part's baked textures (a power of two ≥ 8); ``resolution``: the O-Voxel
+        ``texture_size``: side of the baked textures (a power of two ≥ 8) of the part with the largest surface,
+        the others' in proportion (:func:`part_texture_sizes`); ``resolution``: the O-Voxel
         resolution (default: the pipeline's); ``z_up``: see :func:`load_texturing_mesh`.
         """
         sampler_params = dict(sampler_params or {})
@@ -348,8 +371,9 @@ class TexturingPipeline(FlowStages):
 
         with clock.stage("bake", total=len(mesh.parts)) as bar:
             parts = []
-            for part, positions in zip(mesh.parts, mesh.normalized):
-                parts.append(_bake_part(ov, part, positions.astype(np.float64), texture_size))
+            sizes = part_texture_sizes(mesh, texture_size)
+            for part, positions, size in zip(mesh.parts, mesh.normalized, sizes):
+                parts.append(_bake_part(ov, part, positions.astype(np.float64), size))
                 bar.update(1)
         info = {
             "seed": int(seed), "resolution": int(res), "texture_size": texture_size,
@@ -377,7 +401,7 @@ class TexturingPipeline(FlowStages):
                     name=f"texture_{i}", baseColorTexture=Image.fromarray(part.base_color, mode="RGBA"),
                     metallicRoughnessTexture=Image.fromarray(part.metallic_roughness, mode="RGB"),
                     baseColorFactor=[255, 255, 255, 255], metallicFactor=1.0, roughnessFactor=1.0,
-                    alphaMode="OPAQUE", doubleSided=False)
+                    alphaMode="OPAQUE", doubleSided=True)  # as the official texturing export
                 geom = trimesh.Trimesh(vertices=part.vertices, faces=part.faces, vertex_normals=part.normals,
                                        process=False, visual=trimesh.visual.TextureVisuals(uv=part.uvs,
                                                                                            material=material))
@@ -386,7 +410,7 @@ class TexturingPipeline(FlowStages):
             Path(path).write_bytes(scene.export(file_type="glb"))
         summary = {"parts": len(result.parts), "vertices": int(sum(p.vertices.shape[0] for p in result.parts)),
                    "faces": int(sum(p.faces.shape[0] for p in result.parts)),
-                   "texture_size": int(result.parts[0].base_color.shape[0])}
+                   "texture_sizes": [int(p.base_color.shape[0]) for p in result.parts]}
         result.info["glb"] = summary
         result.info["timings_s"]["glb"] = round(time.perf_counter() - t0, 4)
         return summary
