@@ -13,9 +13,9 @@ import trimesh
 
 from trellis2.models.official import build_official
 from trellis2.ovoxel import (AssetLoadError, AssetNotFoundError, EmptyMeshError, NonFiniteVerticesError, load_asset,
-                             y_up_to_z_up)
+                             mesh_to_ovoxel, voxelize_material, y_up_to_z_up)
 from trellis2.pipelines import TexturingPipeline, load_texturing_mesh, read_texturing_spec
-from trellis2.pipelines.texturing import part_texture_sizes
+from trellis2.pipelines.texturing import bake_mesh, part_texture_sizes
 from trellis2.pipelines.release import PAPER_SHAPE_ENCODER_CONFIG, TEXTURING_MODEL_KEYS
 from trellis2.pipelines.spec import PipelineConfigError
 
@@ -100,6 +100,48 @@ def test_mesh_without_uvs_gets_xatlas_uvs_and_a_base_color_texture(texturing_pip
     base = np.asarray(_pbr(gb).baseColorTexture)
     print(f"xatlas: {len(ga.vertices)} → {len(gb.vertices)} vertices, coverage {r.parts[0].coverage:.3f}")
     assert 0.2 < r.parts[0].coverage < 1.0 and base[..., :3].std() > 1.0
+
+
+@pytest.mark.parametrize("name", ["Duck.glb", "BoxTextured.glb", "fuze.obj"])  # glTF; tiled UVs (u up to 6); OBJ
+def test_baking_the_mesh_own_material_gives_back_its_texture(shared_meshes, name):
+    """The O-Voxel of the mesh's own texture (the training data's voxelisation), baked onto the mesh's UVs,
+    reproduces that texture on the UV islands: UV convention, tiling, frame and normalisation all agree."""
+    import cv2
+
+    src = shared_meshes / name
+    mesh, asset = load_texturing_mesh(src), load_asset(src)
+    ov = mesh_to_ovoxel(*mesh.welded(), 128)
+    ov.attrs = voxelize_material(asset, ov)
+    part, = bake_mesh(mesh, ov, 128)
+    tex = next(m.base_color_texture for m in asset.materials if m.base_color_texture is not None)
+    ref = cv2.resize(tex, (128, 128), interpolation=cv2.INTER_AREA)[..., :3].astype(np.float64)
+    got, c = part.base_color[..., :3].astype(np.float64), part.covered
+    err = np.abs(got[c] - ref[c]).mean()
+    flipped = min(np.abs(got[c] - ref[::-1][c]).mean(), np.abs(got[c] - ref[:, ::-1][c]).mean())
+    print(f"{name}: coverage {c.mean():.3f}, mean |baked − texture| {err:.2f} (flipped texture: {flipped:.2f})")
+    assert part.uv_source == "mesh" and err < 12.0 and err < flipped / 3
+
+
+def test_uvs_covering_no_texel_are_replaced_and_a_constant_material_bakes_constant(tmp_path):
+    box = trimesh.creation.box(extents=[1.0, 0.5, 0.25])
+    box.visual = trimesh.visual.TextureVisuals(uv=np.zeros((len(box.vertices), 2)))
+    box.export(str(tmp_path / "flat_uvs.obj"))
+    mesh = load_texturing_mesh(tmp_path / "flat_uvs.obj")
+    assert mesh.parts[0].uvs is not None and not mesh.converted_from_y_up  # OBJ keeps its axes
+    ov = mesh_to_ovoxel(*mesh.welded(), 32)
+    n = ov.num_voxels
+    ov.attrs = {"base_color": torch.tensor([[200, 40, 90]], dtype=torch.uint8).repeat(n, 1),
+                "metallic": torch.full((n, 1), 30, dtype=torch.uint8), "roughness": torch.full((n, 1), 170, dtype=torch.uint8),
+                "alpha": torch.full((n, 1), 255, dtype=torch.uint8)}
+    part, = bake_mesh(mesh, ov, 64)
+    assert part.uv_source == "xatlas" and part.covered.any()
+    np.testing.assert_array_equal(part.vertices[part.faces], mesh.parts[0].vertices[mesh.parts[0].faces])
+    # the sampled texels hold the constant exactly (trilinear weights renormalise over the occupied voxels),
+    # the inpainted ones up to Telea's rounding
+    c = part.covered
+    assert (part.base_color[c] == [200, 40, 90, 255]).all() and (part.metallic_roughness[c][:, 1:] == [170, 30]).all()
+    assert np.abs(part.base_color[~c].astype(int) - [200, 40, 90, 255]).max() <= 5
+    assert np.abs(part.metallic_roughness[~c][:, 1:].astype(int) - [170, 30]).max() <= 5
 
 
 def test_seams_are_inpainted_from_the_islands(texturing_pipeline, shared_meshes, generated_image, one_torch_thread):

@@ -61,7 +61,7 @@ from trellis2.pipelines.stages import FlowStages, GenerationError, StageClock
 from trellis2.sparse import SparseTensor
 
 __all__ = ["MeshPart", "TexturingMesh", "TexturedPart", "TexturingResult", "TexturingPipeline",
-           "load_texturing_mesh", "part_texture_sizes", "DEFAULT_TEXTURE_SIZE"]
+           "load_texturing_mesh", "bake_mesh", "part_texture_sizes", "DEFAULT_TEXTURE_SIZE"]
 
 DEFAULT_TEXTURE_SIZE = 2048
 """Side of the baked textures of the largest part (the official texturing pipeline's texture size)."""
@@ -237,25 +237,40 @@ def part_texture_sizes(mesh: TexturingMesh, texture_size: int, min_size: int = 6
 
 
 def _bake_part(ov: OVoxel, part: MeshPart, positions: np.ndarray, texture_size: int) -> TexturedPart:
-    if part.uvs is not None:
-        vertices, faces, normals, uvs, vmap, source = part.vertices, part.faces, part.normals, part.uvs, None, "mesh"
-        pos_src, uv_src = positions, uvs
-    else:
-        import xatlas
+    uvs = part.uvs
+    if uvs is not None:
+        corner_uv = _tile_local(uvs[part.faces]).reshape(-1, 2)
+        corner_pos = positions[part.faces].reshape(-1, 3)
+        corner_faces = np.arange(corner_uv.shape[0], dtype=np.int64).reshape(-1, 3)
+        pos, covered = rasterize_uv(corner_uv, corner_faces, corner_pos, int(texture_size))
+        if covered.any():
+            tex = bake_textures(ov, pos, covered)
+            return TexturedPart(part.name, part.node, part.vertices, part.faces, part.normals, uvs, part.transform,
+                                tex["base_color"], tex["metallic_roughness"], "mesh", covered)
+        # UVs that cover no texel (e.g. all zero) carry no layout: unwrapped like a mesh without UVs
+    import xatlas
 
-        vmap, indices, uvs = xatlas.parametrize(positions.astype(np.float32), part.faces.astype(np.uint32))
-        vmap = vmap.astype(np.int64)
-        faces = indices.astype(np.int64)
-        vertices, uvs, source = part.vertices[vmap], uvs.astype(np.float64), "xatlas"
-        normals = None if part.normals is None else part.normals[vmap]
-        pos_src, uv_src = positions[vmap], uvs
-    corner_uv = _tile_local(uv_src[faces]).reshape(-1, 2)
-    corner_pos = pos_src[faces].reshape(-1, 3).astype(np.float64)
-    corner_faces = np.arange(corner_uv.shape[0], dtype=np.int64).reshape(-1, 3)
-    pos, covered = rasterize_uv(corner_uv, corner_faces, corner_pos, int(texture_size))
+    vmap, indices, uvs = xatlas.parametrize(positions.astype(np.float32), part.faces.astype(np.uint32))
+    vmap, faces, uvs = vmap.astype(np.int64), indices.astype(np.int64), uvs.astype(np.float64)
+    corner_faces = np.arange(faces.size, dtype=np.int64).reshape(-1, 3)
+    pos, covered = rasterize_uv(uvs[faces].reshape(-1, 2), corner_faces, positions[vmap][faces].reshape(-1, 3),
+                                int(texture_size))
     tex = bake_textures(ov, pos, covered)
-    return TexturedPart(part.name, part.node, vertices, faces, normals, uvs, part.transform, tex["base_color"],
-                        tex["metallic_roughness"], source, covered, vmap)
+    normals = None if part.normals is None else part.normals[vmap]
+    return TexturedPart(part.name, part.node, part.vertices[vmap], faces, normals, uvs, part.transform,
+                        tex["base_color"], tex["metallic_roughness"], "xatlas", covered, vmap)
+
+
+def bake_mesh(mesh: TexturingMesh, ov: OVoxel, texture_size: int = DEFAULT_TEXTURE_SIZE,
+              progress: bool = False) -> list[TexturedPart]:
+    """Bake the PBR attributes of ``ov`` (in the normalised world of ``mesh``) onto every part of ``mesh``:
+    each texel of the part's UV atlas (its own UVs; xatlas ones when it has none, or when they cover no
+    texel) samples the voxels at its surface point; the texels beyond the UV islands are inpainted. Texture
+    sides follow :func:`part_texture_sizes`."""
+    sizes = part_texture_sizes(mesh, int(texture_size))
+    items = zip(mesh.parts, mesh.normalized, sizes)
+    return [_bake_part(ov, part, positions.astype(np.float64), size)
+            for part, positions, size in tqdm(items, total=len(sizes), desc="bake", leave=False, disable=not progress)]
 
 
 def _check_resolution(resolution: Any, encoder: nn.Module) -> int:
@@ -369,12 +384,8 @@ class TexturingPipeline(FlowStages):
         ov.attrs = self._material(self.models[key], self.models["tex_slat_decoder"], slat, cond, spec, gen, clock,
                                   guide, x.coords)
 
-        with clock.stage("bake", total=len(mesh.parts)) as bar:
-            parts = []
-            sizes = part_texture_sizes(mesh, texture_size)
-            for part, positions, size in zip(mesh.parts, mesh.normalized, sizes):
-                parts.append(_bake_part(ov, part, positions.astype(np.float64), size))
-                bar.update(1)
+        with clock.stage("bake"):
+            parts = bake_mesh(mesh, ov, texture_size, progress=progress)
         info = {
             "seed": int(seed), "resolution": int(res), "texture_size": texture_size,
             "samplers": {"tex_slat": {"name": spec.name, "sigma_min": spec.sigma_min, "params": dict(spec.params)}},
