@@ -9,7 +9,7 @@ Stages (the official ``Trellis2TexturingPipeline``):
    ``0.99999 / longest extent`` (:func:`trellis2.ovoxel.normalize_vertices`); positions welded; then the
    O-Voxel (flexible dual grid) at ``resolution`` (1024 for the release; a pipeline file's ``resolution``
    key lowers it, e.g. for the tiny pipeline) with the official weights (face 1, boundary 0.2,
-   regularisation 1e-2).
+   regularisation 1e-2: :func:`trellis2.ovoxel.mesh_to_ovoxel`'s defaults).
 3. **preprocess**, **condition** — the image as in image-to-3D; image tokens at the conditioner's size for
    ``resolution ≤ 512`` (the 512 texture flow), at twice that otherwise (the 1024 texture flow).
 4. **shape_encode** — the shape SC-VAE encoder (``shape_slat_encoder``, the release's
@@ -364,7 +364,7 @@ class TexturingPipeline(FlowStages):
                 mesh = load_texturing_mesh(mesh, z_up=z_up)
         with clock.stage("voxelize"):
             verts, faces = mesh.welded()
-            ov = mesh_to_ovoxel(verts, faces, res, face_weight=1.0, boundary_weight=0.2, regularization_weight=1e-2)
+            ov = mesh_to_ovoxel(verts, faces, res)  # its defaults are the official weights
             if ov.num_voxels == 0:
                 raise GenerationError(f"{mesh.source}: the mesh gives no voxels at {res}³")
         with clock.stage("preprocess"):
