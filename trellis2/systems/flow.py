@@ -74,7 +74,6 @@ class FlowInputs:
     model_kwargs: dict[str, Any] = field(default_factory=dict)
 
 
-@SYSTEMS.register("flow_matching")
 class FrozenModules:
     """Frozen helper modules of a flow system (image conditioner, VAE encoders/decoders), kept out of its
     module tree, so out of its state dict, optimizer and EMA. :class:`FlowMatchingSystem` moves them with
@@ -123,6 +122,7 @@ def load_frozen_module(spec: Optional[Mapping[str, Any]], weights: Optional[str]
     return module
 
 
+@SYSTEMS.register("flow_matching")
 class FlowMatchingSystem(TrainingSystem):
     """Generic flow-matching system.
 
@@ -179,6 +179,7 @@ class FlowMatchingSystem(TrainingSystem):
         self._train_bins = BinAccumulator(self.loss_bins)
         self._val_bins = BinAccumulator(self.loss_bins)
         self.frozen = FrozenModules()  # subclasses set their conditioner / VAE parts
+        self._validation_generated = False  # validate_generation ran in this validation epoch
 
     # --- frozen helpers follow the system across devices/dtypes -------------------------------------
     def _apply(self, fn, *args, **kwargs):
@@ -237,7 +238,15 @@ class FlowMatchingSystem(TrainingSystem):
             self._log_bins("train", self._train_bins, on_step=True)
         return terms["loss"]
 
+    def on_validation_epoch_start(self) -> None:
+        self._validation_generated = False
+
     def validation_step(self, batch, batch_idx):
+        """The loss at fixed draws; then, on the epoch's first batch and when :meth:`generates_in_validation`,
+        :meth:`validate_generation` (samples, decodes and logs). A padding batch (``is_padding``, equal step
+        counts on every rank) is skipped."""
+        if isinstance(batch, Mapping) and batch.get("is_padding"):
+            return
         inputs = self.flow_inputs(batch)
         device = ops_for(inputs.x0).device(inputs.x0)
         generator = torch.Generator(device=device).manual_seed(self.seed * 1_000_003 + batch_idx)  # same draws every epoch
@@ -246,6 +255,18 @@ class FlowMatchingSystem(TrainingSystem):
         batch_size = ops_for(inputs.x0).batch_size(inputs.x0)
         self.log("val/loss", terms["loss"], on_step=False, on_epoch=True, sync_dist=True, batch_size=batch_size)
         self._val_bins.update(terms["t"], terms["per_sample"])
+        if not self._validation_generated and self.generates_in_validation():
+            self._validation_generated = True
+            with torch.no_grad():
+                self.validate_generation(batch, inputs)
+
+    def generates_in_validation(self) -> bool:
+        """Whether :meth:`validate_generation` runs (once per validation epoch); subclasses that generate say so."""
+        return False
+
+    def validate_generation(self, batch: Any, inputs: FlowInputs) -> None:
+        """Generate from the first validation batch and log what the samples score (subclass hook)."""
+        raise NotImplementedError(f"{type(self).__name__} generates in validation but has no validate_generation()")
 
     def on_validation_epoch_end(self) -> None:
         self._log_bins("val", self._val_bins, on_step=False)

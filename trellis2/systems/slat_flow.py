@@ -199,7 +199,6 @@ class SLatFlowSystem(FlowMatchingSystem):
             unknown = sorted(set(self.elastic) - known)
             if unknown:
                 raise ValueError(f"{self.kind}_flow.elastic: unknown keys {unknown}; known: {sorted(known)}")
-        self._val_batch_done = False
         self.validation_images: dict[str, np.ndarray] = {}
 
     def set_stats(self, attr: str, spec: StatsSpec, kind: str) -> None:
@@ -303,17 +302,10 @@ class SLatFlowSystem(FlowMatchingSystem):
         return self.normalization.denormalize(out.samples)
 
     # --- validation ------------------------------------------------------------------------------------
-    def on_validation_epoch_start(self) -> None:
-        self._val_batch_done = False
+    def generates_in_validation(self) -> bool:
+        return self.val_samples > 0 and self.frozen.get("decoder") is not None
 
-    def validation_step(self, batch, batch_idx):
-        if batch.get("is_padding"):
-            return
-        super().validation_step(batch, batch_idx)
-        if self._val_batch_done or self.val_samples < 1 or self.frozen.get("decoder") is None:
-            return
-        self._val_batch_done = True
-        inputs = self.flow_inputs(batch)
+    def validate_generation(self, batch: Mapping[str, Any], inputs: FlowInputs) -> None:
         n = min(self.val_samples, inputs.x0.batch_size)
         keep = list(range(n))
         gen = torch.Generator(device=inputs.x0.feats.device).manual_seed(self.seed)

@@ -115,7 +115,6 @@ class SSFlowSystem(FlowMatchingSystem):
             raise ValueError(f"ss_flow.latent_stats takes mean and std, got {sorted(stats)}")
         self.normalization = LatentNormalization(self.model.in_channels, stats.get("mean"), stats.get("std"))
         self.val_samples, self.log_images = int(val_samples), int(log_images)
-        self._val_batch_done = False
         self.validation_images: dict[str, np.ndarray] = {}  # logged by the `validation_images` callback
 
     # --- inputs ---------------------------------------------------------------------------------------
@@ -153,17 +152,10 @@ class SSFlowSystem(FlowMatchingSystem):
         return FlowInputs(self.latents(batch), self.condition(batch))
 
     # --- validation -----------------------------------------------------------------------------------
-    def on_validation_epoch_start(self) -> None:
-        self._val_batch_done = False
+    def generates_in_validation(self) -> bool:
+        return self.val_samples > 0 and self.frozen.get("decoder") is not None
 
-    def validation_step(self, batch, batch_idx):
-        if batch.get("is_padding"):
-            return
-        super().validation_step(batch, batch_idx)
-        if self._val_batch_done or self.val_samples < 1 or self.frozen.get("decoder") is None:
-            return
-        self._val_batch_done = True
-        inputs = self.flow_inputs(batch)  # again, on the first batch only (the loss step does not return it)
+    def validate_generation(self, batch: Mapping[str, Any], inputs: FlowInputs) -> None:
         n = min(self.val_samples, inputs.x0.shape[0])
         gen = torch.Generator(device=inputs.x0.device).manual_seed(self.seed)
         generated = self.generate(inputs.cond[:n], generator=gen)
