@@ -22,9 +22,10 @@ LAYERS = {
     "train": 4, "pipelines": 4, "generate": 4, "app": 4,
 }
 # Edges inside a layer, all one way (documented there): metrics → render → ovoxel, metrics → ovoxel;
-# utils → registry; generate → pipelines.
+# utils → registry; generate → pipelines; app → pipelines.
 SAME_LAYER_EDGES = {("metrics", "render"), ("metrics", "ovoxel"), ("render", "ovoxel"), ("utils", "registry"),
-                    ("callbacks", "data"), ("generate", "pipelines")}
+                    ("callbacks", "data"), ("generate", "pipelines"),
+                    ("app", "pipelines")}
 
 
 def _module_name(path: Path) -> str:

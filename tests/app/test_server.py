@@ -1,0 +1,79 @@
+"""The demo as a user's program sees it: ``python -m trellis2.app`` in a subprocess on 127.0.0.1, driven
+through ``gradio_client`` (the same endpoints the page uses)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from PIL import Image
+
+from tests.app.conftest import FAST_STEPS, demo_process
+
+pytest.importorskip("gradio")
+gradio_client = pytest.importorskip("gradio_client")
+
+
+def _disc_image(path, size=96):
+    yy, xx = np.mgrid[:size, :size]
+    alpha = (np.hypot(xx - size * 0.55, yy - size * 0.45) < size * 0.3).astype(np.uint8) * 255
+    rgb = np.stack([xx * 255 // size, yy * 255 // size, np.full_like(xx, 128)], -1).astype(np.uint8)
+    Image.fromarray(np.concatenate([rgb, alpha[..., None]], -1), "RGBA").save(path)
+    return path
+
+
+def _client(url, tmp_path, name):
+    return gradio_client.Client(url, verbose=False, analytics_enabled=False, download_files=str(tmp_path / name),
+                                httpx_kwargs={"timeout": 600})
+
+
+@pytest.mark.timeout(900)
+def test_generate_through_gradio_client(demo_pipeline_dir, tmp_path):
+    image = _disc_image(tmp_path / "disc.png")
+    with demo_process(demo_pipeline_dir, tmp_path, "--texture-size", "256") as demo:
+        print(f"demo answered after {demo.start_s:.1f} s")
+        a = _client(demo.url, tmp_path, "a")
+        cond = Image.open(a.predict(image=gradio_client.handle_file(str(image)), api_name="/preprocess"))
+        assert cond.size[0] == cond.size[1] and cond.mode == "RGB"  # the square, premultiplied crop
+
+        seed, viewer_glb, download_glb, _, info = a.predict(image=gradio_client.handle_file(str(image)), seed=5,
+                                                          api_name="/generate")
+        assert seed == 5 and info["seed"] == 5
+        assert info["samplers"]["shape_slat"]["params"]["steps"] == FAST_STEPS  # the pipeline's own default
+        assert info["glb"]["texture_size"] == 256  # --texture-size sets what the page starts with
+        scene = trimesh.load(viewer_glb, force="scene")
+        meshes = list(scene.geometry.values())
+        assert meshes and sum(len(m.faces) for m in meshes) == info["glb"]["faces"] > 0
+        texture = meshes[0].visual.material.baseColorTexture
+        assert texture is not None and texture.size == (256, 256)
+        assert download_glb["interactive"] and Path(download_glb["value"]).name == Path(viewer_glb).name
+
+        # a second user: its own session folder; every page setting reaches the pipeline
+        b = _client(demo.url, tmp_path, "b")
+        seed_b, glb_b, _, _, info_b = b.predict(image=gradio_client.handle_file(str(image)), seed=5,
+                                               randomize_seed=True, pipeline_type="512", shape_slat__steps=1,
+                                               tex_slat__guidance_strength=2.5, decimation_target=2000,
+                                               api_name="/generate")
+        assert info_b["seed"] == seed_b and info_b["pipeline_type"] == "512" and info_b["resolution"] == 512
+        assert info_b["samplers"]["shape_slat"]["params"]["steps"] == 1
+        assert info_b["samplers"]["tex_slat"]["params"]["guidance_strength"] == 2.5
+        assert info_b["glb"]["faces"] <= 2000
+        assert trimesh.load(glb_b, force="scene").geometry
+        folders = sorted(p for p in demo.sessions_dir.iterdir() if p.is_dir())
+        assert len(folders) == 2, folders
+        assert all(len(list(f.glob("*.glb"))) == 1 for f in folders)
+        proc = demo.proc
+    assert proc.returncode == 0, demo.output()
+    assert not demo.sessions_dir.exists()  # every session's files go with the server
+
+
+def test_bad_pipeline_folder_exits_2_naming_it(tmp_path):
+    missing = tmp_path / "no_such_pipeline"
+    r = subprocess.run([sys.executable, "-m", "trellis2.app", "--pipeline", str(missing), "--port", "1"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 2, r.stderr
+    assert str(missing) in r.stderr

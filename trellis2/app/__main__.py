@@ -1,0 +1,83 @@
+"""``python -m trellis2.app --pipeline DIR [--host 127.0.0.1 --port 7860]``: the web demo.
+
+Loads the pipeline folder once (official layout, trellis2's own or a mix, as ``python -m trellis2.generate``),
+serves the page on ``host:port`` (loopback by default; nothing is fetched from the internet: gradio's
+analytics and version check are off and its fonts are served locally) and removes every session's files
+when the server stops (Ctrl-C or SIGTERM).
+
+Exit status: 0 after a clean stop; 2 for a bad pipeline folder or option (the message names it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import time
+from typing import Optional
+
+import torch
+
+from trellis2.app.adapter import TEXTURE_SIZES, DemoBackend
+from trellis2.app.sessions import SessionDirs
+from trellis2.app.ui import CACHE_CLEANUP, build_demo
+from trellis2.pipelines import ImageTo3DPipeline, PipelineConfigError
+from trellis2.registry import UnknownPluginError
+
+__all__ = ["main", "parse_args"]
+
+EXIT_CONFIG_ERROR = 2
+
+
+def parse_args(argv: Optional[list[str]] = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m trellis2.app", description=__doc__.splitlines()[0])
+    p.add_argument("--pipeline", required=True, help="pipeline folder (pipeline.json + ckpts/, or pipeline.yaml)")
+    p.add_argument("--host", default="127.0.0.1", help="address to serve on (default: loopback only)")
+    p.add_argument("--port", type=int, default=7860)
+    p.add_argument("--device", default="auto", help="auto (cuda when available) | cpu | cuda | cuda:N")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    p.add_argument("--texture-size", type=int, choices=TEXTURE_SIZES, default=None,
+                   help="texture size shown at start (default: the pipeline export's)")
+    p.add_argument("--decimation-target", type=int, default=None,
+                   help="face budget shown at start (default: the pipeline export's)")
+    p.add_argument("--sessions-dir", default=None,
+                   help="where session folders go (default: a fresh temporary folder, removed at exit)")
+    return p.parse_args(argv)
+
+
+def _stop_on_sigterm(signum, frame):  # gradio's launch loop closes the server on KeyboardInterrupt
+    raise KeyboardInterrupt
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    t0 = time.perf_counter()
+    args = parse_args(argv)
+    os.environ["GRADIO_ANALYTICS_ENABLED"] = "False"
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
+    try:
+        pipeline = ImageTo3DPipeline.from_pretrained(args.pipeline, device=device)
+        backend = DemoBackend(pipeline, texture_size=args.texture_size, decimation_target=args.decimation_target)
+    except (FileNotFoundError, PipelineConfigError, UnknownPluginError, ImportError, ValueError, KeyError) as exc:
+        print(f"trellis2.app: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_CONFIG_ERROR
+    signal.signal(signal.SIGTERM, _stop_on_sigterm)
+    with SessionDirs(args.sessions_dir) as sessions:
+        demo = build_demo(backend, sessions)
+        demo.queue(default_concurrency_limit=1)
+        _, url, _ = demo.launch(server_name=args.host, server_port=args.port, share=False, ssr_mode=False,
+                                mcp_server=False, pwa=False, show_error=True, quiet=True,
+                                allowed_paths=[str(sessions.root)], prevent_thread_lock=True)
+        print(f"trellis2.app: serving {args.pipeline} at {url} (ready in {time.perf_counter() - t0:.1f} s; "
+              f"session files in {sessions.root}, gradio cache cleaned every {CACHE_CLEANUP[0]} s)", flush=True)
+        try:
+            demo.block_thread()
+        finally:
+            demo.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,169 @@
+"""The gradio page of the demo: image → 3D (with its settings) and texturing, over a :class:`DemoBackend`.
+
+The API endpoints (also what :mod:`gradio_client` calls): ``/preprocess`` (image → conditioning image),
+``/generate`` (``image``, ``seed``, ``randomize_seed``, ``pipeline_type``, ``decimation_target``,
+``texture_size`` and ``<stage>__<control>`` for every stage of
+:data:`~trellis2.pipelines.release.STAGES` and control of :data:`~trellis2.app.adapter.SAMPLER_CONTROLS`;
+returns the seed used, the GLB shown in the viewer, the GLB to download, the conditioning image and the
+run's info) and ``/texture`` (when a texturing pipeline is loaded).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Optional
+
+from PIL import Image
+
+from trellis2.app.adapter import (MAX_SEED, SAMPLER_CONTROLS, TEXTURE_SIZES, DemoBackend,
+                                  TexturingUnavailableError, random_seed)
+from trellis2.app.sessions import SessionDirs
+from trellis2.pipelines import GenerationError, ImageReadError
+from trellis2.pipelines.release import STAGES
+
+try:
+    import gradio as gr
+except ImportError as exc:  # the [app] extra
+    raise ImportError("the demo needs gradio: pip install -e '.[app]'") from exc
+
+__all__ = ["build_demo", "control_name", "CACHE_CLEANUP"]
+
+CACHE_CLEANUP = (900, 3600)  # gradio's own file cache: every 15 min, drop files older than an hour
+
+_STAGE_LABELS = {"sparse_structure": "Stage 1: sparse structure", "shape_slat": "Stage 2: shape",
+                 "tex_slat": "Stage 3: material"}
+# slider ranges (min, max, step); a pipeline default outside the range widens it
+_CONTROL_RANGES = {"steps": (1, 50, 1), "guidance_strength": (0.0, 10.0, 0.1),
+                   "guidance_rescale": (0.0, 1.0, 0.01), "rescale_t": (0.0, 10.0, 0.1)}
+_CONTROL_LABELS = {"steps": "Steps", "guidance_strength": "Guidance strength",
+                   "guidance_rescale": "Guidance rescale", "rescale_t": "Rescale t"}
+_USER_ERRORS = (GenerationError, ImageReadError, TexturingUnavailableError, ValueError)
+
+
+def control_name(stage: str, control: str) -> str:
+    """The keyword of one sampler control in the ``/generate`` endpoint, e.g. ``shape_slat__steps``."""
+    return f"{stage}__{control}"
+
+
+def _session(sessions: SessionDirs, request: Optional[gr.Request]):
+    if request is None or not request.session_hash:
+        raise gr.Error("no session: reload the page")
+    return sessions.path(request.session_hash)
+
+
+def _slider(control: str, value: Any) -> "gr.Slider":
+    lo, hi, step = _CONTROL_RANGES[control]
+    return gr.Slider(min(lo, value), max(hi, value), value=value, step=step, label=_CONTROL_LABELS[control])
+
+
+def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "trellis2: image to 3D") -> "gr.Blocks":
+    """The page; launch it with ``.queue().launch(...)``. Generated files go to ``sessions``' folders."""
+    d = backend.defaults
+
+    def preprocess(image: Optional[Image.Image]) -> Optional[Image.Image]:
+        if image is None:
+            return None
+        try:
+            return backend.preprocess(image)
+        except _USER_ERRORS as exc:
+            raise gr.Error(str(exc)) from exc
+
+    def generate(image: Optional[Image.Image], seed: float, randomize_seed: bool, pipeline_type: str,
+                 decimation_target: float, texture_size: float, request: gr.Request,
+                 progress=gr.Progress(track_tqdm=True), **controls: Any):
+        if image is None:
+            raise gr.Error("upload an image first")
+        folder = _session(sessions, request)
+        for old in folder.glob("trellis2_*"):
+            old.unlink()  # the page already holds its own copy of an earlier result
+        seed = random_seed() if randomize_seed else int(seed)
+        params = {s: {c: controls[control_name(s, c)] for c in SAMPLER_CONTROLS if control_name(s, c) in controls}
+                  for s in STAGES}
+        try:
+            out = backend.generate(image, folder, seed=seed, pipeline_type=str(pipeline_type),
+                                   sampler_params=params, decimation_target=int(decimation_target),
+                                   texture_size=int(texture_size))
+        except _USER_ERRORS as exc:
+            raise gr.Error(f"{type(exc).__name__}: {exc}") from exc
+        path = str(out.glb)
+        return seed, path, gr.DownloadButton(value=path, interactive=True), out.image, out.info
+
+    def texture(mesh: Optional[str], image: Optional[Image.Image], seed: float, randomize_seed: bool,
+                request: gr.Request, progress=gr.Progress(track_tqdm=True)):
+        if mesh is None or image is None:
+            raise gr.Error("upload a mesh and an image first")
+        folder = _session(sessions, request)
+        seed = random_seed() if randomize_seed else int(seed)
+        try:
+            out = backend.texture(mesh, image, folder, seed=seed)
+        except _USER_ERRORS as exc:
+            raise gr.Error(f"{type(exc).__name__}: {exc}") from exc
+        path = str(out.glb)
+        return seed, path, gr.DownloadButton(value=path, interactive=True)
+
+    def end_session(request: gr.Request) -> None:
+        sessions.end(request.session_hash or "")
+
+    with gr.Blocks(title=title, analytics_enabled=False, delete_cache=CACHE_CLEANUP) as demo:
+        gr.Markdown("## trellis2: image to 3D\nUpload an image (an RGBA image keeps its alpha; otherwise the "
+                    "background is removed), then **Generate**. The viewer shows the textured GLB.")
+        with gr.Tabs():
+            with gr.Tab("Image to 3D", id="image-to-3d"):
+                with gr.Row():
+                    with gr.Column(scale=1):
+                        image = gr.Image(label="Image", type="pil", image_mode=None, sources=["upload", "clipboard"],
+                                         height=300, elem_id="input-image")
+                        cond = gr.Image(label="Preprocessed (what the model sees)", type="pil", interactive=False,
+                                        height=200, elem_id="preprocessed")
+                        with gr.Row():
+                            seed = gr.Number(value=0, label="Seed", precision=0, minimum=0, maximum=MAX_SEED)
+                            randomize = gr.Checkbox(value=False, label="Randomize seed")
+                        ptype = gr.Radio(list(d.pipeline_types), value=d.pipeline_type,
+                                         label="Resolution (pipeline type)")
+                        controls: dict[str, Any] = {}
+                        with gr.Accordion("Sampler settings", open=False):
+                            for stage in STAGES:
+                                gr.Markdown(f"**{_STAGE_LABELS.get(stage, stage)}**")
+                                with gr.Row():
+                                    for c in SAMPLER_CONTROLS:
+                                        controls[control_name(stage, c)] = _slider(c, d.samplers[stage][c])
+                        with gr.Accordion("Export settings", open=False):
+                            decimation = gr.Number(value=d.decimation_target, label="Decimation target (faces)",
+                                                   precision=0, minimum=1)
+                            tex_size = gr.Dropdown(list(TEXTURE_SIZES), value=d.texture_size, label="Texture size")
+                        run = gr.Button("Generate", variant="primary", elem_id="generate")
+                    with gr.Column(scale=1):
+                        viewer = gr.Model3D(label="3D model", height=480, clear_color=(0.92, 0.92, 0.92, 1.0),
+                                            elem_id="viewer")
+                        download = gr.DownloadButton("Download GLB", interactive=False, elem_id="download")
+                        info = gr.JSON(label="Run info", elem_id="info")
+                image.upload(preprocess, inputs=[image], outputs=[cond], api_name="preprocess")
+                image.clear(lambda: None, outputs=[cond], api_visibility="private")
+                run.click(generate, inputs=[image, seed, randomize, ptype, decimation, tex_size],
+                          inputs_kwargs=controls, outputs=[seed, viewer, download, cond, info],
+                          api_name="generate", concurrency_id="pipeline", concurrency_limit=1)
+            with gr.Tab("Texturing", id="texturing"):
+                if backend.has_texturing:
+                    gr.Markdown("Texture an untextured mesh from an image.")
+                    with gr.Row():
+                        with gr.Column(scale=1):
+                            t_mesh = gr.Model3D(label="Mesh (glb, obj, ply, stl)", interactive=True,
+                                                elem_id="texturing-mesh")
+                            t_image = gr.Image(label="Image", type="pil", image_mode=None,
+                                               sources=["upload", "clipboard"], height=300)
+                            with gr.Row():
+                                t_seed = gr.Number(value=0, label="Seed", precision=0, minimum=0, maximum=MAX_SEED)
+                                t_randomize = gr.Checkbox(value=False, label="Randomize seed")
+                            t_run = gr.Button("Texture", variant="primary", elem_id="texture")
+                        with gr.Column(scale=1):
+                            t_viewer = gr.Model3D(label="Textured model", height=480,
+                                                  clear_color=(0.92, 0.92, 0.92, 1.0), elem_id="texturing-viewer")
+                            t_download = gr.DownloadButton("Download GLB", interactive=False)
+                    t_run.click(texture, inputs=[t_mesh, t_image, t_seed, t_randomize],
+                                outputs=[t_seed, t_viewer, t_download], api_name="texture",
+                                concurrency_id="pipeline", concurrency_limit=1)
+                else:
+                    gr.Markdown("### Texturing is not available\nThis build of trellis2 has no texturing "
+                                "pipeline yet, so this tab cannot texture a mesh. Image to 3D (first tab) "
+                                "generates textured models.", elem_id="texturing-unavailable")
+        demo.unload(end_session)
+    return demo
