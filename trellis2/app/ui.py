@@ -135,7 +135,8 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
                         viewer = gr.Model3D(label="3D model", height=480, clear_color=(0.92, 0.92, 0.92, 1.0),
                                             elem_id="viewer")
                         download = gr.DownloadButton("Download GLB", interactive=False, elem_id="download")
-                        info = gr.JSON(label="Run info", elem_id="info")
+                        with gr.Accordion("Run info (parameters, token counts, timings)", open=False):
+                            info = gr.JSON(label="Run info", elem_id="info")
                 image.upload(preprocess, inputs=[image], outputs=[cond], api_name="preprocess")
                 image.clear(lambda: None, outputs=[cond], api_visibility="private")
                 run.click(generate, inputs=[image, seed, randomize, ptype, decimation, tex_size],
