@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tests.app.conftest import FAST_STEPS, HOST, demo_process
+from demo_harness import FAST_STEPS, HOST, demo_process
 from trellis2.pipelines.tiny import make_tiny_pipeline
 
 pytest.importorskip("gradio")

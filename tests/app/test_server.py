@@ -7,23 +7,14 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 import trimesh
 from PIL import Image
 
-from tests.app.conftest import FAST_STEPS, demo_process
+from demo_harness import FAST_STEPS, demo_process, disc_rgba
 
 pytest.importorskip("gradio")
 gradio_client = pytest.importorskip("gradio_client")
-
-
-def _disc_image(path, size=96):
-    yy, xx = np.mgrid[:size, :size]
-    alpha = (np.hypot(xx - size * 0.55, yy - size * 0.45) < size * 0.3).astype(np.uint8) * 255
-    rgb = np.stack([xx * 255 // size, yy * 255 // size, np.full_like(xx, 128)], -1).astype(np.uint8)
-    Image.fromarray(np.concatenate([rgb, alpha[..., None]], -1), "RGBA").save(path)
-    return path
 
 
 def _client(url, tmp_path, name):
@@ -33,7 +24,8 @@ def _client(url, tmp_path, name):
 
 @pytest.mark.timeout(900)
 def test_generate_through_gradio_client(demo_pipeline_dir, tmp_path):
-    image = _disc_image(tmp_path / "disc.png")
+    image = tmp_path / "disc.png"
+    disc_rgba().save(image)
     with demo_process(demo_pipeline_dir, tmp_path, "--texture-size", "256") as demo:
         print(f"demo answered after {demo.start_s:.1f} s")
         a = _client(demo.url, tmp_path, "a")

@@ -17,13 +17,15 @@ import sys
 import time
 from typing import Optional
 
-import torch
+_STARTED = time.perf_counter()  # before the heavy imports below, so "ready ... after start" counts them
 
-from trellis2.app.adapter import TEXTURE_SIZES, DemoBackend
-from trellis2.app.sessions import SessionDirs
-from trellis2.app.ui import CACHE_CLEANUP, build_demo
-from trellis2.pipelines import ImageTo3DPipeline, PipelineConfigError
-from trellis2.registry import UnknownPluginError
+import torch  # noqa: E402
+
+from trellis2.app.adapter import TEXTURE_SIZES, DemoBackend  # noqa: E402
+from trellis2.app.sessions import SessionDirs  # noqa: E402
+from trellis2.app.ui import CACHE_CLEANUP, build_demo  # noqa: E402
+from trellis2.pipelines import ImageTo3DPipeline, PipelineConfigError  # noqa: E402
+from trellis2.registry import UnknownPluginError  # noqa: E402
 
 __all__ = ["main", "parse_args"]
 
@@ -51,7 +53,6 @@ def _stop_on_sigterm(signum, frame):  # gradio's launch loop closes the server o
 
 
 def main(argv: Optional[list[str]] = None) -> int:
-    t0 = time.perf_counter()
     args = parse_args(argv)
     os.environ["GRADIO_ANALYTICS_ENABLED"] = "False"
     if args.threads:
@@ -70,7 +71,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         _, url, _ = demo.launch(server_name=args.host, server_port=args.port, share=False, ssr_mode=False,
                                 mcp_server=False, pwa=False, show_error=True, quiet=True,
                                 allowed_paths=[str(sessions.root)], prevent_thread_lock=True)
-        print(f"trellis2.app: serving {args.pipeline} at {url} (ready in {time.perf_counter() - t0:.1f} s; "
+        print(f"trellis2.app: serving {args.pipeline} at {url} (ready {time.perf_counter() - _STARTED:.1f} s after start; "
               f"session files in {sessions.root}, gradio cache cleaned every {CACHE_CLEANUP[0]} s)", flush=True)
         try:
             demo.block_thread()
