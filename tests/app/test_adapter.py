@@ -6,13 +6,18 @@ import pytest
 
 from trellis2.app.adapter import SAMPLER_CONTROLS, DemoBackend, TexturingUnavailableError
 from trellis2.app.sessions import SessionDirs
-from trellis2.pipelines import ImageTo3DPipeline
+from trellis2.pipelines import ImageTo3DPipeline, TexturingPipeline
 from trellis2.pipelines.release import STAGES
 
 
 @pytest.fixture(scope="module")
 def pipeline(demo_pipeline_dir):
     return ImageTo3DPipeline.from_pretrained(demo_pipeline_dir)
+
+
+@pytest.fixture(scope="module")
+def texturing(demo_pipeline_dir):
+    return TexturingPipeline.from_pretrained(demo_pipeline_dir)
 
 
 def test_defaults_are_the_pipelines_own(pipeline):
@@ -29,15 +34,28 @@ def test_defaults_are_the_pipelines_own(pipeline):
     assert (d.texture_size, d.decimation_target) == (512, 20_000)
 
 
-def test_bad_values_are_refused_by_name(pipeline, tmp_path, generated_rgba):
+def test_texturing_defaults_are_the_texturing_pipelines_own(pipeline, texturing):
+    assert DemoBackend(pipeline).texturing_defaults is None
+    texturing.samplers["tex_slat"] = texturing.samplers["tex_slat"].with_overrides({"guidance_strength": 3.5})
+    t = DemoBackend(pipeline, texturing).texturing_defaults
+    assert t.samplers == {"tex_slat": {c: texturing.samplers["tex_slat"].params[c] for c in SAMPLER_CONTROLS}}
+    assert t.samplers["tex_slat"]["guidance_strength"] == 3.5
+    assert t.texture_size == 2048  # TexturingPipeline.run's
+    assert DemoBackend(pipeline, texturing, texture_size=256).texturing_defaults.texture_size == 256
+
+
+def test_bad_values_are_refused_by_name(pipeline, texturing, tmp_path, generated_rgba):
     with pytest.raises(ValueError, match="texture_size"):
         DemoBackend(pipeline, texture_size=300)
     backend = DemoBackend(pipeline)
     with pytest.raises(ValueError, match="pipeline type"):
         backend.generate(generated_rgba, tmp_path, seed=0, pipeline_type="2048", sampler_params={},
                          decimation_target=1000, texture_size=512)
-    with pytest.raises(TexturingUnavailableError):
-        backend.texture(tmp_path / "mesh.glb", generated_rgba, tmp_path, seed=0)
+    with pytest.raises(TexturingUnavailableError, match="texturing_pipeline"):
+        backend.texture(tmp_path / "mesh.glb", generated_rgba, tmp_path, seed=0, sampler_params={}, texture_size=512)
+    with pytest.raises(ValueError, match="mesh.fbx: a mesh must be one of"):
+        DemoBackend(pipeline, texturing).texture(tmp_path / "mesh.fbx", generated_rgba, tmp_path, seed=0,
+                                                 sampler_params={}, texture_size=512)
 
 
 def test_preprocess_gives_the_square_conditioning_image(pipeline, generated_rgba):

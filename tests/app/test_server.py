@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import trimesh
 from PIL import Image
@@ -58,6 +59,19 @@ def test_generate_through_gradio_client(demo_pipeline_dir, tmp_path):
         folders = sorted(p for p in demo.sessions_dir.iterdir() if p.is_dir())
         assert len(folders) == 2, folders
         assert all(len(list(f.glob("*.glb"))) == 1 for f in folders)
+
+        # texturing: a box without UVs keeps its shape and gets xatlas UVs and baked textures
+        box = tmp_path / "box.glb"
+        trimesh.creation.box(extents=(1.0, 0.6, 0.4)).export(box)
+        seed_t, glb_t, _, _, info_t = a.predict(mesh=gradio_client.handle_file(str(box)),
+                                                image=gradio_client.handle_file(str(image)), seed=7,
+                                                texture_size=256, tex_slat__steps=1, api_name="/texture")
+        assert seed_t == info_t["seed"] == 7 and info_t["samplers"]["tex_slat"]["params"]["steps"] == 1
+        assert info_t["mesh"]["uv_sources"] == ["xatlas"] and info_t["glb"]["texture_sizes"] == [256]
+        textured = list(trimesh.load(glb_t, force="scene").geometry.values())
+        assert len(textured) == 1 and len(textured[0].faces) == 12
+        assert np.allclose(textured[0].bounds, trimesh.load(box, force="mesh").bounds, atol=1e-6)
+        assert textured[0].visual.material.baseColorTexture.size == (256, 256)
         proc = demo.proc
     assert proc.returncode == 0, demo.output()
     assert not demo.sessions_dir.exists()  # every session's files go with the server

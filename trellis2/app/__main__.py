@@ -1,6 +1,8 @@
 """``python -m trellis2.app --pipeline DIR [--host 127.0.0.1 --port 7860]``: the web demo.
 
-Loads the pipeline folder once (official layout, trellis2's own or a mix, as ``python -m trellis2.generate``),
+Loads the pipeline folder once (official layout, trellis2's own or a mix, as ``python -m trellis2.generate``)
+and its texturing pipeline when it has one (``texturing_pipeline.json`` / ``.yaml``; ``--texturing-pipeline``
+names another folder, ``--no-texturing`` skips it),
 serves the page on ``host:port`` (loopback by default; nothing is fetched from the internet: gradio's
 analytics and version check are off and its fonts are served locally) and removes every session's files
 when the server stops (Ctrl-C or SIGTERM).
@@ -15,6 +17,7 @@ import os
 import signal
 import sys
 import time
+from pathlib import Path
 from typing import Optional
 
 _STARTED = time.perf_counter()  # before the heavy imports below, so "ready ... after start" counts them
@@ -24,7 +27,8 @@ import torch  # noqa: E402
 from trellis2.app.adapter import TEXTURE_SIZES, DemoBackend  # noqa: E402
 from trellis2.app.sessions import SessionDirs  # noqa: E402
 from trellis2.app.ui import CACHE_CLEANUP, build_demo  # noqa: E402
-from trellis2.pipelines import ImageTo3DPipeline, PipelineConfigError  # noqa: E402
+from trellis2.pipelines import ImageTo3DPipeline, PipelineConfigError, TexturingPipeline  # noqa: E402
+from trellis2.pipelines.spec import TEXTURING_FILES  # noqa: E402
 from trellis2.registry import UnknownPluginError  # noqa: E402
 
 __all__ = ["main", "parse_args"]
@@ -35,6 +39,9 @@ EXIT_CONFIG_ERROR = 2
 def parse_args(argv: Optional[list[str]] = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m trellis2.app", description=__doc__.splitlines()[0])
     p.add_argument("--pipeline", required=True, help="pipeline folder (pipeline.json + ckpts/, or pipeline.yaml)")
+    p.add_argument("--texturing-pipeline", default=None,
+                   help="folder of the texturing pipeline (default: --pipeline's, when it has one)")
+    p.add_argument("--no-texturing", action="store_true", help="do not load a texturing pipeline")
     p.add_argument("--host", default="127.0.0.1", help="address to serve on (default: loopback only)")
     p.add_argument("--port", type=int, default=7860)
     p.add_argument("--device", default="auto", help="auto (cuda when available) | cpu | cuda | cuda:N")
@@ -60,7 +67,12 @@ def main(argv: Optional[list[str]] = None) -> int:
     device = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
     try:
         pipeline = ImageTo3DPipeline.from_pretrained(args.pipeline, device=device)
-        backend = DemoBackend(pipeline, texture_size=args.texture_size, decimation_target=args.decimation_target)
+        texturing = None
+        folder = Path(args.texturing_pipeline or args.pipeline)
+        if not args.no_texturing and (args.texturing_pipeline or any((folder / f).is_file() for f in TEXTURING_FILES)):
+            texturing = TexturingPipeline.from_pretrained(folder, device=device)
+        backend = DemoBackend(pipeline, texturing, texture_size=args.texture_size,
+                              decimation_target=args.decimation_target)
     except (FileNotFoundError, PipelineConfigError, UnknownPluginError, ImportError, ValueError, KeyError) as exc:
         print(f"trellis2.app: {type(exc).__name__}: {exc}", file=sys.stderr)
         return EXIT_CONFIG_ERROR
@@ -71,7 +83,8 @@ def main(argv: Optional[list[str]] = None) -> int:
         _, url, _ = demo.launch(server_name=args.host, server_port=args.port, share=False, ssr_mode=False,
                                 mcp_server=False, pwa=False, show_error=True, quiet=True,
                                 allowed_paths=[str(sessions.root)], prevent_thread_lock=True)
-        print(f"trellis2.app: serving {args.pipeline} at {url} (ready {time.perf_counter() - _STARTED:.1f} s after start; "
+        what = "image to 3D and texturing" if texturing is not None else "image to 3D (no texturing pipeline)"
+        print(f"trellis2.app: serving {args.pipeline}, {what}, at {url} (ready {time.perf_counter() - _STARTED:.1f} s after start; "
               f"session files in {sessions.root}, gradio cache cleaned every {CACHE_CLEANUP[0]} s)", flush=True)
         try:
             demo.block_thread()

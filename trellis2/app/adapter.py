@@ -1,11 +1,12 @@
 """The demo's one contact with the pipelines: what the web page may set, and the calls it makes.
 
-:class:`DemoBackend` wraps a loaded :class:`~trellis2.pipelines.ImageTo3DPipeline` (and, when there is one,
-a texturing pipeline). Every default shown on the page is read from the pipeline itself — its sampler
-parameters (the pipeline folder's, else the official ones), its default pipeline type and the export
-defaults of :meth:`~trellis2.pipelines.ImageTo3DPipeline.export_glb` — so nothing is restated here; the
-command line may only replace the two export values shown at start (``--texture-size``,
-``--decimation-target``). No gradio in this module: it is plain Python, testable without a web server.
+:class:`DemoBackend` wraps a loaded :class:`~trellis2.pipelines.ImageTo3DPipeline` and, when the folder has
+one, a :class:`~trellis2.pipelines.TexturingPipeline`. Every default shown on the page is read from the
+pipelines themselves — their sampler parameters (the pipeline files', else the official ones), the default
+pipeline type, the export defaults of :meth:`~trellis2.pipelines.ImageTo3DPipeline.export_glb` and the
+texture size of :meth:`~trellis2.pipelines.TexturingPipeline.run` — so nothing is restated here; the
+command line may only replace the export values shown at start (``--texture-size``, ``--decimation-target``).
+No gradio in this module: it is plain Python, testable without a web server.
 """
 
 from __future__ import annotations
@@ -19,16 +20,18 @@ from typing import Any, Mapping, Optional, Union
 
 from PIL import Image
 
-from trellis2.pipelines import PIPELINE_TYPES, GenerationResult, ImageTo3DPipeline, preprocess_image
-from trellis2.pipelines.release import STAGES
+from trellis2.pipelines import (PIPELINE_TYPES, GenerationResult, ImageTo3DPipeline, TexturingPipeline,
+                                TexturingResult, preprocess_image)
+from trellis2.pipelines.release import STAGES, TEXTURING_STAGES
 
-__all__ = ["MAX_SEED", "SAMPLER_CONTROLS", "TEXTURE_SIZES", "DemoDefaults", "DemoOutput", "DemoBackend",
-           "TexturingUnavailableError", "random_seed"]
+__all__ = ["MAX_SEED", "SAMPLER_CONTROLS", "TEXTURE_SIZES", "MESH_SUFFIXES", "DemoDefaults", "TexturingDefaults",
+           "DemoOutput", "DemoBackend", "TexturingUnavailableError", "random_seed"]
 
 MAX_SEED = 2**31 - 1
 SAMPLER_CONTROLS = ("steps", "guidance_strength", "guidance_rescale", "rescale_t")
 """The per-stage sampler parameters the page shows (the guidance interval stays the pipeline's)."""
 TEXTURE_SIZES = (256, 512, 1024, 2048, 4096)
+MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off")  # what the texturing pipeline reads
 
 
 class TexturingUnavailableError(RuntimeError):
@@ -39,8 +42,15 @@ def random_seed() -> int:
     return secrets.randbelow(MAX_SEED + 1)
 
 
-def _export_default(name: str) -> Any:
-    return inspect.signature(ImageTo3DPipeline.export_glb).parameters[name].default
+def _default(method: Any, name: str) -> Any:
+    return inspect.signature(method).parameters[name].default
+
+
+def _texture_size(value: Any) -> int:
+    value = int(value)
+    if value not in TEXTURE_SIZES:
+        raise ValueError(f"texture_size must be one of {list(TEXTURE_SIZES)}, got {value}")
+    return value
 
 
 @dataclass(frozen=True)
@@ -51,6 +61,14 @@ class DemoDefaults:
     pipeline_types: tuple[str, ...]
     samplers: dict[str, dict[str, Any]]  # {stage: {control: value}} for SAMPLER_CONTROLS
     decimation_target: int
+    texture_size: int
+
+
+@dataclass(frozen=True)
+class TexturingDefaults:
+    """What the texturing tab shows at start."""
+
+    samplers: dict[str, dict[str, Any]]  # {"tex_slat": {control: value}}
     texture_size: int
 
 
@@ -68,26 +86,28 @@ class DemoBackend:
 
     Args:
         pipeline: the image-to-3D pipeline.
-        texturing: an optional texturing pipeline (``run(mesh, image, seed=...)``, ``export_glb(result, path)``);
-            without one the texturing tab says so.
+        texturing: the texturing pipeline, or None (the texturing tab then says that it is not available).
         texture_size / decimation_target: the export values shown at start (``None``: ``export_glb``'s own).
     """
 
-    def __init__(self, pipeline: ImageTo3DPipeline, texturing: Any = None, *, texture_size: Optional[int] = None,
-                 decimation_target: Optional[int] = None):
+    def __init__(self, pipeline: ImageTo3DPipeline, texturing: Optional[TexturingPipeline] = None, *,
+                 texture_size: Optional[int] = None, decimation_target: Optional[int] = None):
         self.pipeline = pipeline
         self.texturing = texturing
-        texture_size = int(_export_default("texture_size") if texture_size is None else texture_size)
-        if texture_size not in TEXTURE_SIZES:
-            raise ValueError(f"texture_size must be one of {list(TEXTURE_SIZES)}, got {texture_size}")
-        decimation_target = int(_export_default("decimation_target") if decimation_target is None
+        export_glb = ImageTo3DPipeline.export_glb
+        decimation_target = int(_default(export_glb, "decimation_target") if decimation_target is None
                                 else decimation_target)
         if decimation_target < 1:
             raise ValueError(f"decimation_target must be >= 1, got {decimation_target}")
         self.defaults = DemoDefaults(
             pipeline_type=pipeline.default_pipeline_type, pipeline_types=tuple(PIPELINE_TYPES),
             samplers={s: {c: pipeline.samplers[s].params[c] for c in SAMPLER_CONTROLS} for s in STAGES},
-            decimation_target=decimation_target, texture_size=texture_size)
+            decimation_target=decimation_target,
+            texture_size=_texture_size(_default(export_glb, "texture_size") if texture_size is None else texture_size))
+        self.texturing_defaults = None if texturing is None else TexturingDefaults(
+            samplers={s: {c: texturing.samplers[s].params[c] for c in SAMPLER_CONTROLS} for s in TEXTURING_STAGES},
+            texture_size=_texture_size(_default(TexturingPipeline.run, "texture_size") if texture_size is None
+                                       else texture_size))
 
     @property
     def has_texturing(self) -> bool:
@@ -103,12 +123,9 @@ class DemoBackend:
         """Image → textured GLB ``out_dir/trellis2_<seed>.glb`` (+ its ``.json`` info next to it)."""
         if pipeline_type not in PIPELINE_TYPES:
             raise ValueError(f"pipeline type {pipeline_type!r} is not one of {list(PIPELINE_TYPES)}")
-        if int(texture_size) not in TEXTURE_SIZES:
-            raise ValueError(f"texture size must be one of {list(TEXTURE_SIZES)}, got {texture_size}")
-        params = {stage: {k: _control_value(k, v) for k, v in values.items()}
-                  for stage, values in sampler_params.items()}
+        texture_size = _texture_size(texture_size)
         result: GenerationResult = self.pipeline.run(image, seed=int(seed), pipeline_type=pipeline_type,
-                                                     sampler_params=params, progress=progress)
+                                                     sampler_params=_controls(sampler_params), progress=progress)
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         glb = out_dir / f"trellis2_{pipeline_type}_{int(seed)}.glb"
@@ -118,18 +135,27 @@ class DemoBackend:
         return DemoOutput(glb, result.image, result.info)
 
     def texture(self, mesh: Union[str, Path], image: Image.Image, out_dir: Union[str, Path], *, seed: int,
-                **kwargs: Any) -> DemoOutput:
-        """Mesh + image → a textured GLB ``out_dir/textured_<seed>.glb`` through the texturing pipeline."""
+                sampler_params: Mapping[str, Mapping[str, Any]], texture_size: int,
+                progress: bool = True) -> DemoOutput:
+        """Mesh file + image → ``out_dir/textured_<mesh name>_<seed>.glb``: the mesh's own geometry and UVs
+        with baked PBR textures (+ its ``.json`` info next to it)."""
         if self.texturing is None:
-            raise TexturingUnavailableError("this demo was started without a texturing pipeline")
-        result = self.texturing.run(mesh, image, seed=int(seed), **kwargs)
+            raise TexturingUnavailableError("this demo was started without a texturing pipeline "
+                                            "(the pipeline folder has no texturing_pipeline.json / .yaml)")
+        mesh = Path(mesh)
+        if mesh.suffix.lower() not in MESH_SUFFIXES:
+            raise ValueError(f"{mesh.name}: a mesh must be one of {', '.join(MESH_SUFFIXES)}")
+        result: TexturingResult = self.texturing.run(mesh, image, seed=int(seed), texture_size=_texture_size(texture_size),
+                                                     sampler_params=_controls(sampler_params), progress=progress)
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
-        glb = out_dir / f"textured_{int(seed)}.glb"
-        self.texturing.export_glb(result, glb)
-        info = dict(getattr(result, "info", {}) or {})
-        return DemoOutput(glb, getattr(result, "image", image), info)
+        glb = out_dir / f"textured_{mesh.stem}_{int(seed)}.glb"
+        self.texturing.export_glb(result, glb, progress=progress)
+        glb.with_suffix(".json").write_text(json.dumps(result.info, indent=2, default=str) + "\n")
+        return DemoOutput(glb, result.image, result.info)
 
 
-def _control_value(name: str, value: Any) -> Any:
-    return int(value) if name == "steps" else float(value)
+def _controls(sampler_params: Mapping[str, Mapping[str, Any]]) -> dict:
+    """Page values as the pipelines take them (gradio sliders give floats)."""
+    return {stage: {k: int(v) if k == "steps" else float(v) for k, v in values.items()}
+            for stage, values in sampler_params.items()}

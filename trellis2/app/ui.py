@@ -5,7 +5,8 @@ The API endpoints (also what :mod:`gradio_client` calls): ``/preprocess`` (image
 ``texture_size`` and ``<stage>__<control>`` for every stage of
 :data:`~trellis2.pipelines.release.STAGES` and control of :data:`~trellis2.app.adapter.SAMPLER_CONTROLS`;
 returns the seed used, the GLB shown in the viewer, the GLB to download, the conditioning image and the
-run's info) and ``/texture`` (when a texturing pipeline is loaded).
+run's info) and, when a texturing pipeline is loaded, ``/texture`` (``mesh``, ``image``, ``seed``,
+``randomize_seed``, ``texture_size`` and ``tex_slat__<control>``; the same five outputs).
 """
 
 from __future__ import annotations
@@ -14,11 +15,12 @@ from typing import Any, Optional
 
 from PIL import Image
 
-from trellis2.app.adapter import (MAX_SEED, SAMPLER_CONTROLS, TEXTURE_SIZES, DemoBackend,
+from trellis2.app.adapter import (MAX_SEED, MESH_SUFFIXES, SAMPLER_CONTROLS, TEXTURE_SIZES, DemoBackend,
                                   TexturingUnavailableError, random_seed)
 from trellis2.app.sessions import SessionDirs
 from trellis2.pipelines import GenerationError, ImageReadError
-from trellis2.pipelines.release import STAGES
+from trellis2.ovoxel import AssetLoadError, MeshInputError
+from trellis2.pipelines.release import STAGES, TEXTURING_STAGES
 
 try:
     import gradio as gr
@@ -36,7 +38,8 @@ _CONTROL_RANGES = {"steps": (1, 50, 1), "guidance_strength": (0.0, 10.0, 0.1),
                    "guidance_rescale": (0.0, 1.0, 0.01), "rescale_t": (0.0, 10.0, 0.1)}
 _CONTROL_LABELS = {"steps": "Steps", "guidance_strength": "Guidance strength",
                    "guidance_rescale": "Guidance rescale", "rescale_t": "Rescale t"}
-_USER_ERRORS = (GenerationError, ImageReadError, TexturingUnavailableError, ValueError)
+_USER_ERRORS = (GenerationError, ImageReadError, TexturingUnavailableError, AssetLoadError, MeshInputError,
+                ValueError)
 
 
 def control_name(stage: str, control: str) -> str:
@@ -53,6 +56,21 @@ def _session(sessions: SessionDirs, request: Optional[gr.Request]):
 def _slider(control: str, value: Any) -> "gr.Slider":
     lo, hi, step = _CONTROL_RANGES[control]
     return gr.Slider(min(lo, value), max(hi, value), value=value, step=step, label=_CONTROL_LABELS[control])
+
+
+def _sampler_controls(stages, defaults: dict) -> dict[str, Any]:
+    controls: dict[str, Any] = {}
+    for stage in stages:
+        gr.Markdown(f"**{_STAGE_LABELS.get(stage, stage)}**")
+        with gr.Row():
+            for c in SAMPLER_CONTROLS:
+                controls[control_name(stage, c)] = _slider(c, defaults[stage][c])
+    return controls
+
+
+def _params(stages, controls: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    return {s: {c: controls[control_name(s, c)] for c in SAMPLER_CONTROLS if control_name(s, c) in controls}
+            for s in stages}
 
 
 def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "trellis2: image to 3D") -> "gr.Blocks":
@@ -76,11 +94,9 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
         for old in folder.glob("trellis2_*"):
             old.unlink()  # the page already holds its own copy of an earlier result
         seed = random_seed() if randomize_seed else int(seed)
-        params = {s: {c: controls[control_name(s, c)] for c in SAMPLER_CONTROLS if control_name(s, c) in controls}
-                  for s in STAGES}
         try:
             out = backend.generate(image, folder, seed=seed, pipeline_type=str(pipeline_type),
-                                   sampler_params=params, decimation_target=int(decimation_target),
+                                   sampler_params=_params(STAGES, controls), decimation_target=int(decimation_target),
                                    texture_size=int(texture_size))
         except _USER_ERRORS as exc:
             raise gr.Error(f"{type(exc).__name__}: {exc}") from exc
@@ -88,17 +104,20 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
         return seed, path, gr.DownloadButton(value=path, interactive=True), out.image, out.info
 
     def texture(mesh: Optional[str], image: Optional[Image.Image], seed: float, randomize_seed: bool,
-                request: gr.Request, progress=gr.Progress(track_tqdm=True)):
+                texture_size: float, request: gr.Request, progress=gr.Progress(track_tqdm=True), **controls: Any):
         if mesh is None or image is None:
             raise gr.Error("upload a mesh and an image first")
         folder = _session(sessions, request)
+        for old in folder.glob("textured_*"):
+            old.unlink()
         seed = random_seed() if randomize_seed else int(seed)
         try:
-            out = backend.texture(mesh, image, folder, seed=seed)
+            out = backend.texture(mesh, image, folder, seed=seed, sampler_params=_params(TEXTURING_STAGES, controls),
+                                  texture_size=int(texture_size))
         except _USER_ERRORS as exc:
             raise gr.Error(f"{type(exc).__name__}: {exc}") from exc
         path = str(out.glb)
-        return seed, path, gr.DownloadButton(value=path, interactive=True)
+        return seed, path, gr.DownloadButton(value=path, interactive=True), out.image, out.info
 
     def end_session(request: gr.Request) -> None:
         sessions.end(request.session_hash or "")
@@ -119,13 +138,8 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
                             randomize = gr.Checkbox(value=False, label="Randomize seed")
                         ptype = gr.Radio(list(d.pipeline_types), value=d.pipeline_type,
                                          label="Resolution (pipeline type)")
-                        controls: dict[str, Any] = {}
                         with gr.Accordion("Sampler settings", open=False):
-                            for stage in STAGES:
-                                gr.Markdown(f"**{_STAGE_LABELS.get(stage, stage)}**")
-                                with gr.Row():
-                                    for c in SAMPLER_CONTROLS:
-                                        controls[control_name(stage, c)] = _slider(c, d.samplers[stage][c])
+                            controls = _sampler_controls(STAGES, d.samplers)
                         with gr.Accordion("Export settings", open=False):
                             decimation = gr.Number(value=d.decimation_target, label="Decimation target (faces)",
                                                    precision=0, minimum=1)
@@ -143,28 +157,40 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
                           inputs_kwargs=controls, outputs=[seed, viewer, download, cond, info],
                           api_name="generate", concurrency_id="pipeline", concurrency_limit=1)
             with gr.Tab("Texturing", id="texturing"):
-                if backend.has_texturing:
-                    gr.Markdown("Texture an untextured mesh from an image.")
+                td = backend.texturing_defaults
+                if td is not None:
+                    gr.Markdown("Texture a mesh after an image: the mesh keeps its geometry and UVs (xatlas ones "
+                                "when it has none) and gets baked PBR textures.")
                     with gr.Row():
                         with gr.Column(scale=1):
-                            t_mesh = gr.Model3D(label="Mesh (glb, obj, ply, stl)", interactive=True,
-                                                elem_id="texturing-mesh")
+                            t_mesh = gr.File(label=f"Mesh ({', '.join(MESH_SUFFIXES)})", file_types=list(MESH_SUFFIXES),
+                                             type="filepath", elem_id="texturing-mesh")
                             t_image = gr.Image(label="Image", type="pil", image_mode=None,
-                                               sources=["upload", "clipboard"], height=300)
+                                               sources=["upload", "clipboard"], height=300, elem_id="texturing-image")
+                            t_cond = gr.Image(label="Preprocessed (what the model sees)", type="pil",
+                                              interactive=False, height=200)
                             with gr.Row():
                                 t_seed = gr.Number(value=0, label="Seed", precision=0, minimum=0, maximum=MAX_SEED)
                                 t_randomize = gr.Checkbox(value=False, label="Randomize seed")
+                            with gr.Accordion("Sampler settings", open=False):
+                                t_controls = _sampler_controls(TEXTURING_STAGES, td.samplers)
+                            t_size = gr.Dropdown(list(TEXTURE_SIZES), value=td.texture_size, label="Texture size")
                             t_run = gr.Button("Texture", variant="primary", elem_id="texture")
                         with gr.Column(scale=1):
                             t_viewer = gr.Model3D(label="Textured model", height=480,
                                                   clear_color=(0.92, 0.92, 0.92, 1.0), elem_id="texturing-viewer")
-                            t_download = gr.DownloadButton("Download GLB", interactive=False)
-                    t_run.click(texture, inputs=[t_mesh, t_image, t_seed, t_randomize],
-                                outputs=[t_seed, t_viewer, t_download], api_name="texture",
+                            t_download = gr.DownloadButton("Download GLB", interactive=False,
+                                                           elem_id="texturing-download")
+                            with gr.Accordion("Run info", open=False):
+                                t_info = gr.JSON(label="Run info")
+                    t_image.upload(preprocess, inputs=[t_image], outputs=[t_cond], api_visibility="private")
+                    t_run.click(texture, inputs=[t_mesh, t_image, t_seed, t_randomize, t_size], inputs_kwargs=t_controls,
+                                outputs=[t_seed, t_viewer, t_download, t_cond, t_info], api_name="texture",
                                 concurrency_id="pipeline", concurrency_limit=1)
                 else:
-                    gr.Markdown("### Texturing is not available\nThis build of trellis2 has no texturing "
-                                "pipeline yet, so this tab cannot texture a mesh. Image to 3D (first tab) "
+                    gr.Markdown("### Texturing is not available\nThe pipeline folder has no texturing pipeline "
+                                "(`texturing_pipeline.json` or `.yaml`), or the demo was started with "
+                                "`--no-texturing`, so this tab cannot texture a mesh. Image to 3D (first tab) "
                                 "generates textured models.", elem_id="texturing-unavailable")
         demo.unload(end_session)
     return demo
