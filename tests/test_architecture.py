@@ -19,13 +19,13 @@ LAYERS = {
     "ovoxel": 1, "sparse": 1, "render": 1, "metrics": 1,
     "models": 2, "flow": 2,
     "data": 3, "systems": 3, "callbacks": 3,
-    "train": 4, "pipelines": 4, "generate": 4, "app": 4,
+    "config": 4, "train": 4, "pipelines": 4, "generate": 4, "app": 4,
 }
 # Edges inside a layer, all one way (documented there): metrics → render → ovoxel, metrics → ovoxel;
-# utils → registry; generate → pipelines; app → pipelines.
+# utils → registry; callbacks → data; train → config; generate → pipelines; app → pipelines.
 SAME_LAYER_EDGES = {("metrics", "render"), ("metrics", "ovoxel"), ("render", "ovoxel"), ("utils", "registry"),
-                    ("callbacks", "data"), ("generate", "pipelines"),
-                    ("app", "pipelines")}
+                    ("callbacks", "data"), ("train", "config"),
+                    ("generate", "pipelines"), ("app", "pipelines")}
 
 
 def _module_name(path: Path) -> str:
