@@ -80,14 +80,17 @@ def main(argv: Optional[list[str]] = None) -> int:
     with SessionDirs(args.sessions_dir) as sessions:
         demo = build_demo(backend, sessions)
         demo.queue(default_concurrency_limit=1)
-        _, url, _ = demo.launch(server_name=args.host, server_port=args.port, share=False, ssr_mode=False,
-                                mcp_server=False, pwa=False, show_error=True, quiet=True,
-                                allowed_paths=[str(sessions.root)], prevent_thread_lock=True)
-        what = "image to 3D and texturing" if texturing is not None else "image to 3D (no texturing pipeline)"
-        print(f"trellis2.app: serving {args.pipeline}, {what}, at {url} (ready {time.perf_counter() - _STARTED:.1f} s after start; "
-              f"session files in {sessions.root}, gradio cache cleaned every {CACHE_CLEANUP[0]} s)", flush=True)
         try:
+            _, url, _ = demo.launch(server_name=args.host, server_port=args.port, share=False, ssr_mode=False,
+                                    mcp_server=False, pwa=False, show_error=True, quiet=True,
+                                    allowed_paths=[str(sessions.root)], prevent_thread_lock=True)
+            what = "image to 3D and texturing" if texturing is not None else "image to 3D (no texturing pipeline)"
+            print(f"trellis2.app: serving {args.pipeline}, {what}, at {url} (ready {time.perf_counter() - _STARTED:.1f} s "
+                  f"after start; session files in {sessions.root}, gradio cache cleaned every {CACHE_CLEANUP[0]} s)",
+                  flush=True)
             demo.block_thread()
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM before the launch loop took over
+            pass
         finally:
             demo.close()
     return 0
