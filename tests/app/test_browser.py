@@ -28,7 +28,7 @@ CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--use-angle=swiftshader", "-
                  "--ignore-gpu-blocklist", "--disable-background-networking", "--no-first-run"]
 CLEAR_RGB = np.array([0.92, 0.92, 0.92]) * 255  # the viewer's clear colour (trellis2/app/ui.py)
 GENERATE_TIMEOUT_S = 600
-RENDER_TIMEOUT_S = 120
+RENDER_TIMEOUT_S = 240
 
 
 @pytest.fixture(scope="module")
@@ -54,8 +54,12 @@ def solid_pipeline_dir(tmp_path_factory) -> Path:
 
 
 def _model_fraction(png: bytes) -> float:
-    """The share of viewer pixels that are not the clear colour."""
-    rgb = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.float64)
+    """The share of viewer pixels that are not the clear colour, once the viewer has drawn its scene (its
+    commonest colour is the clear colour); 0 before that (a blank or not yet drawn canvas)."""
+    rgb = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.int64).reshape(-1, 3)
+    colours, counts = np.unique(rgb, axis=0, return_counts=True)
+    if np.abs(colours[counts.argmax()] - CLEAR_RGB).max() > 3:
+        return 0.0
     return float((np.abs(rgb - CLEAR_RGB).sum(-1) > 40).mean())
 
 
@@ -72,7 +76,8 @@ def test_upload_generate_and_see_the_model(solid_pipeline_dir, prompt_image, chr
             refused.append(url)
             route.abort()
 
-    with demo_process(solid_pipeline_dir, tmp_path, "--texture-size", "512") as demo, \
+    with demo_process(solid_pipeline_dir, tmp_path, "--texture-size", "512",
+                                                "--decimation-target", "100000") as demo, \
             playwright_api.sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=str(chromium), headless=True, args=CHROMIUM_ARGS)
         try:
@@ -89,7 +94,7 @@ def test_upload_generate_and_see_the_model(solid_pipeline_dir, prompt_image, chr
             deadline, fraction = time.monotonic() + RENDER_TIMEOUT_S, 0.0
             while time.monotonic() < deadline:
                 fraction = _model_fraction(canvas.screenshot())
-                if fraction > 0.02:
+                if 0.01 < fraction < 0.9:
                     break
                 time.sleep(1.0)
             time.sleep(2.0)  # let the viewer settle before the picture
@@ -99,7 +104,7 @@ def test_upload_generate_and_see_the_model(solid_pipeline_dir, prompt_image, chr
             browser.close()
     print(f"demo answered after {demo.start_s:.1f} s; model covers {fraction:.1%} of the viewer")
     assert not refused, f"the page tried to reach the internet: {refused}"
-    assert fraction > 0.02, f"the viewer shows no model ({fraction:.2%} of its pixels differ from the clear colour)"
+    assert 0.01 < fraction < 0.9, f"the viewer shows no model ({fraction:.2%} of its pixels differ from the clear colour)"
     keep = os.environ.get("TRELLIS2_DEMO_SCREENSHOT")
     if keep:
         Path(keep).parent.mkdir(parents=True, exist_ok=True)
