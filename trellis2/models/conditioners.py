@@ -104,8 +104,12 @@ class ImageConditioner(nn.Module):
             tests only — its tokens carry no image semantics. ``model`` must then be unset.
     """
 
-    model_class: type = nn.Module  # the transformers class of the backbone
-    config_class: type = object  # its configuration class
+    @staticmethod
+    def backbone_classes() -> tuple[type, type]:
+        """``(transformers model class, its config class)``; looked up on use, since touching a
+        ``transformers`` model class imports its modelling code (seconds), which a process that only
+        composes a pipeline (the demo's start-up) does not need."""
+        raise NotImplementedError  # pragma: no cover - per backbone
     default_model: str = ""
     kind: str = "conditioner"
     final_norm: str = "norm"  # the backbone's output norm, replaced by a parameter-free layer norm
@@ -122,13 +126,14 @@ class ImageConditioner(nn.Module):
                         "semantics", self.kind)
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(0)
-                backbone = self.model_class(self.config_class(**dict(random_init))).to(_dtype(dtype))
+                model_class, config_class = self.backbone_classes()
+                backbone = model_class(config_class(**dict(random_init))).to(_dtype(dtype))
         else:
             self.source = str(model or self.default_model)
             backbone = self._load(self.source, cache_dir, _dtype(dtype))
         if not isinstance(getattr(backbone, self.final_norm, None), nn.LayerNorm):
             raise TypeError(f"{self.kind}: {self.source!r} loaded as {type(backbone).__name__} without a final "
-                            f"LayerNorm {self.final_norm!r}; is it a {self.model_class.__name__} checkpoint?")
+                            f"LayerNorm {self.final_norm!r}; is it a {self.backbone_classes()[0].__name__} checkpoint?")
         setattr(backbone, self.final_norm, nn.Identity())  # the official: final norm skipped
         backbone.requires_grad_(False)
         self.backbone = backbone.eval()
@@ -154,7 +159,7 @@ class ImageConditioner(nn.Module):
             raise ConditionerWeightsNotFoundError(
                 _missing_message(self.kind, name, self.default_model, cache, f"no directory {path}"))
         try:
-            return self.model_class.from_pretrained(target, local_files_only=True, dtype=dtype, **kwargs)
+            return self.backbone_classes()[0].from_pretrained(target, local_files_only=True, dtype=dtype, **kwargs)
         except (OSError, ValueError) as exc:  # transformers reports a missing/gated snapshot as OSError
             raise ConditionerWeightsNotFoundError(
                 _missing_message(self.kind, name, self.default_model, cache, f"{type(exc).__name__}: {exc}")
@@ -173,7 +178,7 @@ class ImageConditioner(nn.Module):
 
     def prepare_images(self, images: ImageInput) -> torch.Tensor:
         """PIL images / uint8 (H, W, 3|4) arrays → float (B, 3, S, S) RGB in [0, 1], LANCZOS-resized to
-        ``image_size`` (the official). Alpha is dropped: premultiply first (:func:`trellis2.data.views.crop_view`)."""
+        ``image_size`` (the official). Alpha is dropped: premultiply first (:func:`trellis2.utils.images.crop_view`)."""
         if isinstance(images, (Image.Image, np.ndarray)):
             images = [images]
         out = []
@@ -206,8 +211,10 @@ class ImageConditioner(nn.Module):
 class DinoV3Conditioner(ImageConditioner):
     """DINOv3 ViT-L/16 (TRELLIS.2): 1029 tokens × 1024 at 512 px."""
 
-    model_class = transformers.DINOv3ViTModel
-    config_class = transformers.DINOv3ViTConfig
+    @staticmethod
+    def backbone_classes() -> tuple[type, type]:
+        return transformers.DINOv3ViTModel, transformers.DINOv3ViTConfig
+
     default_model = "facebook/dinov3-vitl16-pretrain-lvd1689m"
     kind = "DINOv3"
     final_norm = "norm"
@@ -221,8 +228,10 @@ class DinoV3Conditioner(ImageConditioner):
 class DinoV2Conditioner(ImageConditioner):
     """DINOv2 ViT-L/14 with registers (TRELLIS v1): 1374 tokens × 1024 at 518 px."""
 
-    model_class = transformers.Dinov2WithRegistersModel
-    config_class = transformers.Dinov2WithRegistersConfig
+    @staticmethod
+    def backbone_classes() -> tuple[type, type]:
+        return transformers.Dinov2WithRegistersModel, transformers.Dinov2WithRegistersConfig
+
     default_model = "facebook/dinov2-with-registers-large"
     kind = "DINOv2"
     final_norm = "layernorm"
