@@ -4,6 +4,10 @@ Each mesh of ``../shared/assets/meshes`` is converted with :func:`trellis2.ovoxe
 (its voxels are the occupancy), the ``tiny`` presets are trained through the ``ss_vae`` system's own
 losses on random meshes, and every mesh's decoded occupancy (posterior mean, ``logit > 0``) must reach
 IoU ≥ 0.95 with its input. Prints the per-mesh IoU (``pytest -s``).
+
+CPU cost: at batch 1 most of the coarse 3D convolutions (16³ and 32³ levels) run PyTorch's slow
+non-oneDNN kernel (its heuristic picks oneDNN only for batches > 1 or large inputs); a step of 2 grids
+measured ~1.8 s per grid against ~5.1 s for a step of 1 grid (one profiled step each, same loaded machine).
 """
 
 from __future__ import annotations
@@ -45,8 +49,14 @@ def occupancies(shared_meshes):
 
 
 @pytest.mark.slow
-@pytest.mark.skip(reason="open: the tiny SS VAE recipe reaches IoU 0.28 (min) / 0.38 (mean) after 100 steps, "
-                         "not 0.95; a faster CPU recipe is still to be found")
+@pytest.mark.timeout(1800)  # the 64³ conversion of the 15 meshes alone takes ~3 min on one core
+@pytest.mark.skip(reason="open: IoU 0.95 is not reached. This recipe (dice, batch 1, AdamW 1e-3) reached IoU "
+                         "0.28 (min) / 0.38 (mean) after 100 steps. Measured on 1 core, no better: dice, batch 2, "
+                         "AdamW 1e-3, 100 steps: 0.010 / 0.054 (flat since step 50); dice, batch 4, AdamW 3e-3 with "
+                         "a 5-step warm-up and cosine decay, 70 steps: 0.010 / 0.053; BCE + per-grid dice, "
+                         "decoder bias -3, encoder log-variance bias -6, KL 1e-6, batch 4, 35 steps: 0.000 / 0.000 "
+                         "(nothing predicted, with or without the per-level ResBlocks); a faster CPU recipe is "
+                         "still to be found")
 def test_tiny_ss_vae_overfits_every_shared_mesh(occupancies):
     names, x = occupancies
     torch.manual_seed(0)
