@@ -82,6 +82,7 @@ from trellis2.render.losses import _candidate_paths as lpips_weight_paths  # noq
 from trellis2.sparse.backends import DEFAULT_BACKEND as DEFAULT_SPARSE_BACKEND  # noqa: E402
 from trellis2.sparse.backends import ENV_VAR as SPARSE_BACKEND_ENV_VAR  # noqa: E402
 from trellis2.utils.cpu import cpu_model, matmul_gflops  # noqa: E402
+from trellis2.utils.fsdp import full_optimizer_state  # noqa: E402
 from trellis2.utils.launch_env import MultiProcessRunIdError, env_is_rank_zero  # noqa: E402
 from trellis2.callbacks.preemption import TrainingPreempted  # noqa: E402
 
@@ -365,6 +366,7 @@ _FSDP_POLICY_KEYS = ("auto_wrap_policy", "activation_checkpointing_policy")
 
 
 def _fsdp_strategy_class():
+    from lightning.pytorch.core.optimizer import LightningOptimizer
     from lightning.pytorch.strategies import FSDPStrategy
 
     class CPUFSDPStrategy(FSDPStrategy):
@@ -387,6 +389,16 @@ def _fsdp_strategy_class():
                 )
                 self.kwargs.pop("auto_wrap_policy", None)  # applied
             return super()._setup_model(model)
+
+        def optimizer_state(self, optimizer) -> dict:
+            """A full checkpoint's optimizer state gathered so that it survives on a CPU
+            (``trellis2.utils.fsdp.full_optimizer_state``; Lightning's own gather returns, on a CPU,
+            ``exp_avg`` overwritten by ``exp_avg_sq``, and a resumed run's steps then differ)."""
+            if self._state_dict_type != "full":
+                return super().optimizer_state(optimizer)
+            if isinstance(optimizer, LightningOptimizer):
+                optimizer = optimizer._optimizer
+            return full_optimizer_state(self.model, optimizer, self.global_rank)
 
     return CPUFSDPStrategy
 

@@ -10,9 +10,23 @@ from __future__ import annotations
 from typing import Iterator, Optional
 
 import torch
-from torch.distributed.fsdp import FullyShardedDataParallel
+from torch.distributed.fsdp import (
+    FullOptimStateDictConfig,
+    FullStateDictConfig,
+    FullyShardedDataParallel,
+    OptimStateKeyType,
+    StateDictType,
+)
 
-__all__ = ["WRAPPER_SEGMENTS", "clean_name", "fsdp_root", "full_parameters", "named_clean_parameters", "clip_grad_norm"]
+__all__ = [
+    "WRAPPER_SEGMENTS",
+    "clean_name",
+    "fsdp_root",
+    "full_parameters",
+    "named_clean_parameters",
+    "clip_grad_norm",
+    "full_optimizer_state",
+]
 
 WRAPPER_SEGMENTS = ("_fsdp_wrapped_module", "_checkpoint_wrapped_module")
 
@@ -44,3 +58,26 @@ def named_clean_parameters(module: torch.nn.Module) -> Iterator[tuple[str, torch
 def clip_grad_norm(root: FullyShardedDataParallel, max_norm: float) -> float:
     """Clip the sharded gradients at ``max_norm`` by their joint norm over all ranks; returns that norm."""
     return float(root.clip_grad_norm_(max_norm))
+
+
+def full_optimizer_state(root: FullyShardedDataParallel, optimizer: torch.optim.Optimizer, rank: int) -> dict:
+    """The full (unsharded) state of ``optimizer`` over ``root``'s parameters on rank 0, keyed by parameter
+    id in ``root.parameters()`` order like a plain optimizer's ``state_dict()`` (what Lightning's FSDP
+    strategy writes into a full checkpoint and reads back); ``{}`` on the other ranks. Collective.
+
+    For a CPU compute device. FSDP all-gathers every state (``exp_avg``, ``exp_avg_sq``, ...) of a flat
+    parameter into one reused buffer and, with ``offload_to_cpu``, "offloads" each original parameter's
+    view of it with ``.cpu()``: from a GPU that is a copy, on the CPU the view itself, so the next state
+    gathered overwrites the previous one (Adam's ``exp_avg`` came out equal to its ``exp_avg_sq``).
+    Gathering without ``offload_to_cpu`` clones each view (the result is on the CPU either way).
+    """
+    with FullyShardedDataParallel.state_dict_type(
+        root,
+        StateDictType.FULL_STATE_DICT,
+        state_dict_config=FullStateDictConfig(offload_to_cpu=False, rank0_only=True),
+        optim_state_dict_config=FullOptimStateDictConfig(offload_to_cpu=False, rank0_only=True),
+    ):
+        state = FullyShardedDataParallel.optim_state_dict(root, optimizer)
+        if rank == 0:
+            state = FullyShardedDataParallel.rekey_optim_state_dict(state, OptimStateKeyType.PARAM_ID, root)
+    return state
