@@ -79,6 +79,29 @@ def test_train_counts_follow_plan_and_epochs_shuffle(tmp_path):
     assert len(covered) > 0.6 * len(rows)
 
 
+def test_a_state_saved_after_the_last_batch_resumes_with_the_next_epoch(tmp_path):
+    """Lightning resumes a checkpoint saved on an epoch's last batch with the next epoch; the loader's first
+    pass (asked for while the trainer's epoch is still the saved one) must be that epoch, whole."""
+    rows = write_toy_dataset(tmp_path, num_samples=24, samples_per_shard=6)
+    shards = list_shards(tmp_path, "train")
+
+    def loader(epoch_fn=None):
+        return EpochLoader(toy_stream(tmp_path, rows, shards, mode="train", shuffle_buffer=8, max_batch_size=4),
+                           batch_size=None, num_workers=0, epoch_fn=epoch_fn)
+
+    reference = loader()
+    e0, e1 = [b["keys"] for b in reference], [b["keys"] for b in reference]
+    assert e0 != e1 and len(e0) >= 3
+    resumed = loader(epoch_fn=lambda: 0)
+    resumed.load_state_dict({"epoch": 0, "batches": len(e0)})
+    assert [b["keys"] for b in resumed] == e1
+    assert resumed.state_dict() == {"epoch": 1, "batches": len(e1)}
+    mid = loader(epoch_fn=lambda: 0)  # mid-epoch: the rest of the same epoch
+    mid.load_state_dict({"epoch": 0, "batches": 2})
+    assert [b["keys"] for b in mid] == e0[2:]
+    assert mid.state_dict() == {"epoch": 0, "batches": len(e0)}
+
+
 def test_stream_rejects_mismatched_worker_count(tmp_path):
     rows = write_toy_dataset(tmp_path, num_samples=4, samples_per_shard=2)
     stream = toy_stream(tmp_path, rows, list_shards(tmp_path, "train"), mode="train", num_workers=0)

@@ -429,7 +429,8 @@ class EpochLoader(DataLoader):
     Stateful: ``state_dict()`` is ``{"epoch", "batches"}``, the batches of the current pass consumed so
     far (counted in the main process, as they leave the iterator; Lightning does not prefetch from a
     sized loader). Lightning saves it in every checkpoint and hands it back on resume; the next pass of
-    that epoch then continues with the following batch (:meth:`ShardStream.set_start`)."""
+    that epoch then continues with the following batch (:meth:`ShardStream.set_start`); a state saved after
+    the epoch's last batch makes that pass the next epoch's, from its first batch."""
 
     def __init__(self, dataset: ShardStream, *args, epoch_fn: Callable[[], int | None] | None = None,
                  finalize: Callable[[Any], Any] | None = None, **kwargs):
@@ -447,13 +448,18 @@ class EpochLoader(DataLoader):
     def __iter__(self):
         epoch = self._epoch_fn() if self._epoch_fn is not None else None
         epoch = self._passes if epoch is None else int(epoch)
+        resume, self._resume = self._resume, None
+        resumed = resume is not None and int(resume["epoch"]) == epoch and isinstance(self.dataset, ShardStream)
+        start = min(int(resume["batches"]), len(self.dataset)) if resumed else 0
+        if resumed and start == len(self.dataset):
+            # saved after the epoch's last batch: Lightning goes on with the next epoch, and so does this pass
+            # (asked for before Lightning moves its epoch on; an empty pass would cost an epoch number)
+            epoch, start = epoch + 1, 0
         self.dataset.set_epoch(epoch)
         self._passes += 1
-        self._epoch, self._consumed = epoch, 0
-        resume, self._resume = self._resume, None
-        if resume is not None and int(resume["epoch"]) == epoch and isinstance(self.dataset, ShardStream):
-            self._consumed = min(int(resume["batches"]), len(self.dataset))
-            self.dataset.set_start(self._consumed)
+        self._epoch, self._consumed = epoch, start
+        if resumed:
+            self.dataset.set_start(start)
         it = super().__iter__()  # workers (if any) get their copy of the dataset, start included, now
         return _FinalizingIterator(it, self._finalize, self._count)
 
