@@ -1,11 +1,11 @@
 """FSDP (``trainer=fsdp``) on two CPU processes over gloo with the tiny ``ss_flow`` experiment (fp32):
 
-- the per-step training loss equals DDP's (same seed, same data order) to 1e-5 over 5 steps;
-- an FSDP checkpoint (full file) resumes under FSDP (with ``state_dict_type=sharded``, so the resumed
-  run writes sharded directories) at its step with its weights: the first resumed step's loss equals
-  the uninterrupted run's, and training continues to the same step count. The later steps of the
-  resumed run are NOT yet identical to the uninterrupted run (about 2e-3 apart in loss at the next
-  step): see docs/training.md, FSDP;
+- the per-step training loss equals DDP's (same seed, same data order) to 1e-5 over 6 steps;
+- an FSDP checkpoint (full file, saved on an epoch's last batch: the tiny run has one batch per epoch)
+  resumes under FSDP (with ``state_dict_type=sharded``, so the resumed run writes sharded directories)
+  exactly: every resumed step's loss, and the final weights, EMA and AdamW moments, equal the
+  uninterrupted run's to 1e-6 (the full file's optimizer state is gathered so that ``exp_avg``
+  survives on a CPU, and the data loader goes on with the next epoch);
 - full and sharded FSDP checkpoints load into a single-process model and export to safetensors with
   the model's own key names (no FSDP wrapper segments).
 """
@@ -62,7 +62,7 @@ def _train(tmp: Path, name: str, trainer: str, *extra: str, **strategy: str) -> 
     log_dir = tmp / name
     args = [
         "+experiment=ss_flow", "debug=fast", f"trainer={trainer}", _strategy_override(trainer, **strategy),
-        "trainer/precision=fp32", "trainer.accelerator=cpu", "trainer.devices=2", "trainer.max_steps=5",
+        "trainer/precision=fp32", "trainer.accelerator=cpu", "trainer.devices=2", "trainer.max_steps=6",
         "trainer.limit_val_batches=0", "callbacks.model_checkpoint.every_n_train_steps=2",
         f"paths.log_dir={log_dir}", f"paths.data_dir={tmp / 'data'}", "hydra.run.dir=" + str(log_dir / "run"), *extra,
     ]
@@ -77,6 +77,9 @@ def _train(tmp: Path, name: str, trainer: str, *extra: str, **strategy: str) -> 
         pytest.fail(f"{name}: did not finish in {RUN_TIMEOUT_S} s:\n{proc.communicate()[0][-4000:]}")
     assert proc.returncode == 0, f"{name}:\n{out[-6000:]}"
     return log_dir / "run"
+
+
+FINAL = "step00000006.ckpt"  # every_n_train_steps=2: the checkpoint after the last of the 6 steps
 
 
 def _losses(run_dir: Path) -> dict[int, float]:
@@ -97,14 +100,14 @@ def runs(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_fsdp_loss_equals_ddp_loss_over_five_steps(runs):
+def test_fsdp_loss_equals_ddp_loss_over_six_steps(runs):
     ddp, fsdp = _losses(runs["ddp"]), _losses(runs["fsdp"])
-    assert len(ddp) == 5 and sorted(ddp) == sorted(fsdp)
+    assert len(ddp) == 6 and sorted(ddp) == sorted(fsdp)
     for step in ddp:
         assert abs(ddp[step] - fsdp[step]) <= 1e-5, (step, ddp[step], fsdp[step])
-    # the weights after 5 steps agree too (DDP's file vs FSDP's consolidated full state dict)
-    a = read_checkpoint(runs["ddp"] / "checkpoints" / "step00000004.ckpt")
-    b = read_checkpoint(runs["fsdp"] / "checkpoints" / "step00000004.ckpt")
+    # the weights after 6 steps agree too (DDP's file vs FSDP's consolidated full state dict)
+    a = read_checkpoint(runs["ddp"] / "checkpoints" / FINAL)
+    b = read_checkpoint(runs["fsdp"] / "checkpoints" / FINAL)
     assert sorted(a["state_dict"]) == sorted(b["state_dict"])
     for key, value in a["state_dict"].items():
         torch.testing.assert_close(b["state_dict"][key], value, rtol=0, atol=1e-5, msg=key)
@@ -112,22 +115,44 @@ def test_fsdp_loss_equals_ddp_loss_over_five_steps(runs):
         torch.testing.assert_close(b[EMA_STATE_KEY][key], value, rtol=0, atol=1e-5, msg=key)
 
 
+def _moments_by_name(checkpoint: dict) -> dict[str, dict[str, torch.Tensor]]:
+    """AdamW's state per parameter name: a full file keys it by parameter id (the model's parameter order,
+    that of its state_dict without the buffers), a consolidated sharded directory by name."""
+    state = checkpoint["optimizer_states"][0]["state"]
+    if all(isinstance(k, str) for k in state):
+        return state
+    names = [k for k in checkpoint["state_dict"] if k in checkpoint[EMA_STATE_KEY]]  # the trainable parameters
+    assert sorted(state) == list(range(len(names)))
+    return {names[i]: s for i, s in state.items()}
+
+
 @pytest.mark.slow
-def test_fsdp_checkpoint_resumes_under_fsdp(runs):
-    sharded_path = runs["resumed"] / "checkpoints" / "step00000004.ckpt"
-    assert sharded_path.is_dir()  # torch.distributed.checkpoint files, one shard per rank
-    got = read_checkpoint(sharded_path)
-    want = read_checkpoint(runs["fsdp"] / "checkpoints" / "step00000004.ckpt")
-    assert got["global_step"] == want["global_step"] == 4
-    assert len(got["optimizer_states"]) == 1 and got["optimizer_states"][0]["state"]
-    assert sorted(got["state_dict"]) == sorted(want["state_dict"])
-    assert sorted(got[EMA_STATE_KEY]) == sorted(want[EMA_STATE_KEY])
-    # the resumed run trained steps 2..4 only; its first step ran on the restored weights
+def test_fsdp_checkpoint_resumes_under_fsdp_exactly(runs):
+    final = runs["resumed"] / "checkpoints" / FINAL
+    assert final.is_dir()  # torch.distributed.checkpoint files, one shard per rank
+    got = read_checkpoint(final)
+    want = read_checkpoint(runs["fsdp"] / "checkpoints" / FINAL)
+    assert got["global_step"] == want["global_step"] == 6
+    assert got["epoch"] == want["epoch"]
+    # the resumed run trained steps 2..5, each with the uninterrupted run's loss
     got_losses, want_losses = _losses(runs["resumed"]), _losses(runs["fsdp"])
-    assert sorted(got_losses) == [2, 3, 4]
-    assert got_losses[2] == pytest.approx(want_losses[2], abs=1e-6)
-    # (the EMA is not compared numerically: with its warm-up it follows the weights, which drift after a
-    # resume under FSDP, the open issue in docs/training.md)
+    assert sorted(got_losses) == [2, 3, 4, 5]
+    for step, loss in got_losses.items():
+        assert abs(loss - want_losses[step]) <= 1e-6, (step, loss, want_losses[step])
+    # and ends with the same weights, EMA and AdamW moments (the full file's, gathered on a CPU, and the
+    # sharded directory's)
+    for part in ("state_dict", EMA_STATE_KEY):
+        assert sorted(got[part]) == sorted(want[part])
+        for key, value in want[part].items():
+            torch.testing.assert_close(got[part][key], value, rtol=0, atol=1e-6, msg=f"{part} {key}")
+    got_moments, want_moments = _moments_by_name(got), _moments_by_name(want)
+    assert sorted(got_moments) == sorted(want_moments) and want_moments
+    for name, state in want_moments.items():
+        assert not torch.equal(state["exp_avg"], state["exp_avg_sq"]), name
+        for key in ("step", "exp_avg", "exp_avg_sq"):
+            torch.testing.assert_close(got_moments[name][key].reshape(state[key].shape), state[key], rtol=0, atol=1e-6,
+                                       msg=f"{name} {key}")
+    # training moved the weights on from the checkpoint it resumed from
     start = read_checkpoint(runs["fsdp"] / "checkpoints" / "step00000002.ckpt")
     assert any(not torch.equal(start["state_dict"][k], v) for k, v in got["state_dict"].items())
 
@@ -135,7 +160,7 @@ def test_fsdp_checkpoint_resumes_under_fsdp(runs):
 @pytest.mark.slow
 @pytest.mark.parametrize("which", ["fsdp", "resumed"])  # a full file, a sharded directory
 def test_fsdp_checkpoint_exports_and_loads_into_a_single_process_model(runs, which, tmp_path):
-    ckpt = runs[which] / "checkpoints" / "step00000004.ckpt"
+    ckpt = runs[which] / "checkpoints" / FINAL
     checkpoint = read_checkpoint(ckpt)
     assert not [k for k in checkpoint["state_dict"] if clean_name(k) != k]
     written = export_checkpoint(ckpt, tmp_path)
