@@ -2,15 +2,17 @@
 
 Four procedural assets are prepared at 64³ with 2 rendered views each; tiny shape and material SC-VAEs are
 fitted to them (8 channels on the 4³ latent grid), and their latents are the flows' data. The condition is a
-tiny random DINOv3's tokens of the official crop of each view.
+tiny random DINOv3's tokens of the official crop of each view. The flows train on all 8 (latent, view) pairs
+with a cosine-decayed learning rate.
 
 * shape: generating on an asset's latent voxels from its training view 0 and decoding with the shape
   SC-VAE (predicted structure and flags) gives a mesh whose mesh distance (MD) to that asset is at most
   3× the SC-VAE's own reconstruction MD and smaller than its MD to each of the other assets;
 * material: given the asset's true (normalised) shape latents as ``concat_cond``, the generated material
   latent decoded along the asset's true structure reaches, on the asset's voxels, the base-colour PSNR of the
-  SC-VAE's own reconstruction (within 2 dB). (The tiny material SC-VAE fitted here for 150 steps
-  reconstructs only 10–19 dB, so the 25 dB target is not reached yet.)
+  SC-VAE's own reconstruction (within 2 dB). The 25 dB target is not reached: the tiny material SC-VAE
+  fitted here (150 steps at a constant lr 1e-2) reconstructs 10–19 dB, below a constant colour per asset
+  (15.3 / 18.8 / 20.5 / 57.4 dB on these assets); see docs/training.md for the measured recipes.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ NUM_ASSETS, NUM_VIEWS, RES, VIEW_PX = 4, 2, 64, 64
 SHAPE_VAE_STEPS, MATERIAL_VAE_STEPS, FLOW_STEPS, MD_POINTS = 60, 150, 2500, 10000
 DINO = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2,
         "num_register_tokens": 4, "patch_size": 16, "image_size": VIEW_PX}
+ENCODER = {"name": "scvae_encoder", **preset_kwargs("scvae_encoder", "tiny")}
 
 
 def _fit(system, batch, steps: int, lr: float) -> float:
@@ -59,9 +62,8 @@ def _fit(system, batch, steps: int, lr: float) -> float:
 
 
 @pytest.fixture(scope="module")
-def world(tmp_path_factory):
-    """Shards, fitted tiny SC-VAEs, their latents of the 4 assets and the view tokens."""
-    start = time.perf_counter()
+def data(tmp_path_factory):
+    """Shards of the 4 assets, their O-Voxel batch, meshes and view images, and the tiny random DINOv3."""
     tmp = tmp_path_factory.mktemp("slat_overfit")
     generate(tmp / "assets", NUM_ASSETS, 0, None)
     prepare(PrepareConfig(inputs=[str(tmp / "assets")], output=str(tmp / "shards"), resolutions=[RES],
@@ -72,32 +74,48 @@ def world(tmp_path_factory):
     decode = OVoxelDecoder(RES, with_material=True, with_mesh=False)
     batch = materialize(collate_ovoxel([decode(r) for r in raws]))
     meshes = [ovoxel_to_mesh(from_bytes(r[fmt.ovoxel_field(RES)])) for r in raws]  # each asset at 64³
-
-    torch.manual_seed(0)
-    enc = {"name": "scvae_encoder", **preset_kwargs("scvae_encoder", "tiny")}
-    shape_vae = ShapeVAE({"encoder": enc, "decoder": {"name": "scvae_shape_decoder", "resolution": RES,
-                                                      **preset_kwargs("scvae_shape_decoder", "tiny")}})
-    shape_loss = _fit(shape_vae, batch, SHAPE_VAE_STEPS, 5e-3)
-    material_vae = MaterialVAE({"encoder": enc, "decoder": {"name": "scvae_material_decoder", "out_channels": 6,
-                                                            **preset_kwargs("scvae_material_decoder", "tiny")}})
-    material_loss = _fit(material_vae, batch, MATERIAL_VAE_STEPS, 1e-2)
-    shape_vae.eval(), material_vae.eval()
-    with torch.no_grad():
-        x = batch["shape"]
-        shape_z = shape_vae.encoder(x.replace(encode_shape_features(x.feats[:, :3], x.feats[:, 3:6] > 0.5)),
-                                    sample_posterior=False).latent
-        m_enc = material_vae.encoder(batch["material"], sample_posterior=False)
-        material_z = m_enc.latent
-    assert torch.equal(shape_z.coords, material_z.coords)
-    save_file(shape_vae.decoder.state_dict(), str(tmp / "shape_dec.safetensors"))
-    save_file(material_vae.decoder.state_dict(), str(tmp / "material_dec.safetensors"))
     transformers.DINOv3ViTModel(transformers.DINOv3ViTConfig(**DINO)).save_pretrained(tmp / "dino")
     views = ViewSampler(VIEW_PX, random_view=False)
     images = torch.stack([views(r, v)[1] for r in raws for v in range(NUM_VIEWS)])
-    print(f"\nfixture: SC-VAE losses shape {shape_loss:.4f} material {material_loss:.4f}; "
-          f"{shape_z.feats.shape[0]} latent tokens; {time.perf_counter() - start:.1f} s")
-    return {"tmp": tmp, "batch": batch, "meshes": meshes, "shape_z": shape_z, "material_z": material_z,
-            "material_guide": SubdivisionGuide.from_encoder(m_enc), "images": images}
+    return {"tmp": tmp, "batch": batch, "meshes": meshes, "images": images}
+
+
+@pytest.fixture(scope="module")
+def shape_world(data):
+    """The fitted tiny shape SC-VAE (decoder weights on disk) and its latents of the 4 assets."""
+    start = time.perf_counter()
+    tmp, batch = data["tmp"], data["batch"]
+    torch.manual_seed(0)
+    shape_vae = ShapeVAE({"encoder": ENCODER, "decoder": {"name": "scvae_shape_decoder", "resolution": RES,
+                                                          **preset_kwargs("scvae_shape_decoder", "tiny")}})
+    loss = _fit(shape_vae, batch, SHAPE_VAE_STEPS, 5e-3)
+    shape_vae.eval()
+    with torch.no_grad():
+        x = batch["shape"]
+        z = shape_vae.encoder(x.replace(encode_shape_features(x.feats[:, :3], x.feats[:, 3:6] > 0.5)),
+                              sample_posterior=False).latent
+    save_file(shape_vae.decoder.state_dict(), str(tmp / "shape_dec.safetensors"))
+    print(f"\nshape SC-VAE: {SHAPE_VAE_STEPS} steps, loss {loss:.4f}; {z.feats.shape[0]} latent tokens; "
+          f"{time.perf_counter() - start:.1f} s")
+    return {"shape_z": z}
+
+
+@pytest.fixture(scope="module")
+def material_world(data, shape_world):
+    """The fitted tiny material SC-VAE (decoder weights on disk), its latents and subdivision guide."""
+    start = time.perf_counter()
+    tmp, batch = data["tmp"], data["batch"]
+    torch.manual_seed(1)
+    material_vae = MaterialVAE({"encoder": ENCODER, "decoder": {"name": "scvae_material_decoder", "out_channels": 6,
+                                                                **preset_kwargs("scvae_material_decoder", "tiny")}})
+    loss = _fit(material_vae, batch, MATERIAL_VAE_STEPS, 1e-2)
+    material_vae.eval()
+    with torch.no_grad():
+        enc = material_vae.encoder(batch["material"], sample_posterior=False)
+    assert torch.equal(shape_world["shape_z"].coords, enc.latent.coords)
+    save_file(material_vae.decoder.state_dict(), str(tmp / "material_dec.safetensors"))
+    print(f"\nmaterial SC-VAE: {MATERIAL_VAE_STEPS} steps, loss {loss:.4f}; {time.perf_counter() - start:.1f} s")
+    return {"material_z": enc.latent, "material_guide": SubdivisionGuide.from_encoder(enc)}
 
 
 def _stats(z: sp.SparseTensor) -> dict:
@@ -115,7 +133,10 @@ def _common(tmp) -> dict:
 
 
 def _train_flow(system, inputs: FlowInputs) -> float:
+    """``FLOW_STEPS`` AdamW steps on all 8 (latent, view) pairs; lr 2e-3 with a cosine decay to 0 (the end
+    weights, not a noisy iterate of a constant lr, are what is sampled)."""
     opt = torch.optim.AdamW(system.model.parameters(), lr=2e-3, betas=(0.9, 0.95), weight_decay=0.0)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=FLOW_STEPS)
     gen = torch.Generator().manual_seed(0)
     system.train()
     for _ in range(FLOW_STEPS):
@@ -124,28 +145,29 @@ def _train_flow(system, inputs: FlowInputs) -> float:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(system.model.parameters(), 1.0)
         opt.step()
+        sched.step()
     system.eval()
     return float(loss.detach())
 
 
 @pytest.mark.skip(reason="open: on the merged tree the generated MD to asset 0 is 62.9 ×1e-6 against 3 × its SC-VAE "
                          "reconstruction MD (33.6); the condition is used (other assets ≥ 23,500), the 3× bound is not met")
-def test_tiny_shape_flow_overfits_four_assets_and_uses_the_condition(world):
+def test_tiny_shape_flow_overfits_four_assets_and_uses_the_condition(data, shape_world):
     start = time.perf_counter()
-    tmp, z = world["tmp"], world["shape_z"]
+    tmp, z = data["tmp"], shape_world["shape_z"]
     system = ShapeFlowSystem(
         {"name": "shape_flow", **dict(preset_kwargs("shape_flow", "tiny"), in_channels=8, out_channels=8,
                                       cond_channels=32)},
         scvae={"name": "scvae_shape_decoder", "resolution": RES, **preset_kwargs("scvae_shape_decoder", "tiny")},
         scvae_weights=str(tmp / "shape_dec.safetensors"), latent_stats=_stats(z), **_common(tmp))
     with torch.no_grad():
-        inputs = system.flow_inputs({"latent": _per_view(z), "image": world["images"]})
+        inputs = system.flow_inputs({"latent": _per_view(z), "image": data["images"]})
     loss = _train_flow(system, inputs)
 
     view0 = inputs.cond.view(NUM_ASSETS, NUM_VIEWS, *inputs.cond.shape[1:])[:, 0]
     generated = system.sample_latents(z, view0, generator=torch.Generator().manual_seed(1))
     gen_meshes, rec_meshes = system.decode_meshes(generated), system.decode_meshes(z)
-    gt = [(v.numpy(), f.numpy()) for v, f in world["meshes"]]
+    gt = [(v.numpy(), f.numpy()) for v, f in data["meshes"]]
 
     def md(mesh, j):
         return mesh_distance(mesh[0].numpy(), mesh[1].numpy(), *gt[j], n_points=MD_POINTS, seed=j).reported
@@ -162,16 +184,16 @@ def test_tiny_shape_flow_overfits_four_assets_and_uses_the_condition(world):
         assert all(table[i, i] < table[i, j] for j in range(NUM_ASSETS) if j != i), table
 
 
-def test_tiny_material_flow_reaches_25db_base_colour_given_the_shape(world):
+def test_tiny_material_flow_reaches_25db_base_colour_given_the_shape(data, shape_world, material_world):
     start = time.perf_counter()
-    tmp, shape_z, z = world["tmp"], world["shape_z"], world["material_z"]
+    tmp, shape_z, z = data["tmp"], shape_world["shape_z"], material_world["material_z"]
     system = MaterialFlowSystem(
         {"name": "material_flow", **dict(preset_kwargs("material_flow", "tiny"), in_channels=16, out_channels=8,
                                          cond_channels=32)},
         scvae={"name": "scvae_material_decoder", "out_channels": 6, **preset_kwargs("scvae_material_decoder", "tiny")},
         scvae_weights=str(tmp / "material_dec.safetensors"), latent_stats=_stats(z), shape_stats=_stats(shape_z),
         **_common(tmp))
-    batch = {"latent": _per_view(z), "shape_latent": _per_view(shape_z), "image": world["images"]}
+    batch = {"latent": _per_view(z), "shape_latent": _per_view(shape_z), "image": data["images"]}
     with torch.no_grad():
         inputs = system.flow_inputs(batch)
     assert inputs.model_kwargs["concat_cond"].feats.shape == (inputs.x0.feats.shape[0], 8)
@@ -181,8 +203,8 @@ def test_tiny_material_flow_reaches_25db_base_colour_given_the_shape(world):
     kwargs = {"concat_cond": inputs.model_kwargs["concat_cond"].select(keep)}
     generated = system.sample_latents(z, inputs.cond[keep], generator=torch.Generator().manual_seed(1),
                                       model_kwargs=kwargs)
-    guide = world["material_guide"]
-    truth = world["batch"]["material"]
+    guide = material_world["material_guide"]
+    truth = data["batch"]["material"]
     gen_attrs, rec_attrs = system.decode_materials(generated, guide), system.decode_materials(z, guide)
     target = truth.feats.float() * 0.5 + 0.5  # the asset's voxels, in [0, 1]
     gen_db = [attribute_psnr(gen_attrs.feats[sl, :3], target[sl, :3]) for sl in truth.layout]
