@@ -62,7 +62,17 @@ def _fit(system, batch, steps: int, lr: float) -> float:
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
+def module_one_thread():
+    """One intra-op thread for the module's fixtures too (module fixtures are set up before the function-scoped
+    ``one_torch_thread``; the SC-VAE fits dominate this module's time)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory, module_one_thread):
     """Shards of the 4 assets, their O-Voxel batch, meshes and view images, and the tiny random DINOv3."""
     tmp = tmp_path_factory.mktemp("slat_overfit")
     generate(tmp / "assets", NUM_ASSETS, 0, None)
