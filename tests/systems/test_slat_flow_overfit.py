@@ -3,7 +3,7 @@
 Four procedural assets are prepared at 64³ with 2 rendered views each; tiny shape and material SC-VAEs are
 fitted to them (8 channels on the 4³ latent grid), and their latents are the flows' data. The condition is a
 tiny random DINOv3's tokens of the official crop of each view. The flows train on all 8 (latent, view) pairs
-with a cosine-decayed learning rate.
+(the shape flow with a cosine-decayed learning rate, the material flow at a constant one).
 
 * shape: generating on an asset's latent voxels from its training view 0 and decoding with the shape
   SC-VAE (predicted structure and flags) gives a mesh whose mesh distance (MD) to that asset is at most
@@ -142,11 +142,10 @@ def _common(tmp) -> dict:
                 p_uncond=0.1, sampler={"name": "euler", "steps": 12, "rescale_t": 3.0})
 
 
-def _train_flow(system, inputs: FlowInputs) -> float:
-    """``FLOW_STEPS`` AdamW steps on all 8 (latent, view) pairs; lr 2e-3 with a cosine decay to 0 (the end
-    weights, not a noisy iterate of a constant lr, are what is sampled)."""
+def _train_flow(system, inputs: FlowInputs, cosine: bool) -> float:
+    """``FLOW_STEPS`` AdamW steps on all 8 (latent, view) pairs at lr 2e-3, constant or with a cosine decay to 0."""
     opt = torch.optim.AdamW(system.model.parameters(), lr=2e-3, betas=(0.9, 0.95), weight_decay=0.0)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=FLOW_STEPS)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=FLOW_STEPS) if cosine else None
     gen = torch.Generator().manual_seed(0)
     system.train()
     for _ in range(FLOW_STEPS):
@@ -155,13 +154,12 @@ def _train_flow(system, inputs: FlowInputs) -> float:
         loss.backward()
         torch.nn.utils.clip_grad_norm_(system.model.parameters(), 1.0)
         opt.step()
-        sched.step()
+        if sched is not None:
+            sched.step()
     system.eval()
     return float(loss.detach())
 
 
-@pytest.mark.skip(reason="open: on the merged tree the generated MD to asset 0 is 62.9 ×1e-6 against 3 × its SC-VAE "
-                         "reconstruction MD (33.6); the condition is used (other assets ≥ 23,500), the 3× bound is not met")
 def test_tiny_shape_flow_overfits_four_assets_and_uses_the_condition(data, shape_world):
     start = time.perf_counter()
     tmp, z = data["tmp"], shape_world["shape_z"]
@@ -172,7 +170,7 @@ def test_tiny_shape_flow_overfits_four_assets_and_uses_the_condition(data, shape
         scvae_weights=str(tmp / "shape_dec.safetensors"), latent_stats=_stats(z), **_common(tmp))
     with torch.no_grad():
         inputs = system.flow_inputs({"latent": _per_view(z), "image": data["images"]})
-    loss = _train_flow(system, inputs)
+    loss = _train_flow(system, inputs, cosine=True)
 
     view0 = inputs.cond.view(NUM_ASSETS, NUM_VIEWS, *inputs.cond.shape[1:])[:, 0]
     generated = system.sample_latents(z, view0, generator=torch.Generator().manual_seed(1))
@@ -207,7 +205,7 @@ def test_tiny_material_flow_reaches_25db_base_colour_given_the_shape(data, shape
     with torch.no_grad():
         inputs = system.flow_inputs(batch)
     assert inputs.model_kwargs["concat_cond"].feats.shape == (inputs.x0.feats.shape[0], 8)
-    loss = _train_flow(system, inputs)
+    loss = _train_flow(system, inputs, cosine=False)
 
     keep = [i * NUM_VIEWS for i in range(NUM_ASSETS)]  # view 0 of each asset
     kwargs = {"concat_cond": inputs.model_kwargs["concat_cond"].select(keep)}
