@@ -192,7 +192,7 @@ def test_tiny_shape_flow_overfits_four_assets_and_uses_the_condition(data, shape
         assert all(table[i, i] < table[i, j] for j in range(NUM_ASSETS) if j != i), table
 
 
-def test_tiny_material_flow_reaches_25db_base_colour_given_the_shape(data, shape_world, material_world):
+def test_tiny_material_flow_matches_its_scvae_base_colour_given_the_shape(data, shape_world, material_world):
     start = time.perf_counter()
     tmp, shape_z, z = data["tmp"], shape_world["shape_z"], material_world["material_z"]
     system = MaterialFlowSystem(
