@@ -11,7 +11,7 @@ tiny random DINOv3's tokens of the official crop of each view. The flows train o
 * material: given the asset's true (normalised) shape latents as ``concat_cond``, the generated material
   latent decoded along the asset's true structure reaches, on the asset's voxels, the base-colour PSNR of the
   SC-VAE's own reconstruction (within 2 dB). The 25 dB target is not reached: the tiny material SC-VAE
-  fitted here (150 steps at a constant lr 1e-2) reconstructs 10–19 dB, below a constant colour per asset
+  fitted here (150 steps at a constant lr 1e-2) reconstructs 8–19 dB, below a constant colour per asset
   (15.3 / 18.8 / 20.5 / 57.4 dB on these assets); see docs/training.md for the measured recipes.
 """
 
