@@ -33,7 +33,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
-from trellis2.models import build  # noqa: E402
+from trellis2.models import build, preset_kwargs  # noqa: E402
 from trellis2.models.dit import SavedTensorMeter  # noqa: E402
 from trellis2.sparse import SparseTensor  # noqa: E402
 from trellis2.utils.cpu import cpu_model, matmul_gflops  # noqa: E402
@@ -68,7 +68,7 @@ def make_step(name: str, preset: str, tokens: int, attn: str, ckpt: bool | int, 
     if ckpt is True:
         model.set_grad_checkpointing(True)
     elif ckpt:
-        model.checkpoint_blocks = min(int(ckpt), model.num_blocks)
+        model.checkpoint_blocks = int(ckpt)
     g = torch.Generator().manual_seed(1)
     if name == "ss_flow":
         R = model.resolution
@@ -134,7 +134,8 @@ def cases(models: list[str], presets: list[str], tokens: list[int], changes: lis
             base = dict(group=f"{name} {preset} {n}", name=name, preset=preset, tokens=n, attn="sdpa",
                         ckpt=False, dtype=torch.float32)
             out.extend({**base, **CHANGES[c]} for c in ["baseline"] + [c for c in changes if c != "baseline"])
-            out.extend({**base, "ckpt": k, "change": f"first {k} blocks checkpointed"} for k in elastic_k if k > 0)
+            out.extend({**base, "ckpt": k, "change": f"first {k} blocks checkpointed"} for k in elastic_k
+                       if 0 < k <= preset_kwargs(name, preset)["num_blocks"])
     return out
 
 
