@@ -22,10 +22,11 @@ LAYERS = {
     "config": 4, "train": 4, "pipelines": 4, "generate": 4, "app": 4,
 }
 # Edges inside a layer, all one way (documented there): metrics → render → ovoxel, metrics → ovoxel;
-# utils → registry; callbacks → data; train → config; generate → pipelines; app → pipelines.
+# utils → registry; callbacks → data; train → config; generate → pipelines; app → pipelines; pipelines → train,
+# config (the end-to-end tiny generator of trellis2.pipelines.train_tiny runs the training entry in-process).
 SAME_LAYER_EDGES = {("metrics", "render"), ("metrics", "ovoxel"), ("render", "ovoxel"), ("utils", "registry"),
                     ("callbacks", "data"), ("train", "config"),
-                    ("generate", "pipelines"), ("app", "pipelines")}
+                    ("generate", "pipelines"), ("app", "pipelines"), ("pipelines", "train"), ("pipelines", "config")}
 
 
 def _module_name(path: Path) -> str:
