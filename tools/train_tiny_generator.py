@@ -2,6 +2,9 @@
 
     python tools/train_tiny_generator.py OUT [--steps-scale 1.0] [--steps ss_flow=800 ...] [--lr ss_flow=1e-3 ...]
 
+Exit status 0 when every bound holds (MD ≤ 3× the shape SC-VAE's reconstruction MD and smallest to the
+prompted asset, base-colour PSNR ≥ 20 dB), 1 otherwise.
+
 Writes OUT/shards (8 synthetic assets with rendered views), OUT/runs/<experiment> (the six trainings),
 OUT/latents, OUT/pipeline (``pipeline.yaml`` + exported modules: load with
 ``ImageTo3DPipeline.from_pretrained``), OUT/generated.glb, OUT/prompt_to_result.png and OUT/summary.json
@@ -40,10 +43,12 @@ def main(argv=None) -> int:
     parser.add_argument("--prompt-asset", type=int, default=0)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--sampler-steps", type=int, default=12)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (1: fastest on a busy CPU; 0: as is)")
     args = parser.parse_args(argv)
     cfg = TinyGeneratorConfig(num_assets=args.num_assets, seed=args.seed, steps_scale=args.steps_scale,
                               steps=_pairs(args.steps, "steps", int), lr=_pairs(args.lr, "lr", float),
-                              sampler_steps=args.sampler_steps, prompt_asset=args.prompt_asset)
+                              sampler_steps=args.sampler_steps, prompt_asset=args.prompt_asset,
+                              threads=args.threads or None)
     summary = train_tiny_generator(args.out_dir, cfg)
     keys = ("total_wall_s", "total_cpu_s", "md_prompted", "scvae_recon_md_prompted", "md_ratio_to_recon",
             "md_to_each_asset", "base_color_psnr_db", "verdicts")

@@ -52,6 +52,7 @@ from trellis2.data.prepare import PrepareConfig, prepare
 from trellis2.data.shards import list_shards
 from trellis2.data.stream import SkipStats, iter_shard_samples
 from trellis2.data.synthetic import generate
+from trellis2.data.views import ViewSampler
 from trellis2.metrics import psnr
 from trellis2.metrics.geometry import mesh_distance
 from trellis2.metrics.render_metrics import textured_material_images
@@ -71,11 +72,11 @@ TRAINING_STAGES = ("scvae_stage1", "scvae_material_stage1", "ss_vae", "ss_flow",
                    "material_flow_512")
 """The experiments trained, in order (each with ``debug=fast``)."""
 
-DEFAULT_STEPS = {"scvae_stage1": 300, "scvae_material_stage1": 300, "ss_vae": 300, "ss_flow": 600,
-                 "shape_flow_512": 1200, "material_flow_512": 800}
+DEFAULT_STEPS = {"scvae_stage1": 100, "scvae_material_stage1": 100, "ss_vae": 200, "ss_flow": 350,
+                 "shape_flow_512": 1600, "material_flow_512": 800}
 """Optimiser steps per experiment at ``steps_scale=1``."""
 
-DEFAULT_LR = {"scvae_stage1": 3e-3, "scvae_material_stage1": 5e-3, "ss_vae": 5e-3, "ss_flow": 2e-3,
+DEFAULT_LR = {"scvae_stage1": 5e-3, "scvae_material_stage1": 1e-2, "ss_vae": 5e-3, "ss_flow": 2e-3,
               "shape_flow_512": 2e-3, "material_flow_512": 2e-3}
 """AdamW learning rates of the tiny models (the experiments' own 1e-4 are the paper-size rates)."""
 
@@ -91,8 +92,8 @@ class TinyGeneratorConfig:
     num_assets: int = 8
     seed: int = 0
     resolution: int = 64          # O-Voxel grid of the shards; SC-VAE latents on resolution/16
-    num_views: int = 8            # rendered prompt views per asset
-    view_size: int = 128
+    num_views: int = 4            # rendered prompt views per asset
+    view_size: int = 96
     image_size: int = 64          # the conditioner's input side
     steps_scale: float = 1.0
     steps: dict = field(default_factory=dict)   # per-experiment step counts replacing DEFAULT_STEPS × scale
@@ -104,6 +105,8 @@ class TinyGeneratorConfig:
     texture_size: int = 256
     md_ratio_bound: float = 3.0
     psnr_bound_db: float = 20.0
+    ema_decay: float = 0.99       # of the exported EMA weights (the experiments' 0.9999 needs ~1e4 steps)
+    threads: Optional[int] = 1    # torch intra-op threads during the run (1: fastest on a busy CPU); None: as is
     progress: bool = True
 
     def steps_of(self, stage: str) -> int:
@@ -131,8 +134,9 @@ class _Clock:
         return out
 
 
-def _train(experiment: str, run_dir: Path, overrides: Sequence[str], steps: int, lr: float) -> Path:
+def _train(experiment: str, run_dir: Path, overrides: Sequence[str], steps: int, lr: float, ema: float) -> Path:
     cfg = compose_config([f"+experiment={experiment}", "debug=fast", f"trainer.max_steps={steps}",
+                          f"callbacks.ema.decay={ema}",
                           "trainer.limit_val_batches=0", "trainer.accumulate_grad_batches=1",
                           "trainer.precision=32-true", "trainer.plugins=null",  # reduced precision is slow on CPUs
                           f"system.optimizer.lr={lr}", "logger=csv", *overrides], output_dir=run_dir)
@@ -216,14 +220,22 @@ def _export(checkpoints: Mapping[str, Path], root: Path) -> dict[str, Path]:
             "material_decoder": one("scvae_material_stage1", "decoder")}
 
 
-def _raw_samples(shards: Path) -> list[dict]:
+def _raw_samples(shards: Path, assets: Sequence[Path]) -> list[dict]:
+    """The shard sample of each asset file, in the order of ``assets`` (samples are keyed by content hash)."""
     raws = iter_shard_samples([str(p) for p in list_shards(shards, "train")], SkipStats())
-    return sorted(raws, key=lambda r: r["__key__"])
+    by_source = {Path(fmt.decode_json(r[fmt.META])["source"]).name: r for r in raws}
+    missing = [a.name for a in assets if a.name not in by_source]
+    if missing:
+        raise RuntimeError(f"{shards}: no prepared sample of {missing}")
+    return [by_source[a.name] for a in assets]
 
 
-def _prompt_image(raw: Mapping[str, Any], index: int = 0) -> Image.Image:
-    views = fmt.view_fields(raw)
-    return Image.fromarray(fmt.decode_image(raw[views[index]]), "RGBA")
+def _prompt_image(raw: Mapping[str, Any], size: int) -> Image.Image:
+    """Rendered view 0 of a shard sample with the crop the flows were trained on (``crop_view``: square
+    box around ``alpha > 0``, premultiplied, ``size``²). The pipeline's own preprocessing crops around
+    ``alpha > 0.8``, which the synthetic assets' translucent materials may not reach."""
+    _, image = ViewSampler(size, random_view=False)(raw)
+    return Image.fromarray((image.permute(1, 2, 0).numpy() * 255.0).round().astype(np.uint8), "RGB")
 
 
 @torch.no_grad()
@@ -245,12 +257,10 @@ def _md(pred_v, pred_f, gt, points: int, seed: int) -> float:
 
 
 def _picture(prompt: Image.Image, preview: Path, out: Path) -> Path:
-    """The prompt view (on white) left of the 2 × 4 preview sheet of the generated GLB."""
+    """The prompt view (premultiplied: on black) left of the 2 × 4 preview sheet of the generated GLB."""
     sheet = Image.open(preview).convert("RGB")
-    rgba = prompt.convert("RGBA")
-    white = Image.new("RGBA", rgba.size, (255, 255, 255, 255))
     side = sheet.height
-    left = Image.alpha_composite(white, rgba).convert("RGB").resize((side, side), Image.Resampling.LANCZOS)
+    left = prompt.convert("RGB").resize((side, side), Image.Resampling.LANCZOS)
     canvas = Image.new("RGB", (side + sheet.width, side), (255, 255, 255))
     canvas.paste(left, (0, 0))
     canvas.paste(sheet, (side, 0))
@@ -260,7 +270,7 @@ def _picture(prompt: Image.Image, preview: Path, out: Path) -> Path:
 
 def _evaluate(cfg: TinyGeneratorConfig, out: Path, raws: list[dict], glb: Path, shape_ckpt: Path,
               shape_decoder: Path) -> dict:
-    assets = sorted((out / "assets").glob("*.glb"))
+    assets = sorted((out / "assets").glob("*.glb"))  # the order of ``raws``
     keys = [r["__key__"] for r in raws]
     gts = [load_asset(p) for p in assets]
     gen = load_textured_mesh(glb, normalize=False)
@@ -297,7 +307,16 @@ def train_tiny_generator(out_dir: Union[str, Path], config: Optional[TinyGenerat
     ``out_dir/summary.json``). The pipeline folder is ``out_dir/pipeline``, the GLB ``out_dir/generated.glb``
     and the picture prompt → result ``out_dir/prompt_to_result.png``."""
     cfg = config or TinyGeneratorConfig()
-    out = Path(out_dir).resolve()
+    previous = torch.get_num_threads()
+    if cfg.threads is not None:
+        torch.set_num_threads(int(cfg.threads))
+    try:
+        return _run(cfg, Path(out_dir).resolve())
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _run(cfg: TinyGeneratorConfig, out: Path) -> dict:
     if (out / "summary.json").exists() or (out / "shards").exists():
         raise FileExistsError(f"{out} already holds a run; choose another output folder or delete it")
     if not 0 <= cfg.prompt_asset < cfg.num_assets:
@@ -317,11 +336,11 @@ def train_tiny_generator(out_dir: Union[str, Path], config: Optional[TinyGenerat
     ckpt: dict[str, Path] = {}
     for stage in TRAINING_STAGES[:2]:
         ckpt[stage] = clock.run(stage, _train, stage, runs / stage, [*common, "data.max_voxels=200000"],
-                                cfg.steps_of(stage), cfg.lr_of(stage))
+                                cfg.steps_of(stage), cfg.lr_of(stage), cfg.ema_decay)
     # the SS VAE on 2·grid occupancies: the `512` pipeline max-pools its decoded occupancy onto the latent grid
     ckpt["ss_vae"] = clock.run("ss_vae", _train, "ss_vae", runs / "ss_vae",
                                [*common, f"data.grid={2 * grid}", "data.batch_size=4"],
-                               cfg.steps_of("ss_vae"), cfg.lr_of("ss_vae"))
+                               cfg.steps_of("ss_vae"), cfg.lr_of("ss_vae"), cfg.ema_decay)
     latents = clock.run("encode", _encode, cfg, shards, out, ckpt["scvae_stage1"], ckpt["scvae_material_stage1"])
 
     ss_vae = export_checkpoint(ckpt["ss_vae"], out / "frozen" / "ss_vae")
@@ -331,26 +350,28 @@ def train_tiny_generator(out_dir: Union[str, Path], config: Optional[TinyGenerat
     ckpt["ss_flow"] = clock.run("ss_flow", _train, "ss_flow", runs / "ss_flow", [
         *common, *cond, f"data.grid={2 * grid}", "data.batch_size=8", f"model.resolution={2 * grid // 4}",
         f"system.ss_vae.encoder_weights={frozen_ss['encoder']}", f"system.ss_vae.decoder_weights={frozen_ss['decoder']}"],
-        cfg.steps_of("ss_flow"), cfg.lr_of("ss_flow"))
+        cfg.steps_of("ss_flow"), cfg.lr_of("ss_flow"), cfg.ema_decay)
     lat = [f"data.path={latents}", "data.synthetic=null", "data.max_voxels=100000", *cond]
     ckpt["shape_flow_512"] = clock.run("shape_flow_512", _train, "shape_flow_512", runs / "shape_flow_512", [
         *lat, f"data.latent=shape_{res}", f"system.scvae_weights={ckpt['scvae_stage1']}",
-        f"system.scvae.decoder.resolution={res}"], cfg.steps_of("shape_flow_512"), cfg.lr_of("shape_flow_512"))
+        f"system.scvae.decoder.resolution={res}"], cfg.steps_of("shape_flow_512"), cfg.lr_of("shape_flow_512"),
+        cfg.ema_decay)
     ckpt["material_flow_512"] = clock.run("material_flow_512", _train, "material_flow_512", runs / "material_flow_512", [
         *lat, f"data.latent=material_{res}", f"data.concat_latent=shape_{res}",
         f"system.scvae_weights={ckpt['scvae_material_stage1']}", f"system.shape_scvae_weights={ckpt['scvae_stage1']}",
-        f"system.shape_scvae.decoder.resolution={res}"], cfg.steps_of("material_flow_512"), cfg.lr_of("material_flow_512"))
+        f"system.shape_scvae.decoder.resolution={res}"], cfg.steps_of("material_flow_512"),
+        cfg.lr_of("material_flow_512"), cfg.ema_decay)
 
     exports = clock.run("export", _export, ckpt, pipe_root)
     _write_pipeline(cfg, pipe_root, exports, latents, dino)
 
-    raws = _raw_samples(shards)
-    prompt = _prompt_image(raws[cfg.prompt_asset])
+    raws = _raw_samples(shards, sorted((out / "assets").glob("*.glb")))
+    prompt = _prompt_image(raws[cfg.prompt_asset], cfg.image_size)
     glb = out / "generated.glb"
 
     def _generate() -> dict:
         pipe = ImageTo3DPipeline.from_pretrained(pipe_root)
-        result = pipe.run(prompt, seed=cfg.seed, progress=cfg.progress)
+        result = pipe.run(prompt, seed=cfg.seed, preprocess=False, progress=cfg.progress)
         pipe.export_glb(result, glb, texture_size=cfg.texture_size, progress=cfg.progress)
         result.image.save(out / "prompt.png")
         return result.info
