@@ -17,7 +17,8 @@
 6. **export** — each module's EMA weights (:func:`trellis2.utils.weights.export_checkpoint`) into a pipeline
    folder in trellis2's own layout (``pipeline.yaml`` + exported modules, :mod:`trellis2.pipelines.spec`);
 7. **generate** — :class:`~trellis2.pipelines.image_to_3d.ImageTo3DPipeline` from that folder (type
-   ``512``) on rendered view 0 of asset ``prompt_asset``, written as a GLB;
+   ``512``) on rendered view 0 of asset ``prompt_asset`` in the crop the flows were trained on (the
+   pipeline's own preprocessing is skipped), written as a GLB;
 8. **evaluate** — the GLB's mesh distance (MD, :func:`trellis2.metrics.geometry.mesh_distance`) to every
    training asset, the shape SC-VAE's reconstruction MD of the prompted asset (its latent decoded by the
    exported decoder), the base-colour PSNR of the GLB against the asset on the 4 evaluation views
