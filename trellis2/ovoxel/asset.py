@@ -36,7 +36,7 @@ import numpy as np
 from .convert import check_mesh_arrays
 from .errors import AssetLoadError, AssetNotFoundError, EmptyMeshError, FaceIndexError, NonFiniteVerticesError
 
-__all__ = ["Material", "Asset", "load_asset", "normalize_vertices", "y_up_to_z_up", "z_up_to_y_up",
+__all__ = ["Material", "Asset", "check_asset_file", "load_asset", "normalize_vertices", "y_up_to_z_up", "z_up_to_y_up",
            "SUPPORTED_SUFFIXES", "Y_UP_SUFFIXES"]
 
 SUPPORTED_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off")
@@ -515,6 +515,20 @@ def _corner_normals(geom, transform: np.ndarray, faces: np.ndarray, verts: np.nd
     return corner.astype(np.float32)
 
 
+def check_asset_file(path: Union[str, os.PathLike], what: str = "asset") -> Path:
+    """``path`` as a :class:`~pathlib.Path` when it is a non-empty file of a supported format; otherwise
+    :class:`AssetNotFoundError` / :class:`AssetLoadError` naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise AssetNotFoundError(f"{what} file not found: {path}")
+    suffix = path.suffix.lower()
+    if suffix not in SUPPORTED_SUFFIXES:
+        raise AssetLoadError(f"{path}: unsupported {what} format {suffix!r}; supported: {', '.join(SUPPORTED_SUFFIXES)}")
+    if path.stat().st_size == 0:
+        raise AssetLoadError(f"cannot read {what} {path}: empty file (0 bytes)")
+    return path
+
+
 def load_asset(path: Union[str, os.PathLike], *, normalize: bool = True, z_up: Optional[bool] = None) -> Asset:
     """Load a glb/gltf/obj/ply/stl/off file into one normalised :class:`Asset` in the Z-up world frame.
 
@@ -535,18 +549,12 @@ def load_asset(path: Union[str, os.PathLike], *, normalize: bool = True, z_up: O
     """
     import trimesh
 
-    path = Path(path)
-    if not path.is_file():
-        raise AssetNotFoundError(f"asset file not found: {path}")
+    path = check_asset_file(path)
     suffix = path.suffix.lower()
-    if suffix not in SUPPORTED_SUFFIXES:
-        raise AssetLoadError(f"unsupported asset format {suffix!r} ({path}); supported: {SUPPORTED_SUFFIXES}")
     if z_up is None:
         z_up = suffix in Y_UP_SUFFIXES
     elif not isinstance(z_up, (bool, np.bool_)):
         raise TypeError(f"z_up must be None, True or False, got {z_up!r}")
-    if path.stat().st_size == 0:
-        raise AssetLoadError(f"cannot read asset {path}: empty file (0 bytes)")
     try:
         loaded = _load_trimesh(path, suffix)
     except AssetLoadError:

@@ -48,9 +48,9 @@ from tqdm.auto import tqdm
 
 from trellis2.models.conditioners import ImageConditioner
 from trellis2.models.scvae import SubdivisionGuide, encode_shape_features
-from trellis2.ovoxel import (AssetLoadError, AssetNotFoundError, EmptyMeshError, MeshInputError, OVoxel,
+from trellis2.ovoxel import (AssetLoadError, EmptyMeshError, MeshInputError, OVoxel,
                              mesh_to_ovoxel, normalize_vertices, y_up_to_z_up)
-from trellis2.ovoxel.asset import SUPPORTED_SUFFIXES, Y_UP_SUFFIXES
+from trellis2.ovoxel.asset import Y_UP_SUFFIXES, check_asset_file
 from trellis2.ovoxel.convert import check_mesh_arrays
 from trellis2.ovoxel.export import bake_textures, rasterize_uv
 from trellis2.pipelines.background import BackgroundRemover
@@ -121,14 +121,8 @@ def load_texturing_mesh(path: Union[str, Path], *, z_up: Optional[bool] = None) 
     """
     import trimesh
 
-    path = Path(path)
-    if not path.is_file():
-        raise AssetNotFoundError(f"mesh file not found: {path}")
+    path = check_asset_file(path, "mesh")
     suffix = path.suffix.lower()
-    if suffix not in SUPPORTED_SUFFIXES:
-        raise AssetLoadError(f"{path}: unsupported mesh format {suffix!r}; supported: {', '.join(SUPPORTED_SUFFIXES)}")
-    if path.stat().st_size == 0:
-        raise AssetLoadError(f"cannot read mesh {path}: empty file (0 bytes)")
     try:
         loaded = trimesh.load(str(path), process=False)
     except Exception as exc:  # noqa: BLE001 - trimesh raises many types for bad files
