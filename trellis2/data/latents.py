@@ -24,11 +24,14 @@ from typing import Any, Iterator, Mapping, Optional, Sequence
 
 import torch
 
+from ..models.build import build
 from ..registry import DATAMODULES
 from . import format as fmt
 from .datamodules import LatentDecoder, ShardDataModule, _num_tokens, collate_latent
-from .filters import SampleFilter
 from .encode import encode_dataset
+from .filters import SampleFilter
+from .prepare import PrepareConfig, prepare
+from .synthetic import generate
 from .shards import ShardWriter, list_shards, read_manifest, write_manifest
 from .stream import SkipStats, iter_shard_samples
 
@@ -121,11 +124,6 @@ def make_synthetic_latents(output: str | Path, *, num: int = 4, seed: int = 0, r
     """A latent dataset at ``output`` from ``num`` procedural assets (:mod:`trellis2.data.synthetic`),
     prepared at ``resolution`` with ``num_views`` prompt views and encoded by randomly initialised (seeded)
     ``encoder_preset`` SC-VAE encoders; latent names ``<kind>_<resolution>`` for each of ``kinds``."""
-    from trellis2.models.build import build
-
-    from .prepare import PrepareConfig, prepare
-    from .synthetic import generate
-
     output = Path(output)
     unknown = sorted(set(kinds) - {"shape", "material"})
     if not kinds or unknown:
