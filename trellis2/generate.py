@@ -27,7 +27,7 @@ import sys
 import time
 import traceback
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import hydra
 import torch
@@ -48,6 +48,20 @@ log = logging.getLogger("trellis2.generate")
 CONFIG_DIR = Path(__file__).resolve().parent / "conf"
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff")
 EXIT_FAILED, EXIT_CONFIG_ERROR = 1, 2
+
+
+def _record_failure(record: dict, path: Path, exc: Exception) -> None:
+    """Mark one input's record failed; the error goes to its json and as one line to stderr."""
+    record.update({"status": "failed", "error": f"{type(exc).__name__}: {exc}"})
+    log.debug("%s failed:\n%s", path, traceback.format_exc())
+    print(f"trellis2.generate: {path}: {type(exc).__name__}: {exc}", file=sys.stderr)
+
+
+def _write_record(record: dict, json_path: Path, path: Path, t0: float) -> None:
+    """Write one input's ``<name>.json`` (with its total time) and print its one-line status."""
+    record["total_s"] = round(time.perf_counter() - t0, 4)
+    json_path.write_text(json.dumps(record, indent=2, default=str) + "\n")
+    print(f"{path.name}: {record['status']} ({record['total_s']:.1f} s)")
 
 
 def list_images(path: Path) -> list[Path]:
@@ -124,12 +138,8 @@ def texture(cfg: DictConfig) -> int:
             record["outputs"]["preview"] = f"{name}.png"
         record["status"] = "ok"
     except Exception as exc:  # noqa: BLE001 - reported in <name>.json and as one line
-        record.update({"status": "failed", "error": f"{type(exc).__name__}: {exc}"})
-        log.debug("%s failed:\n%s", mesh_path, traceback.format_exc())
-        print(f"trellis2.generate: {mesh_path}: {type(exc).__name__}: {exc}", file=sys.stderr)
-    record["total_s"] = round(time.perf_counter() - t0, 4)
-    (out_dir / f"{name}.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
-    print(f"{mesh_path.name}: {record['status']} ({record['total_s']:.1f} s)")
+        _record_failure(record, mesh_path, exc)
+    _write_record(record, out_dir / f"{name}.json", mesh_path, t0)
     return 0 if record["status"] == "ok" else EXIT_FAILED
 
 
@@ -177,12 +187,8 @@ def generate(cfg: DictConfig) -> int:
             record["status"] = "ok"
         except Exception as exc:  # noqa: BLE001 - one image's failure is reported, the others still run
             failed += 1
-            record.update({"status": "failed", "error": f"{type(exc).__name__}: {exc}"})
-            log.debug("%s failed:\n%s", path, traceback.format_exc())
-            print(f"trellis2.generate: {path}: {type(exc).__name__}: {exc}", file=sys.stderr)
-        record["total_s"] = round(time.perf_counter() - t0, 4)
-        (out_dir / f"{path.stem}.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
-        print(f"{path.name}: {record['status']} ({record['total_s']:.1f} s)")
+            _record_failure(record, path, exc)
+        _write_record(record, out_dir / f"{path.stem}.json", path, t0)
     if failed:
         print(f"trellis2.generate: {failed} of {len(images)} image(s) failed", file=sys.stderr)
     return EXIT_FAILED if failed else 0
