@@ -4,9 +4,14 @@ from __future__ import annotations
 
 import pytest
 
-from trellis2.app.adapter import SAMPLER_CONTROLS, DemoBackend, TexturingUnavailableError
+import shutil
+import threading
+import time
+
+from trellis2.app.adapter import SAMPLER_CONTROLS, DemoBackend, PipelinesLoadingError, TexturingUnavailableError
 from trellis2.app.sessions import SessionDirs
-from trellis2.pipelines import ImageTo3DPipeline, TexturingPipeline
+from trellis2.pipelines import (ImageTo3DPipeline, ModelFileNotFoundError, TexturingPipeline, read_pipeline_spec,
+                                read_texturing_spec)
 from trellis2.pipelines.release import STAGES
 
 
@@ -22,7 +27,7 @@ def texturing(demo_pipeline_dir):
 
 def test_defaults_are_the_pipelines_own(pipeline):
     pipeline.samplers["shape_slat"] = pipeline.samplers["shape_slat"].with_overrides({"rescale_t": 4.25})
-    d = DemoBackend(pipeline).defaults
+    d = DemoBackend.from_pipelines(pipeline).defaults
     assert d.pipeline_type == pipeline.default_pipeline_type
     assert set(d.samplers) == set(STAGES)
     for stage in STAGES:
@@ -30,37 +35,79 @@ def test_defaults_are_the_pipelines_own(pipeline):
     assert d.samplers["shape_slat"]["rescale_t"] == 4.25
     # the export defaults are export_glb's unless the command line gives them
     assert (d.texture_size, d.decimation_target) == (4096, 1_000_000)
-    d = DemoBackend(pipeline, texture_size=512, decimation_target=20_000).defaults
+    d = DemoBackend.from_pipelines(pipeline, texture_size=512, decimation_target=20_000).defaults
     assert (d.texture_size, d.decimation_target) == (512, 20_000)
 
 
 def test_texturing_defaults_are_the_texturing_pipelines_own(pipeline, texturing):
-    assert DemoBackend(pipeline).texturing_defaults is None
+    assert DemoBackend.from_pipelines(pipeline).texturing_defaults is None
     texturing.samplers["tex_slat"] = texturing.samplers["tex_slat"].with_overrides({"guidance_strength": 3.5})
-    t = DemoBackend(pipeline, texturing).texturing_defaults
+    t = DemoBackend.from_pipelines(pipeline, texturing).texturing_defaults
     assert t.samplers == {"tex_slat": {c: texturing.samplers["tex_slat"].params[c] for c in SAMPLER_CONTROLS}}
     assert t.samplers["tex_slat"]["guidance_strength"] == 3.5
     assert t.texture_size == 2048  # TexturingPipeline.run's
-    assert DemoBackend(pipeline, texturing, texture_size=256).texturing_defaults.texture_size == 256
+    assert DemoBackend.from_pipelines(pipeline, texturing, texture_size=256).texturing_defaults.texture_size == 256
 
 
 def test_bad_values_are_refused_by_name(pipeline, texturing, tmp_path, generated_rgba):
     with pytest.raises(ValueError, match="texture_size"):
-        DemoBackend(pipeline, texture_size=300)
-    backend = DemoBackend(pipeline)
+        DemoBackend.from_pipelines(pipeline, texture_size=300)
+    backend = DemoBackend.from_pipelines(pipeline)
     with pytest.raises(ValueError, match="pipeline type"):
         backend.generate(generated_rgba, tmp_path, seed=0, pipeline_type="2048", sampler_params={},
                          decimation_target=1000, texture_size=512)
     with pytest.raises(TexturingUnavailableError, match="texturing_pipeline"):
         backend.texture(tmp_path / "mesh.glb", generated_rgba, tmp_path, seed=0, sampler_params={}, texture_size=512)
     with pytest.raises(ValueError, match="mesh.fbx: a mesh must be one of"):
-        DemoBackend(pipeline, texturing).texture(tmp_path / "mesh.fbx", generated_rgba, tmp_path, seed=0,
+        DemoBackend.from_pipelines(pipeline, texturing).texture(tmp_path / "mesh.fbx", generated_rgba, tmp_path, seed=0,
                                                  sampler_params={}, texture_size=512)
 
 
 def test_preprocess_gives_the_square_conditioning_image(pipeline, generated_rgba):
-    out = DemoBackend(pipeline).preprocess(generated_rgba)
+    out = DemoBackend.from_pipelines(pipeline).preprocess(generated_rgba)
     assert out.mode == "RGB" and out.size[0] == out.size[1] < generated_rgba.size[0]
+
+
+def test_the_page_defaults_come_before_the_models_and_equal_the_loaded_pipelines(demo_pipeline_dir, pipeline,
+                                                                                texturing, generated_rgba):
+    backend = DemoBackend.from_specs(read_pipeline_spec(demo_pipeline_dir), read_texturing_spec(demo_pipeline_dir))
+    assert not backend.is_loaded and backend.has_texturing
+    loaded = DemoBackend.from_pipelines(ImageTo3DPipeline.from_pretrained(demo_pipeline_dir),
+                                        TexturingPipeline.from_pretrained(demo_pipeline_dir))
+    assert backend.defaults == loaded.defaults and backend.texturing_defaults == loaded.texturing_defaults
+    with pytest.raises(PipelinesLoadingError, match="still loading"):
+        backend._pipelines(timeout=0.01)
+    # a request made before the load waits for it, then runs
+    results = []
+    waiting = threading.Thread(target=lambda: results.append(backend.preprocess(generated_rgba)))
+    waiting.start()
+    time.sleep(0.2)
+    assert waiting.is_alive() and not results
+    backend.load()
+    waiting.join(timeout=60)
+    assert backend.is_loaded and len(results) == 1 and results[0].size[0] == results[0].size[1]
+
+
+def test_a_missing_model_file_fails_before_the_page_and_a_failed_load_is_reported(demo_pipeline_dir, tmp_path,
+                                                                                  generated_rgba):
+    broken = tmp_path / "pipeline"
+    shutil.copytree(demo_pipeline_dir, broken)
+    weights = sorted((broken / "ckpts").glob("*.safetensors"))[0]
+    weights.unlink()
+    with pytest.raises(ModelFileNotFoundError, match=weights.name):
+        DemoBackend.from_specs(read_pipeline_spec(broken))
+
+    def fail():
+        raise ValueError("weights of the wrong model")
+
+    spec = read_pipeline_spec(demo_pipeline_dir)
+    backend = DemoBackend(fail, samplers=spec.samplers, pipeline_type=spec.default_pipeline_type)
+    with pytest.raises(ValueError, match="wrong model"):
+        backend.load()
+    backend.load()  # once only: the failure is kept, not retried
+    assert not backend.is_loaded
+    with pytest.raises(PipelinesLoadingError, match="failed to load: ValueError: weights of the wrong model"):
+        backend.preprocess(generated_rgba)
 
 
 def test_session_folders_are_apart_and_removed(tmp_path):

@@ -32,6 +32,12 @@ def test_generate_through_gradio_client(demo_pipeline_dir, tmp_path):
         a = _client(demo.url, tmp_path, "a")
         cond = Image.open(a.predict(image=gradio_client.handle_file(str(image)), api_name="/preprocess"))
         assert cond.size[0] == cond.size[1] and cond.mode == "RGB"  # the square, premultiplied crop
+        # the page is served before the models load; the first request waited for them
+        log = demo.output()
+        page_s = float(log.split("page ready ")[1].split(" s")[0])
+        loaded_s = float(log.split("models loaded (")[1].split(" s")[0])
+        print(f"page ready {page_s:.1f} s, models loaded {loaded_s:.1f} s after start")
+        assert log.index("page ready") < log.index("models loaded") and page_s < loaded_s
 
         seed, viewer_glb, download_glb, _, info = a.predict(image=gradio_client.handle_file(str(image)), seed=5,
                                                           api_name="/generate")

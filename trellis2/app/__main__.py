@@ -1,13 +1,15 @@
 """``python -m trellis2.app --pipeline DIR [--host 127.0.0.1 --port 7860]``: the web demo.
 
-Loads the pipeline folder once (official layout, trellis2's own or a mix, as ``python -m trellis2.generate``)
+Reads the pipeline folder (official layout, trellis2's own or a mix, as ``python -m trellis2.generate``)
 and its texturing pipeline when it has one (``texturing_pipeline.json`` / ``.yaml``; ``--texturing-pipeline``
-names another folder, ``--no-texturing`` skips it),
-serves the page on ``host:port`` (loopback by default; nothing is fetched from the internet: gradio's
-analytics and version check are off and its fonts are served locally) and removes every session's files
-when the server stops (Ctrl-C or SIGTERM).
+names another folder, ``--no-texturing`` skips it) and serves the page on ``host:port`` as soon as the folders
+are parsed (the page's defaults come from them); the models load after that, once, and a request that needs
+them waits for them (``models loaded`` is printed when they are in). Loopback by default; nothing is fetched
+from the internet (gradio's analytics and version check are off and its fonts are served locally). Every
+session's files are removed when the server stops (Ctrl-C or SIGTERM).
 
-Exit status: 0 after a clean stop; 2 for a bad pipeline folder or option (the message names it).
+Exit status: 0 after a clean stop; 2 for a bad pipeline folder, a missing model file or a bad option (the
+message names it), before the page is served or, for a failure found while loading, right after.
 """
 
 from __future__ import annotations
@@ -27,13 +29,14 @@ import torch  # noqa: E402
 from trellis2.app.adapter import TEXTURE_SIZES, DemoBackend  # noqa: E402
 from trellis2.app.sessions import SessionDirs  # noqa: E402
 from trellis2.app.ui import CACHE_CLEANUP, build_demo  # noqa: E402
-from trellis2.pipelines import ImageTo3DPipeline, PipelineConfigError, TexturingPipeline  # noqa: E402
+from trellis2.pipelines import PipelineConfigError, read_pipeline_spec, read_texturing_spec  # noqa: E402
 from trellis2.pipelines.spec import TEXTURING_FILES  # noqa: E402
 from trellis2.registry import UnknownPluginError  # noqa: E402
 
 __all__ = ["main", "parse_args"]
 
 EXIT_CONFIG_ERROR = 2
+_LOAD_ERRORS = (FileNotFoundError, PipelineConfigError, UnknownPluginError, ImportError, ValueError, KeyError)
 
 
 def parse_args(argv: Optional[list[str]] = None) -> argparse.Namespace:
@@ -59,6 +62,11 @@ def _stop_on_sigterm(signum, frame):  # gradio's launch loop closes the server o
     raise KeyboardInterrupt
 
 
+def _config_error(exc: BaseException) -> int:
+    print(f"trellis2.app: {type(exc).__name__}: {exc}", file=sys.stderr)
+    return EXIT_CONFIG_ERROR
+
+
 def main(argv: Optional[list[str]] = None) -> int:
     args = parse_args(argv)
     os.environ["GRADIO_ANALYTICS_ENABLED"] = "False"
@@ -66,28 +74,34 @@ def main(argv: Optional[list[str]] = None) -> int:
         torch.set_num_threads(args.threads)
     device = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
     try:
-        pipeline = ImageTo3DPipeline.from_pretrained(args.pipeline, device=device)
-        texturing = None
+        spec = read_pipeline_spec(args.pipeline)
         folder = Path(args.texturing_pipeline or args.pipeline)
+        texturing_spec = None
         if not args.no_texturing and (args.texturing_pipeline or any((folder / f).is_file() for f in TEXTURING_FILES)):
-            texturing = TexturingPipeline.from_pretrained(folder, device=device)
-        backend = DemoBackend(pipeline, texturing, texture_size=args.texture_size,
-                              decimation_target=args.decimation_target)
-    except (FileNotFoundError, PipelineConfigError, UnknownPluginError, ImportError, ValueError, KeyError) as exc:
-        print(f"trellis2.app: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return EXIT_CONFIG_ERROR
+            texturing_spec = read_texturing_spec(folder)
+        backend = DemoBackend.from_specs(spec, texturing_spec, device=device, texture_size=args.texture_size,
+                                         decimation_target=args.decimation_target)
+    except _LOAD_ERRORS as exc:
+        return _config_error(exc)
     signal.signal(signal.SIGTERM, _stop_on_sigterm)
     with SessionDirs(args.sessions_dir) as sessions:
         demo = build_demo(backend, sessions)
         demo.queue(default_concurrency_limit=1)
         try:
+            # the page is served first (its defaults come from the parsed folders); requests that need a
+            # model wait while the models load below
             _, url, _ = demo.launch(server_name=args.host, server_port=args.port, share=False, ssr_mode=False,
                                     mcp_server=False, pwa=False, show_error=True, quiet=True,
                                     allowed_paths=[str(sessions.root)], prevent_thread_lock=True)
-            what = "image to 3D and texturing" if texturing is not None else "image to 3D (no texturing pipeline)"
-            print(f"trellis2.app: serving {args.pipeline}, {what}, at {url} (ready {time.perf_counter() - _STARTED:.1f} s "
-                  f"after start; session files in {sessions.root}, gradio cache cleaned every {CACHE_CLEANUP[0]} s)",
-                  flush=True)
+            what = "image to 3D and texturing" if texturing_spec is not None else "image to 3D (no texturing pipeline)"
+            print(f"trellis2.app: serving {args.pipeline}, {what}, at {url} (page ready {time.perf_counter() - _STARTED:.1f} s "
+                  f"after start; session files in {sessions.root}, gradio cache cleaned every {CACHE_CLEANUP[0]} s); "
+                  f"loading the models", flush=True)
+            try:
+                backend.load()
+            except _LOAD_ERRORS as exc:
+                return _config_error(exc)
+            print(f"trellis2.app: models loaded ({time.perf_counter() - _STARTED:.1f} s after start)", flush=True)
             demo.block_thread()
         except KeyboardInterrupt:  # Ctrl-C or SIGTERM before the launch loop took over
             pass

@@ -1,9 +1,9 @@
 """The demo's one contact with the pipelines: what the web page may set, and the calls it makes.
 
-:class:`DemoBackend` wraps a loaded :class:`~trellis2.pipelines.ImageTo3DPipeline` and, when the folder has
+:class:`DemoBackend` holds an :class:`~trellis2.pipelines.ImageTo3DPipeline` and, when the folder has
 one, a :class:`~trellis2.pipelines.TexturingPipeline`. Every default shown on the page is read from the
-pipelines themselves — their sampler parameters (the pipeline files', else the official ones), the default
-pipeline type, the export defaults of :meth:`~trellis2.pipelines.ImageTo3DPipeline.export_glb` and the
+parsed pipeline folders (the same ``SamplerSpec`` objects the loaded pipelines use) — their sampler parameters
+(the pipeline files', else the official ones), the default pipeline type, the export defaults of :meth:`~trellis2.pipelines.ImageTo3DPipeline.export_glb` and the
 texture size of :meth:`~trellis2.pipelines.TexturingPipeline.run` — so nothing is restated here; the
 command line may only replace the export values shown at start (``--texture-size``, ``--decimation-target``).
 No gradio in this module: it is plain Python, testable without a web server.
@@ -14,18 +14,20 @@ from __future__ import annotations
 import inspect
 import json
 import secrets
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Optional, Union
+from typing import Any, Callable, Mapping, Optional, Union
 
 from PIL import Image
 
-from trellis2.pipelines import (PIPELINE_TYPES, GenerationResult, ImageTo3DPipeline, TexturingPipeline,
-                                TexturingResult, preprocess_image)
-from trellis2.pipelines.release import STAGES, TEXTURING_STAGES
+from trellis2.pipelines import (PIPELINE_TYPES, GenerationResult, ImageTo3DPipeline, PipelineConfigError,
+                                PipelineSpec, SamplerSpec, TexturingPipeline, TexturingResult, preprocess_image)
+from trellis2.pipelines.release import MODEL_KEYS, STAGES, TEXTURING_MODEL_KEYS, TEXTURING_STAGES
+from trellis2.pipelines.spec import model_files
 
 __all__ = ["MAX_SEED", "SAMPLER_CONTROLS", "TEXTURE_SIZES", "MESH_SUFFIXES", "DemoDefaults", "TexturingDefaults",
-           "DemoOutput", "DemoBackend", "TexturingUnavailableError", "random_seed"]
+           "DemoOutput", "DemoBackend", "TexturingUnavailableError", "PipelinesLoadingError", "random_seed"]
 
 MAX_SEED = 2**31 - 1
 SAMPLER_CONTROLS = ("steps", "guidance_strength", "guidance_rescale", "rescale_t")
@@ -36,6 +38,10 @@ MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off")  # what the te
 
 class TexturingUnavailableError(RuntimeError):
     """The demo was started without a texturing pipeline."""
+
+
+class PipelinesLoadingError(RuntimeError):
+    """A request came before the pipelines were loaded (with a timeout), or their load failed."""
 
 
 def random_seed() -> int:
@@ -82,36 +88,116 @@ class DemoOutput:
 
 
 class DemoBackend:
-    """The pipelines behind the demo.
+    """The pipelines behind the demo, and the defaults the page shows before they are loaded.
+
+    The page is built from the parsed pipeline folders alone (:meth:`from_specs`), so the server can answer
+    while the models load; :meth:`load` then loads them, and every call that needs a pipeline waits for that.
 
     Args:
-        pipeline: the image-to-3D pipeline.
-        texturing: the texturing pipeline, or None (the texturing tab then says that it is not available).
+        load: returns ``(image-to-3D pipeline, texturing pipeline or None)``; called once, by :meth:`load`.
+        samplers: ``{stage: SamplerSpec}`` of the image-to-3D pipeline (its defaults on the page).
+        pipeline_type: the pipeline's default type.
+        texturing_samplers: the texturing pipeline's ``{"tex_slat": SamplerSpec}``, or None when there is no
+            texturing pipeline (the texturing tab then says that it is not available).
         texture_size / decimation_target: the export values shown at start (``None``: ``export_glb``'s own).
     """
 
-    def __init__(self, pipeline: ImageTo3DPipeline, texturing: Optional[TexturingPipeline] = None, *,
+    def __init__(self, load: Callable[[], tuple[ImageTo3DPipeline, Optional[TexturingPipeline]]], *,
+                 samplers: Mapping[str, SamplerSpec], pipeline_type: str,
+                 texturing_samplers: Optional[Mapping[str, SamplerSpec]] = None,
                  texture_size: Optional[int] = None, decimation_target: Optional[int] = None):
-        self.pipeline = pipeline
-        self.texturing = texturing
         export_glb = ImageTo3DPipeline.export_glb
         decimation_target = int(_default(export_glb, "decimation_target") if decimation_target is None
                                 else decimation_target)
         if decimation_target < 1:
             raise ValueError(f"decimation_target must be >= 1, got {decimation_target}")
         self.defaults = DemoDefaults(
-            pipeline_type=pipeline.default_pipeline_type, pipeline_types=tuple(PIPELINE_TYPES),
-            samplers={s: {c: pipeline.samplers[s].params[c] for c in SAMPLER_CONTROLS} for s in STAGES},
+            pipeline_type=pipeline_type, pipeline_types=tuple(PIPELINE_TYPES),
+            samplers={s: {c: samplers[s].params[c] for c in SAMPLER_CONTROLS} for s in STAGES},
             decimation_target=decimation_target,
             texture_size=_texture_size(_default(export_glb, "texture_size") if texture_size is None else texture_size))
-        self.texturing_defaults = None if texturing is None else TexturingDefaults(
-            samplers={s: {c: texturing.samplers[s].params[c] for c in SAMPLER_CONTROLS} for s in TEXTURING_STAGES},
+        self.texturing_defaults = None if texturing_samplers is None else TexturingDefaults(
+            samplers={s: {c: texturing_samplers[s].params[c] for c in SAMPLER_CONTROLS} for s in TEXTURING_STAGES},
             texture_size=_texture_size(_default(TexturingPipeline.run, "texture_size") if texture_size is None
                                        else texture_size))
+        self._load = load
+        self._load_lock = threading.Lock()
+        self._loaded = threading.Event()
+        self._load_error: Optional[BaseException] = None
+        self._pipeline: Optional[ImageTo3DPipeline] = None
+        self._texturing: Optional[TexturingPipeline] = None
+
+    @classmethod
+    def from_specs(cls, spec: PipelineSpec, texturing_spec: Optional[PipelineSpec] = None, *,
+                   device: str = "cpu", texture_size: Optional[int] = None,
+                   decimation_target: Optional[int] = None) -> "DemoBackend":
+        """A backend over parsed pipeline folders, not loaded yet; a missing model file fails here, naming it."""
+        for key in MODEL_KEYS:
+            model_files(spec, key)
+        if texturing_spec is not None:
+            if "tex_slat" not in texturing_spec.samplers:
+                raise PipelineConfigError(f"{texturing_spec.source}: not a texturing pipeline (no tex_slat sampler)")
+            for key in TEXTURING_MODEL_KEYS:
+                model_files(texturing_spec, key)
+
+        def load():
+            pipeline = ImageTo3DPipeline.from_spec(spec, device=device)
+            texturing = None if texturing_spec is None else TexturingPipeline.from_spec(texturing_spec, device=device)
+            return pipeline, texturing
+
+        return cls(load, samplers=spec.samplers, pipeline_type=spec.default_pipeline_type,
+                   texturing_samplers=None if texturing_spec is None else texturing_spec.samplers,
+                   texture_size=texture_size, decimation_target=decimation_target)
+
+    @classmethod
+    def from_pipelines(cls, pipeline: ImageTo3DPipeline, texturing: Optional[TexturingPipeline] = None, *,
+                       texture_size: Optional[int] = None, decimation_target: Optional[int] = None) -> "DemoBackend":
+        """A ready backend over pipelines that are loaded already."""
+        backend = cls(lambda: (pipeline, texturing), samplers=pipeline.samplers,
+                      pipeline_type=pipeline.default_pipeline_type,
+                      texturing_samplers=None if texturing is None else texturing.samplers,
+                      texture_size=texture_size, decimation_target=decimation_target)
+        backend.load()
+        return backend
+
+    def load(self) -> None:
+        """Load the pipelines (the first call does; later ones return). A failure is raised here and kept:
+        every later request then reports it."""
+        with self._load_lock:
+            if self._loaded.is_set():
+                return
+            try:
+                self._pipeline, self._texturing = self._load()
+            except BaseException as exc:  # Ctrl-C during the load too: requests must not wait forever
+                self._load_error = exc
+                raise
+            finally:
+                self._loaded.set()
+
+    @property
+    def is_loaded(self) -> bool:
+        return self._loaded.is_set() and self._load_error is None
+
+    def _pipelines(self, timeout: Optional[float] = None) -> tuple[ImageTo3DPipeline, Optional[TexturingPipeline]]:
+        """The loaded pipelines, waiting for :meth:`load` (up to ``timeout`` seconds; None: as long as it takes)."""
+        if not self._loaded.wait(timeout):
+            raise PipelinesLoadingError("the models are still loading; try again in a moment")
+        if self._load_error is not None:
+            raise PipelinesLoadingError(f"the pipelines failed to load: {type(self._load_error).__name__}: "
+                                        f"{self._load_error}") from self._load_error
+        return self._pipeline, self._texturing
+
+    @property
+    def pipeline(self) -> ImageTo3DPipeline:
+        return self._pipelines()[0]
+
+    @property
+    def texturing(self) -> Optional[TexturingPipeline]:
+        return self._pipelines()[1]
 
     @property
     def has_texturing(self) -> bool:
-        return self.texturing is not None
+        return self.texturing_defaults is not None
 
     def preprocess(self, image: Image.Image) -> Image.Image:
         """The conditioning image the pipeline will see (background removed, square crop, premultiplied)."""
@@ -124,13 +210,14 @@ class DemoBackend:
         if pipeline_type not in PIPELINE_TYPES:
             raise ValueError(f"pipeline type {pipeline_type!r} is not one of {list(PIPELINE_TYPES)}")
         texture_size = _texture_size(texture_size)
-        result: GenerationResult = self.pipeline.run(image, seed=int(seed), pipeline_type=pipeline_type,
-                                                     sampler_params=_controls(sampler_params), progress=progress)
+        pipeline = self.pipeline
+        result: GenerationResult = pipeline.run(image, seed=int(seed), pipeline_type=pipeline_type,
+                                                sampler_params=_controls(sampler_params), progress=progress)
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         glb = out_dir / f"trellis2_{pipeline_type}_{int(seed)}.glb"
-        self.pipeline.export_glb(result, glb, decimation_target=int(decimation_target),
-                                 texture_size=int(texture_size), progress=progress)
+        pipeline.export_glb(result, glb, decimation_target=int(decimation_target), texture_size=int(texture_size),
+                            progress=progress)
         glb.with_suffix(".json").write_text(json.dumps(result.info, indent=2, default=str) + "\n")
         return DemoOutput(glb, result.image, result.info)
 
@@ -139,18 +226,19 @@ class DemoBackend:
                 progress: bool = True) -> DemoOutput:
         """Mesh file + image → ``out_dir/textured_<mesh name>_<seed>.glb``: the mesh's own geometry and UVs
         with baked PBR textures (+ its ``.json`` info next to it)."""
-        if self.texturing is None:
+        if not self.has_texturing:
             raise TexturingUnavailableError("this demo was started without a texturing pipeline "
                                             "(the pipeline folder has no texturing_pipeline.json / .yaml)")
         mesh = Path(mesh)
         if mesh.suffix.lower() not in MESH_SUFFIXES:
             raise ValueError(f"{mesh.name}: a mesh must be one of {', '.join(MESH_SUFFIXES)}")
-        result: TexturingResult = self.texturing.run(mesh, image, seed=int(seed), texture_size=_texture_size(texture_size),
-                                                     sampler_params=_controls(sampler_params), progress=progress)
+        texturing = self.texturing
+        result: TexturingResult = texturing.run(mesh, image, seed=int(seed), texture_size=_texture_size(texture_size),
+                                                sampler_params=_controls(sampler_params), progress=progress)
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         glb = out_dir / f"textured_{mesh.stem}_{int(seed)}.glb"
-        self.texturing.export_glb(result, glb, progress=progress)
+        texturing.export_glb(result, glb, progress=progress)
         glb.with_suffix(".json").write_text(json.dumps(result.info, indent=2, default=str) + "\n")
         return DemoOutput(glb, result.image, result.info)
 

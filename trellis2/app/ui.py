@@ -16,7 +16,7 @@ from typing import Any, Optional
 from PIL import Image
 
 from trellis2.app.adapter import (MAX_SEED, MESH_SUFFIXES, SAMPLER_CONTROLS, TEXTURE_SIZES, DemoBackend,
-                                  TexturingUnavailableError, random_seed)
+                                  PipelinesLoadingError, TexturingUnavailableError, random_seed)
 from trellis2.app.sessions import SessionDirs
 from trellis2.pipelines import GenerationError, ImageReadError
 from trellis2.ovoxel import AssetLoadError, MeshInputError
@@ -38,8 +38,8 @@ _CONTROL_RANGES = {"steps": (1, 50, 1), "guidance_strength": (0.0, 10.0, 0.1),
                    "guidance_rescale": (0.0, 1.0, 0.01), "rescale_t": (0.0, 10.0, 0.1)}
 _CONTROL_LABELS = {"steps": "Steps", "guidance_strength": "Guidance strength",
                    "guidance_rescale": "Guidance rescale", "rescale_t": "Rescale t"}
-_USER_ERRORS = (GenerationError, ImageReadError, TexturingUnavailableError, AssetLoadError, MeshInputError,
-                ValueError)
+_USER_ERRORS = (GenerationError, ImageReadError, TexturingUnavailableError, PipelinesLoadingError, AssetLoadError,
+                MeshInputError, ValueError)
 
 
 def control_name(stage: str, control: str) -> str:
@@ -77,6 +77,10 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
     """The page; launch it with ``.queue().launch(...)``. Generated files go to ``sessions``' folders."""
     d = backend.defaults
 
+    def show_model_loading(progress) -> None:
+        if not backend.is_loaded:
+            progress(0.0, desc="loading the models (once, after the server started)")
+
     def preprocess(image: Optional[Image.Image]) -> Optional[Image.Image]:
         if image is None:
             return None
@@ -94,6 +98,7 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
         for old in folder.glob("trellis2_*"):
             old.unlink()  # the page already holds its own copy of an earlier result
         seed = random_seed() if randomize_seed else int(seed)
+        show_model_loading(progress)
         try:
             out = backend.generate(image, folder, seed=seed, pipeline_type=str(pipeline_type),
                                    sampler_params=_params(STAGES, controls), decimation_target=int(decimation_target),
@@ -111,6 +116,7 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
         for old in folder.glob("textured_*"):
             old.unlink()
         seed = random_seed() if randomize_seed else int(seed)
+        show_model_loading(progress)
         try:
             out = backend.texture(mesh, image, folder, seed=seed, sampler_params=_params(TEXTURING_STAGES, controls),
                                   texture_size=int(texture_size))

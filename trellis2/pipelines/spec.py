@@ -47,7 +47,7 @@ from trellis2.registry import FLOW_SAMPLERS, MODELS
 from trellis2.utils.weights import EXPORT_FORMAT, read_state_dict
 
 __all__ = ["PipelineConfigError", "SamplerSpec", "PipelineSpec", "read_pipeline_spec", "read_texturing_spec",
-           "load_pipeline_model", "build_pipeline_model", "PIPELINE_FILES", "TEXTURING_FILES"]
+           "model_files", "load_pipeline_model", "build_pipeline_model", "PIPELINE_FILES", "TEXTURING_FILES"]
 
 PIPELINE_FILES = ("pipeline.yaml", "pipeline.json")
 TEXTURING_FILES = ("texturing_pipeline.yaml", "texturing_pipeline.json")
@@ -252,8 +252,9 @@ def build_pipeline_model(name: str, args: Mapping[str, Any]) -> nn.Module:
     return build_official(name, args)
 
 
-def load_pipeline_model(spec: PipelineSpec, key: str) -> nn.Module:
-    """Build and load model ``key`` of a pipeline folder (official checkpoint or trellis2 export)."""
+def model_files(spec: PipelineSpec, key: str) -> tuple[Path, Path]:
+    """The ``.json`` config and ``.safetensors`` weights of model ``key``; ``ModelFileNotFoundError`` names
+    the missing one and where it goes."""
     base = spec.model_path(key)
     config, weights = base.with_suffix(".json"), base.with_suffix(".safetensors")
     hint = (f"put the checkpoint's {config.name} and {weights.name} in {config.parent} (the release's "
@@ -262,6 +263,12 @@ def load_pipeline_model(spec: PipelineSpec, key: str) -> nn.Module:
         raise ModelFileNotFoundError(f"model {key!r}: {config} not found; {hint}")
     if not weights.is_file():
         raise ModelFileNotFoundError(f"model {key!r}: weights {weights} not found; {hint}")
+    return config, weights
+
+
+def load_pipeline_model(spec: PipelineSpec, key: str) -> nn.Module:
+    """Build and load model ``key`` of a pipeline folder (official checkpoint or trellis2 export)."""
+    config, weights = model_files(spec, key)
     meta = json.loads(config.read_text())
     if isinstance(meta, dict) and meta.get("format") == EXPORT_FORMAT:
         model_spec = dict(meta["model"])
