@@ -94,8 +94,8 @@ def main(argv: Optional[list[str]] = None) -> int:
                                     mcp_server=False, pwa=False, show_error=True, quiet=True,
                                     allowed_paths=[str(sessions.root)], prevent_thread_lock=True)
             what = "image to 3D and texturing" if texturing_spec is not None else "image to 3D (no texturing pipeline)"
-            print(f"trellis2.app: serving {args.pipeline}, {what}, at {url} (page ready {time.perf_counter() - _STARTED:.1f} s "
-                  f"after start; session files in {sessions.root}, gradio cache cleaned every {CACHE_CLEANUP[0]} s); "
+            print(f"trellis2.app: serving {args.pipeline}, {what}, at {url} "
+                  f"(page ready {time.perf_counter() - _STARTED:.1f} s after start; session files in {sessions.root}, gradio cache cleaned every {CACHE_CLEANUP[0]} s); "
                   f"loading the models", flush=True)
             try:
                 backend.load()
