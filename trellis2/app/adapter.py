@@ -4,8 +4,9 @@
 one, a :class:`~trellis2.pipelines.TexturingPipeline`. Every default shown on the page is read from the
 parsed pipeline folders (the same ``SamplerSpec`` objects the loaded pipelines use) — their sampler parameters
 (the pipeline files', else the official ones), the default pipeline type, the export defaults of
-:meth:`~trellis2.pipelines.ImageTo3DPipeline.export_glb` and the texture size of :meth:`~trellis2.pipelines.TexturingPipeline.run` — so nothing is restated here; the
-command line may only replace the export values shown at start (``--texture-size``, ``--decimation-target``).
+:meth:`~trellis2.pipelines.ImageTo3DPipeline.export_glb` and the texture size of
+:meth:`~trellis2.pipelines.TexturingPipeline.run` — so nothing is restated here; the command line may only
+replace the export values shown at start (``--texture-size``, ``--decimation-target``).
 No gradio in this module: it is plain Python, testable without a web server.
 """
 
