@@ -1,6 +1,6 @@
 """Write a complete random-weight image-to-3D pipeline in the official layout (tests, demos).
 
-    python tools/make_tiny_pipeline.py OUT_DIR [--seed 0] [--steps 12]
+    python tools/make_tiny_pipeline.py OUT_DIR [--seed 0] [--steps 12] [--size tiny|small]
 
 then ``python -m trellis2.generate image=IMG pipeline=OUT_DIR output=OUT``, or for texturing
 ``python -m trellis2.generate mesh=MESH image=IMG pipeline=OUT_DIR output=OUT``. See
@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 
-from trellis2.pipelines.tiny import make_tiny_pipeline
+from trellis2.pipelines.tiny import SIZES, make_tiny_pipeline
 
 
 def main(argv=None) -> int:
@@ -21,9 +21,11 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=12, help="sampling steps of every stage")
     parser.add_argument("--texturing-resolution", type=int, default=None,
                         help="O-Voxel resolution of texturing_pipeline.json (default: the tiny pipeline's)")
+    parser.add_argument("--size", choices=SIZES, default="tiny",
+                        help="model sizes: tiny (tests, demos) or small (the small model presets, for timings)")
     args = parser.parse_args(argv)
     extra = {} if args.texturing_resolution is None else {"texturing_resolution": args.texturing_resolution}
-    print(make_tiny_pipeline(args.out_dir, seed=args.seed, steps=args.steps, **extra))
+    print(make_tiny_pipeline(args.out_dir, seed=args.seed, steps=args.steps, size=args.size, **extra))
     return 0
 
 

@@ -21,7 +21,8 @@ from trellis2.pipelines import (MODEL_KEYS, PAPER_MODEL_CONFIGS, ImageTo3DPipeli
 from trellis2.pipelines.background import BiRefNetRemover, build_background_remover
 from trellis2.pipelines.release import OFFICIAL_SAMPLER_PARAMS
 from trellis2.pipelines.spec import paper_models_on_meta, spec_from_args
-from trellis2.pipelines.tiny import TINY_MODEL_CONFIGS
+from trellis2.pipelines.tiny import TINY_MODEL_CONFIGS, pipeline_configs
+from trellis2.utils.presets import preset_kwargs
 from trellis2.utils.weights import EXPORT_FORMAT
 
 # official-state-dicts.json entry per model; the 1024 flows share the 512 architecture
@@ -57,6 +58,24 @@ def test_paper_size_pipeline_on_meta_has_the_official_parameter_counts(design_di
         ours = {k: list(v.shape) for k, v in model.state_dict().items()}
         assert set(ours) == set(theirs), key
     print(f"total: {total:,} parameters")
+
+
+def test_small_pipeline_models_are_the_small_presets_and_fit_together():
+    configs, encoder, vit = pipeline_configs("small")
+    models = paper_models_on_meta(configs)
+    flow = preset_kwargs("shape_flow", "small")
+    for key in ("sparse_structure_flow_model", "shape_slat_flow_model_512", "tex_slat_flow_model_1024"):
+        args = configs[key]["args"]
+        assert (args["model_channels"], args["num_blocks"]) == (flow["model_channels"], flow["num_blocks"]), key
+        assert args["cond_channels"] == vit["hidden_size"], key  # the conditioner feeds every flow
+    assert configs["shape_slat_decoder"]["args"]["model_channels"] == preset_kwargs("scvae_shape_decoder",
+                                                                                     "small")["model_channels"]
+    assert encoder["args"]["model_channels"] == preset_kwargs("scvae_encoder", "small")["model_channels"]
+    counts = {k: sum(p.numel() for p in m.parameters()) for k, m in models.items()}
+    tiny = {k: sum(p.numel() for p in m.parameters()) for k, m in paper_models_on_meta(TINY_MODEL_CONFIGS).items()}
+    assert all(counts[k] > 4 * tiny[k] for k in MODEL_KEYS), (counts, tiny)
+    with pytest.raises(ValueError, match="known sizes"):
+        pipeline_configs("medium")
 
 
 def test_tiny_official_layout_loads(tiny_pipeline_dir, tiny_pipeline):

@@ -35,10 +35,16 @@ from trellis2.pipelines.release import (MODEL_KEYS, OFFICIAL_SAMPLER_PARAMS, OFF
                                         TEXTURING_MODEL_KEYS, TEXTURING_STAGES)
 from trellis2.pipelines.spec import build_pipeline_model
 from trellis2.sparse import SparseTensor
+from trellis2.utils.presets import preset_kwargs
 
-__all__ = ["TINY_MODEL_CONFIGS", "TINY_SHAPE_ENCODER_CONFIG", "TINY_CONDITIONER", "make_tiny_pipeline"]
+__all__ = ["SIZES", "TINY_MODEL_CONFIGS", "TINY_SHAPE_ENCODER_CONFIG", "TINY_CONDITIONER", "pipeline_configs",
+           "make_tiny_pipeline"]
 
 _COND = 64  # conditioner width = the flows' cond_channels
+SIZES = ("tiny", "small")
+"""``tiny``: the CPU test size below. ``small``: the flows, SS decoder and SC-VAE decoders at the ``small``
+model presets of ``conf/model_preset`` (width 384 × 8 blocks flows, conditioned on a width-1024 ViT as the
+release's DINOv3-L), the same official layout — for timing the pipeline at a size between tiny and paper."""
 
 
 def _flow(**extra: Any) -> dict[str, Any]:
@@ -75,6 +81,35 @@ TINY_SHAPE_ENCODER_CONFIG = {"name": "FlexiDualGridVaeEncoder", "args": {
 
 TINY_CONDITIONER = {"hidden_size": _COND, "num_hidden_layers": 2, "num_attention_heads": 2, "intermediate_size": 128,
                     "patch_size": 16, "num_register_tokens": 4, "image_size": 64}
+
+_FLOW_PRESETS = {"sparse_structure_flow_model": "ss_flow", "shape_slat_flow_model_512": "shape_flow",
+                 "shape_slat_flow_model_1024": "shape_flow", "tex_slat_flow_model_512": "material_flow",
+                 "tex_slat_flow_model_1024": "material_flow"}
+_FLOW_SIZE_KEYS = ("model_channels", "cond_channels", "num_blocks", "num_heads", "mlp_ratio")
+
+
+def pipeline_configs(size: str = "tiny") -> tuple[dict[str, dict[str, Any]], dict[str, Any], dict[str, Any]]:
+    """``(model configs by MODEL_KEYS, shape encoder config, conditioner ViT config)`` of a pipeline ``size``."""
+    if size == "tiny":
+        return TINY_MODEL_CONFIGS, TINY_SHAPE_ENCODER_CONFIG, TINY_CONDITIONER
+    if size != "small":
+        raise ValueError(f"pipeline size {size!r}: known sizes {list(SIZES)}")
+    configs = {k: {"name": c["name"], "args": dict(c["args"])} for k, c in TINY_MODEL_CONFIGS.items()}
+    for key, preset in _FLOW_PRESETS.items():
+        small = preset_kwargs(preset, "small")
+        configs[key]["args"].update({k: small[k] for k in _FLOW_SIZE_KEYS})
+    ss_dec = preset_kwargs("ss_vae_decoder", "small")
+    configs["sparse_structure_decoder"]["args"].update(
+        {k: ss_dec[k] for k in ("channels", "num_res_blocks", "num_res_blocks_middle")})
+    for key, preset in (("shape_slat_decoder", "scvae_shape_decoder"), ("tex_slat_decoder", "scvae_material_decoder")):
+        dec = preset_kwargs(preset, "small")
+        configs[key]["args"].update({k: dec[k] for k in ("model_channels", "num_blocks")})
+    enc = preset_kwargs("scvae_encoder", "small")
+    encoder = {"name": TINY_SHAPE_ENCODER_CONFIG["name"],
+               "args": {**TINY_SHAPE_ENCODER_CONFIG["args"], **{k: enc[k] for k in ("model_channels", "num_blocks")}}}
+    cond = configs["sparse_structure_flow_model"]["args"]["cond_channels"]
+    vit = {**TINY_CONDITIONER, "hidden_size": cond, "num_attention_heads": 16, "intermediate_size": 4 * cond}
+    return configs, encoder, vit
 
 
 def _fill_zero_weights(model: nn.Module, gen: torch.Generator, std: float = 0.02) -> None:
@@ -118,13 +153,16 @@ def _save(model: nn.Module, config: dict, base: Path) -> None:
 
 @torch.no_grad()
 def make_tiny_pipeline(out_dir: Union[str, Path], *, seed: int = 0, ss_occupancy: float = 0.0004,
-                       subdivision_keep: float = 0.5, steps: int = 12, texturing_resolution: int = 64) -> Path:
+                       subdivision_keep: float = 0.5, steps: int = 12, texturing_resolution: int = 64,
+                       size: str = "tiny") -> Path:
     """Write the tiny random pipeline to ``out_dir`` (official layout); returns the folder.
 
+    ``size``: ``tiny`` or ``small`` (:data:`SIZES`).
     ``steps``: sampling steps of every stage (the other sampler parameters are the official ones). The
     complex RoPE buffer of the SS flow is not stored (it is recomputed; loading is non-strict, as official).
     ``texturing_resolution``: the O-Voxel resolution of ``texturing_pipeline.json`` (a multiple of 16).
     """
+    model_configs, encoder_config, vit_config = pipeline_configs(size)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     gen = torch.Generator().manual_seed(int(seed))
@@ -132,7 +170,7 @@ def make_tiny_pipeline(out_dir: Union[str, Path], *, seed: int = 0, ss_occupancy
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed))
         for key in MODEL_KEYS:
-            cfg = TINY_MODEL_CONFIGS[key]
+            cfg = model_configs[key]
             model = build_pipeline_model(cfg["name"], cfg["args"]).eval()
             if "flow" in key:
                 _randomize_flow(model, gen)
@@ -142,11 +180,11 @@ def make_tiny_pipeline(out_dir: Union[str, Path], *, seed: int = 0, ss_occupancy
                 _calibrate_ss_decoder(model, gen, ss_occupancy)
             elif key == "shape_slat_decoder":
                 _calibrate_shape_decoder(model, gen, subdivision_keep)
-            name = f"ckpts/{key}_tiny"
+            name = f"ckpts/{key}_{size}"
             _save(model, cfg, out / name)
             models[key] = name
-        vit = transformers.DINOv3ViTModel(transformers.DINOv3ViTConfig(**TINY_CONDITIONER)).eval()
-    vit.save_pretrained(str(out / "ckpts" / "dinov3_tiny"))
+        vit = transformers.DINOv3ViTModel(transformers.DINOv3ViTConfig(**vit_config)).eval()
+    vit.save_pretrained(str(out / "ckpts" / f"dinov3_{size}"))
     norm = {k: {"mean": (torch.randn(32, generator=gen) * 0.1).tolist(),
                 "std": (0.75 + 0.5 * torch.rand(32, generator=gen)).tolist()} for k in ("shape", "tex")}
     args = {
@@ -156,7 +194,7 @@ def make_tiny_pipeline(out_dir: Union[str, Path], *, seed: int = 0, ss_occupancy
         "shape_slat_normalization": norm["shape"],
         "tex_slat_normalization": norm["tex"],
         "image_cond_model": {"name": "DinoV3FeatureExtractor",
-                             "args": {"model_name": "ckpts/dinov3_tiny", "image_size": TINY_CONDITIONER["image_size"]}},
+                             "args": {"model_name": f"ckpts/dinov3_{size}", "image_size": vit_config["image_size"]}},
         "rembg_model": {"name": "none", "args": {}},
         "default_pipeline_type": "1024_cascade",
         "low_vram": True,
@@ -165,11 +203,11 @@ def make_tiny_pipeline(out_dir: Union[str, Path], *, seed: int = 0, ss_occupancy
     # the shape encoder after everything else (its own generator), so the image-to-3D models stay as they were
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed) + 1)
-        cfg = TINY_SHAPE_ENCODER_CONFIG
+        cfg = encoder_config
         encoder = build_pipeline_model(cfg["name"], cfg["args"]).eval()
         _fill_zero_weights(encoder, torch.Generator().manual_seed(int(seed) + 1))
-        _save(encoder, cfg, out / "ckpts" / "shape_slat_encoder_tiny")
-    models["shape_slat_encoder"] = "ckpts/shape_slat_encoder_tiny"
+        _save(encoder, cfg, out / "ckpts" / f"shape_slat_encoder_{size}")
+    models["shape_slat_encoder"] = f"ckpts/shape_slat_encoder_{size}"
     tex_args = {**{k: v for k, v in args.items() if k not in ("models", "default_pipeline_type")
                    and not (k.endswith("_sampler") and k[:-len("_sampler")] not in TEXTURING_STAGES)},
                 "models": {k: models[k] for k in TEXTURING_MODEL_KEYS}, "resolution": int(texturing_resolution)}
