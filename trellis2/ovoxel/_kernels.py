@@ -577,240 +577,355 @@ def merge_slabs(counts, stamps, keys, flags, dv):
     return okeys, oflags, odv
 
 
+@njit(cache=True)
+def decode_voxels(keys, flags, res):
+    """Linear keys ``x·R²+y·R+z`` → (N, 3) int32 coordinates, and the flag bits → (N, 3) bool (one pass)."""
+    n = keys.shape[0]
+    coords = np.empty((n, 3), dtype=np.int32)
+    fb = np.empty((n, 3), dtype=np.bool_)
+    rr = np.int64(res) * np.int64(res)
+    for i in range(n):
+        key = keys[i]
+        coords[i, 0] = key // rr
+        coords[i, 1] = (key // res) % res
+        coords[i, 2] = key % res
+        f = flags[i]
+        fb[i, 0] = (f & 1) != 0
+        fb[i, 1] = (f & 2) != 0
+        fb[i, 2] = (f & 4) != 0
+    return coords, fb
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Official float32 solve (emulate_official_precision): Eigen's ColPivHouseholderQR on the float32 world-frame
 # 4x4 quadric, then the official 6 + 12 + 8 candidate enumeration with float32 energies. Many voxels whose
 # unconstrained minimum leaves the box have candidates whose energies differ by less than the float32
 # rounding of ``pᵀQp`` (O(1) terms cancelling to O(vs²)), so the official choice among them is decided by
 # rounding: only the same float32 operations in the same order reproduce it.
+#
+# The kernels below are written on scalars, with the fixed sizes (3×3 and 2×2) unrolled, so that the whole
+# per-voxel solve stays in registers; every float32 operation and its order is Eigen's.
 # ---------------------------------------------------------------------------------------------------------
 _F32_EPS = np.float32(1.1920929e-07)
 _F32_TINY = np.float32(1.1754944e-38)
+_F32_SQRT_EPS = np.sqrt(_F32_EPS)      # Eigen's norm-downdate threshold, sqrt(epsilon) in float32
+_F32_ZERO = np.float32(0.0)
+_F32_ONE = np.float32(1.0)
+_F32_INF = np.float32(np.inf)
 
 
 @njit(cache=True, inline="always")
-def _sqnorm_fixed(a, k, n):
-    # squared norm of a fixed-size column of n <= 3 floats: Eigen unrolls it as x0 + (x1 + x2)
-    if n == 1:
-        return a[0, k] * a[0, k]
-    if n == 2:
-        return a[0, k] * a[0, k] + a[1, k] * a[1, k]
-    return a[0, k] * a[0, k] + (a[1, k] * a[1, k] + a[2, k] * a[2, k])
+def _householder(c0, tail_sq):
+    """Eigen's ``makeHouseholder`` of a column with head ``c0`` and squared tail norm ``tail_sq``:
+    ``(beta, tau, den)``; the tail is divided by ``den``, or set to zero when ``den`` is 0 (``tau = 0``)."""
+    if tail_sq <= _F32_TINY:
+        return c0, _F32_ZERO, _F32_ZERO
+    beta = np.sqrt(c0 * c0 + tail_sq)
+    if c0 >= _F32_ZERO:
+        beta = -beta
+    return beta, (beta - c0) / beta, c0 - beta
 
 
 @njit(cache=True, inline="always")
-def _cpqr_decompose(a, n, hc, perm, nd, nu, trans):
-    """In-place ColPivHouseholderQR of the n×n (n <= 3) float32 block ``a`` as Eigen computes it (column
-    norms, pivoting on the largest updated norm, Householder reflectors, norm downdating). Returns the
-    number of non-zero pivots."""
-    one = np.float32(1.0)
-    zero = np.float32(0.0)
-    for k in range(n):
-        nd[k] = np.sqrt(_sqnorm_fixed(a, k, n))
-        nu[k] = nd[k]
-    mx = nu[0]
-    for k in range(1, n):
-        if nu[k] > mx:
-            mx = nu[k]
+def _tail(x, den):
+    return x / den if den != _F32_ZERO else _F32_ZERO
+
+
+@njit(cache=True, inline="always")
+def _downdate(nu, nd, top, tail_sq):
+    """Eigen's column-norm downdate after a Householder step: ``(updated norm, exact norm)``."""
+    if nu != _F32_ZERO:
+        temp = abs(top) / nu
+        temp = (_F32_ONE + temp) * (_F32_ONE - temp)
+        if temp < _F32_ZERO:
+            temp = _F32_ZERO
+        ratio = nu / nd
+        temp2 = temp * (ratio * ratio)
+        if temp2 <= _F32_SQRT_EPS:
+            nd = np.sqrt(tail_sq)
+            return nd, nd
+        return nu * np.sqrt(temp), nd
+    return nu, nd
+
+
+@njit(cache=True, inline="always")
+def _cpqr3(a00, a01, a02, a10, a11, a12, a20, a21, a22):
+    """ColPivHouseholderQR of a 3×3 float32 matrix as Eigen computes it (column norms, pivoting on the
+    largest updated norm, Householder reflectors, norm downdating). Returns the upper triangle ``R`` (r00,
+    r01, r02, r11, r12, r22), the reflectors' essential parts (e10, e20, e21) and coefficients (tau0, tau1;
+    the last one is 0), the number of non-zero pivots and the column permutation (p0, p1, p2)."""
+    nd0 = np.sqrt(a00 * a00 + (a10 * a10 + a20 * a20))
+    nd1 = np.sqrt(a01 * a01 + (a11 * a11 + a21 * a21))
+    nd2 = np.sqrt(a02 * a02 + (a12 * a12 + a22 * a22))
+    nu0, nu1, nu2 = nd0, nd1, nd2
+    mx = nu0
+    if nu1 > mx:
+        mx = nu1
+    if nu2 > mx:
+        mx = nu2
     t = mx * _F32_EPS
-    thr = t * t / np.float32(n)
-    ndt = np.sqrt(_F32_EPS)
-    nz = n
-    for k in range(n):
-        bi = k
-        bv = nu[k]
-        for j in range(k + 1, n):
-            if nu[j] > bv:
-                bi = j
-                bv = nu[j]
-        if nz == n and bv * bv < thr * np.float32(n - k):
-            nz = k
-        trans[k] = bi
-        if bi != k:
-            for r in range(n):
-                tmp = a[r, k]
-                a[r, k] = a[r, bi]
-                a[r, bi] = tmp
-            tmp = nu[k]
-            nu[k] = nu[bi]
-            nu[bi] = tmp
-            tmp = nd[k]
-            nd[k] = nd[bi]
-            nd[bi] = tmp
-        c0 = a[k, k]
-        tsq = zero
-        if k + 1 < n:
-            tsq = a[k + 1, k] * a[k + 1, k]
-            for i in range(k + 2, n):
-                tsq = tsq + a[i, k] * a[i, k]
-        if tsq <= _F32_TINY:
-            tau = zero
-            beta = c0
-            for i in range(k + 1, n):
-                a[i, k] = zero
-        else:
-            beta = np.sqrt(c0 * c0 + tsq)
-            if c0 >= zero:
-                beta = -beta
-            den = c0 - beta
-            for i in range(k + 1, n):
-                a[i, k] = a[i, k] / den
-            tau = (beta - c0) / beta
-        a[k, k] = beta
-        hc[k] = tau
-        if n - k > 1 and tau != zero:
-            for j in range(k + 1, n):
-                tmp = a[k + 1, k] * a[k + 1, j]
-                for i in range(k + 2, n):
-                    tmp = tmp + a[i, k] * a[i, j]
-                tmp = tmp + a[k, j]
-                a[k, j] = a[k, j] - tau * tmp
-                for i in range(k + 1, n):
-                    a[i, j] = a[i, j] - tmp * (tau * a[i, k])
-        for j in range(k + 1, n):
-            if nu[j] != zero:
-                temp = abs(a[k, j]) / nu[j]
-                temp = (one + temp) * (one - temp)
-                if temp < zero:
-                    temp = zero
-                ratio = nu[j] / nd[j]
-                temp2 = temp * (ratio * ratio)
-                if temp2 <= ndt:
-                    s = zero
-                    if k + 1 < n:
-                        s = a[k + 1, j] * a[k + 1, j]
-                        for i in range(k + 2, n):
-                            s = s + a[i, j] * a[i, j]
-                    nd[j] = np.sqrt(s)
-                    nu[j] = nd[j]
-                else:
-                    nu[j] = nu[j] * np.sqrt(temp)
-    for k in range(n):
-        perm[k] = k
-    for k in range(n):
-        tmpi = perm[k]
-        perm[k] = perm[trans[k]]
-        perm[trans[k]] = tmpi
-    return nz
+    thr = t * t / np.float32(3.0)
+    nz = 3
+    # step 0
+    bi = 0
+    bv = nu0
+    if nu1 > bv:
+        bi = 1
+        bv = nu1
+    if nu2 > bv:
+        bi = 2
+        bv = nu2
+    if bv * bv < thr * np.float32(3.0):
+        nz = 0
+    p0, p1, p2 = 0, 1, 2
+    if bi == 1:
+        a00, a01 = a01, a00
+        a10, a11 = a11, a10
+        a20, a21 = a21, a20
+        nu0, nu1 = nu1, nu0
+        nd0, nd1 = nd1, nd0
+        p0, p1 = 1, 0
+    elif bi == 2:
+        a00, a02 = a02, a00
+        a10, a12 = a12, a10
+        a20, a22 = a22, a20
+        nu0, nu2 = nu2, nu0
+        nd0, nd2 = nd2, nd0
+        p0, p2 = 2, 0
+    beta, tau0, den = _householder(a00, a10 * a10 + a20 * a20)
+    a10 = _tail(a10, den)
+    a20 = _tail(a20, den)
+    a00 = beta
+    if tau0 != _F32_ZERO:
+        tmp = a10 * a11 + a20 * a21
+        tmp = tmp + a01
+        a01 = a01 - tau0 * tmp
+        a11 = a11 - tmp * (tau0 * a10)
+        a21 = a21 - tmp * (tau0 * a20)
+        tmp = a10 * a12 + a20 * a22
+        tmp = tmp + a02
+        a02 = a02 - tau0 * tmp
+        a12 = a12 - tmp * (tau0 * a10)
+        a22 = a22 - tmp * (tau0 * a20)
+    nu1, nd1 = _downdate(nu1, nd1, a01, a11 * a11 + a21 * a21)
+    nu2, nd2 = _downdate(nu2, nd2, a02, a12 * a12 + a22 * a22)
+    # step 1
+    bv = nu1
+    if nu2 > bv:
+        bv = nu2
+        a01, a02 = a02, a01
+        a11, a12 = a12, a11
+        a21, a22 = a22, a21
+        nu1, nu2 = nu2, nu1
+        nd1, nd2 = nd2, nd1
+        p1, p2 = p2, p1
+    if nz == 3 and bv * bv < thr * np.float32(2.0):
+        nz = 1
+    beta, tau1, den = _householder(a11, a21 * a21)
+    a21 = _tail(a21, den)
+    a11 = beta
+    if tau1 != _F32_ZERO:
+        tmp = a21 * a22
+        tmp = tmp + a12
+        a12 = a12 - tau1 * tmp
+        a22 = a22 - tmp * (tau1 * a21)
+    nu2, nd2 = _downdate(nu2, nd2, a12, a22 * a22)
+    # step 2: a single row left, no reflector (tau = 0)
+    if nz == 3 and nu2 * nu2 < thr:
+        nz = 2
+    return a00, a01, a02, a11, a12, a22, a10, a20, a21, tau0, tau1, nz, p0, p1, p2
 
 
 @njit(cache=True, inline="always")
-def _cpqr_solve(a, n, hc, perm, nz, rhs, c, x):
-    """x = solve(rhs) with a decomposition from :func:`_cpqr_decompose` (Eigen's order of operations)."""
-    zero = np.float32(0.0)
-    one = np.float32(1.0)
+def _cpqr3_solve(r00, r01, r02, r11, r12, r22, e10, e20, e21, tau0, tau1, nz, p0, p1, p2, b0, b1, b2):
+    """``x = solve(b)`` with a decomposition from :func:`_cpqr3`, in Eigen's order of operations."""
     if nz == 0:
-        for i in range(n):
-            x[i] = zero
-        return
-    for i in range(n):
-        c[i] = rhs[i]
-    for k in range(nz):
-        tau = hc[k]
-        if n - k == 1:
-            c[k] = c[k] * (one - tau)
-        elif tau != zero:
-            tmp = a[k + 1, k] * c[k + 1]
-            for i in range(k + 2, n):
-                tmp = tmp + a[i, k] * c[i]
-            tmp = tmp + c[k]
-            c[k] = c[k] - tau * tmp
-            for i in range(k + 1, n):
-                c[i] = c[i] - tmp * (tau * a[i, k])
-    for i in range(nz - 1, -1, -1):
-        if c[i] != zero:
-            c[i] = c[i] / a[i, i]
-            for s in range(i):
-                c[s] = c[s] - c[i] * a[s, i]
-    for i in range(nz):
-        x[perm[i]] = c[i]
-    for i in range(nz, n):
-        x[perm[i]] = zero
+        return _F32_ZERO, _F32_ZERO, _F32_ZERO
+    c0, c1, c2 = b0, b1, b2
+    if tau0 != _F32_ZERO:
+        tmp = e10 * c1 + e20 * c2
+        tmp = tmp + c0
+        c0 = c0 - tau0 * tmp
+        c1 = c1 - tmp * (tau0 * e10)
+        c2 = c2 - tmp * (tau0 * e20)
+    if nz >= 2 and tau1 != _F32_ZERO:
+        tmp = e21 * c2
+        tmp = tmp + c1
+        c1 = c1 - tau1 * tmp
+        c2 = c2 - tmp * (tau1 * e21)
+    if nz == 3:
+        if c2 != _F32_ZERO:
+            c2 = c2 / r22
+            c0 = c0 - c2 * r02
+            c1 = c1 - c2 * r12
+    else:
+        c2 = _F32_ZERO
+    if nz >= 2:
+        if c1 != _F32_ZERO:
+            c1 = c1 / r11
+            c0 = c0 - c1 * r01
+    else:
+        c1 = _F32_ZERO
+    if c0 != _F32_ZERO:
+        c0 = c0 / r00
+    # x[p_i] = c_i
+    x0 = c0 if p0 == 0 else (c1 if p1 == 0 else c2)
+    x1 = c0 if p0 == 1 else (c1 if p1 == 1 else c2)
+    x2 = c0 if p0 == 2 else (c1 if p1 == 2 else c2)
+    return x0, x1, x2
 
 
 @njit(cache=True, inline="always")
-def _energy_f32(q, p0, p1, p2):
-    """pᵀQp (p = (p0, p1, p2, 1)) in float32 as Eigen evaluates ``p.transpose() * Q * p`` for a Vector4f:
-    each (pᵀQ)_j as one 4-float packet reduced ((x0 + x2) + (x1 + x3)), then (t0 + t1) + (t2 + t3)."""
-    one = np.float32(1.0)
-    r0 = (p0 * q[0, 0] + p2 * q[2, 0]) + (p1 * q[1, 0] + one * q[3, 0])
-    r1 = (p0 * q[0, 1] + p2 * q[2, 1]) + (p1 * q[1, 1] + one * q[3, 1])
-    r2 = (p0 * q[0, 2] + p2 * q[2, 2]) + (p1 * q[1, 2] + one * q[3, 2])
-    r3 = (p0 * q[0, 3] + p2 * q[2, 3]) + (p1 * q[1, 3] + one * q[3, 3])
-    return (r0 * p0 + r1 * p1) + (r2 * p2 + r3 * one)
+def _cpqr2(a00, a01, a10, a11):
+    """:func:`_cpqr3` for a 2×2 float32 matrix: ``(r00, r01, r11, e10, tau, nz, swapped)``."""
+    nd0 = np.sqrt(a00 * a00 + a10 * a10)
+    nd1 = np.sqrt(a01 * a01 + a11 * a11)
+    nu0, nu1 = nd0, nd1
+    mx = nu0
+    if nu1 > mx:
+        mx = nu1
+    t = mx * _F32_EPS
+    thr = t * t / np.float32(2.0)
+    nz = 2
+    bv = nu0
+    swapped = False
+    if nu1 > bv:
+        bv = nu1
+        a00, a01 = a01, a00
+        a10, a11 = a11, a10
+        nu0, nu1 = nu1, nu0
+        nd0, nd1 = nd1, nd0
+        swapped = True
+    if bv * bv < thr * np.float32(2.0):
+        nz = 0
+    beta, tau, den = _householder(a00, a10 * a10)
+    a10 = _tail(a10, den)
+    a00 = beta
+    if tau != _F32_ZERO:
+        tmp = a10 * a11
+        tmp = tmp + a01
+        a01 = a01 - tau * tmp
+        a11 = a11 - tmp * (tau * a10)
+    nu1, nd1 = _downdate(nu1, nd1, a01, a11 * a11)
+    if nz == 2 and nu1 * nu1 < thr:
+        nz = 1
+    return a00, a01, a11, a10, tau, nz, swapped
 
 
 @njit(cache=True, inline="always")
-def _solve_official_one(q, lo, hi, out, a, hc, perm, nd, nu, trans, rhs, c, x, pp):
-    """Official dual vertex (world units relative to the aabb minimum) of the float32 quadric ``q`` (4×4,
-    regularisation included) in the box [lo, hi]."""
-    for r in range(3):
-        for cc in range(3):
-            a[r, cc] = q[r, cc]
-        rhs[r] = -q[r, 3]
-    nz = _cpqr_decompose(a, 3, hc, perm, nd, nu, trans)
-    _cpqr_solve(a, 3, hc, perm, nz, rhs, c, x)
-    v0, v1, v2 = x[0], x[1], x[2]
-    if (v0 >= lo[0] and v0 <= hi[0] and v1 >= lo[1] and v1 <= hi[1] and v2 >= lo[2] and v2 <= hi[2]):
-        out[0] = v0
-        out[1] = v1
-        out[2] = v2
-        return
-    best = np.float32(np.inf)
-    for fa in range(3):          # one coordinate on a face of the box, the other two solved (2×2 QR)
-        a1 = (fa + 1) % 3
-        a2 = (fa + 2) % 3
-        a[0, 0] = q[a1, a1]
-        a[0, 1] = q[a1, a2]
-        a[1, 0] = q[a2, a1]
-        a[1, 1] = q[a2, a2]
-        nz2 = _cpqr_decompose(a, 2, hc, perm, nd, nu, trans)
-        for side in range(2):
-            bound = lo[fa] if side == 0 else hi[fa]
-            rhs[0] = -(q[a1, fa] * bound) + -q[a1, 3]
-            rhs[1] = -(q[a2, fa] * bound) + -q[a2, 3]
-            _cpqr_solve(a, 2, hc, perm, nz2, rhs, c, x)
-            if x[0] >= lo[a1] and x[0] <= hi[a1] and x[1] >= lo[a2] and x[1] <= hi[a2]:
-                pp[fa] = bound
-                pp[a1] = x[0]
-                pp[a2] = x[1]
-                err = _energy_f32(q, pp[0], pp[1], pp[2])
+def _cpqr2_solve(r00, r01, r11, e10, tau, nz, swapped, b0, b1):
+    """``x = solve(b)`` with a decomposition from :func:`_cpqr2`."""
+    if nz == 0:
+        return _F32_ZERO, _F32_ZERO
+    c0, c1 = b0, b1
+    if tau != _F32_ZERO:
+        tmp = e10 * c1
+        tmp = tmp + c0
+        c0 = c0 - tau * tmp
+        c1 = c1 - tmp * (tau * e10)
+    if nz == 2:
+        if c1 != _F32_ZERO:
+            c1 = c1 / r11
+            c0 = c0 - c1 * r01
+    else:
+        c1 = _F32_ZERO
+    if c0 != _F32_ZERO:
+        c0 = c0 / r00
+    if swapped:
+        return c1, c0
+    return c0, c1
+
+
+@njit(cache=True, inline="always")
+def _energy_f32(q00, q01, q02, q03, q11, q12, q13, q22, q23, q33, p0, p1, p2):
+    """pᵀQp (p = (p0, p1, p2, 1), Q symmetric) in float32 as Eigen evaluates ``p.transpose() * Q * p`` for a
+    Vector4f: each (pᵀQ)_j as one 4-float packet reduced ((x0 + x2) + (x1 + x3)), then (t0 + t1) + (t2 + t3)
+    (the products by the homogeneous 1 are exact and left out)."""
+    r0 = (p0 * q00 + p2 * q02) + (p1 * q01 + q03)
+    r1 = (p0 * q01 + p2 * q12) + (p1 * q11 + q13)
+    r2 = (p0 * q02 + p2 * q22) + (p1 * q12 + q23)
+    r3 = (p0 * q03 + p2 * q23) + (p1 * q13 + q33)
+    return (r0 * p0 + r1 * p1) + (r2 * p2 + r3)
+
+
+@njit(cache=True)
+def _solve_official_one(q00, q01, q02, q03, q11, q12, q13, q22, q23, q33, l0, l1, l2, h0, h1, h2, o0, o1, o2):
+    """Official dual vertex (world units relative to the aabb minimum) of the symmetric float32 quadric
+    ``q`` (regularisation included) in the box [l, h]. ``(o0, o1, o2)`` is returned when no candidate has a
+    finite energy (non-finite quadric), as the official code keeps its output unchanged then."""
+    r00, r01, r02, r11, r12, r22, e10, e20, e21, tau0, tau1, nz, p0, p1, p2 = _cpqr3(
+        q00, q01, q02, q01, q11, q12, q02, q12, q22)
+    x0, x1, x2 = _cpqr3_solve(r00, r01, r02, r11, r12, r22, e10, e20, e21, tau0, tau1, nz, p0, p1, p2,
+                              -q03, -q13, -q23)
+    if x0 >= l0 and x0 <= h0 and x1 >= l1 and x1 <= h1 and x2 >= l2 and x2 <= h2:
+        return x0, x1, x2
+    best = _F32_INF
+    # one coordinate on a face of the box, the other two solved (2×2 QR): axis 0 (solve 1, 2) ...
+    s00, s01, s11, s10, tau, nz2, sw = _cpqr2(q11, q12, q12, q22)
+    for side in range(2):
+        b = l0 if side == 0 else h0
+        y0, y1 = _cpqr2_solve(s00, s01, s11, s10, tau, nz2, sw, -(q01 * b) + -q13, -(q02 * b) + -q23)
+        if y0 >= l1 and y0 <= h1 and y1 >= l2 and y1 <= h2:
+            err = _energy_f32(q00, q01, q02, q03, q11, q12, q13, q22, q23, q33, b, y0, y1)
+            if err < best:
+                best, o0, o1, o2 = err, b, y0, y1
+    # ... axis 1 (solve 2, 0) ...
+    s00, s01, s11, s10, tau, nz2, sw = _cpqr2(q22, q02, q02, q00)
+    for side in range(2):
+        b = l1 if side == 0 else h1
+        y0, y1 = _cpqr2_solve(s00, s01, s11, s10, tau, nz2, sw, -(q12 * b) + -q23, -(q01 * b) + -q03)
+        if y0 >= l2 and y0 <= h2 and y1 >= l0 and y1 <= h0:
+            err = _energy_f32(q00, q01, q02, q03, q11, q12, q13, q22, q23, q33, y1, b, y0)
+            if err < best:
+                best, o0, o1, o2 = err, y1, b, y0
+    # ... axis 2 (solve 0, 1)
+    s00, s01, s11, s10, tau, nz2, sw = _cpqr2(q00, q01, q01, q11)
+    for side in range(2):
+        b = l2 if side == 0 else h2
+        y0, y1 = _cpqr2_solve(s00, s01, s11, s10, tau, nz2, sw, -(q02 * b) + -q03, -(q12 * b) + -q13)
+        if y0 >= l0 and y0 <= h0 and y1 >= l1 and y1 <= h1:
+            err = _energy_f32(q00, q01, q02, q03, q11, q12, q13, q22, q23, q33, y0, y1, b)
+            if err < best:
+                best, o0, o1, o2 = err, y0, y1, b
+    # two coordinates on the box, one solved: edges along axis 0, 1, 2
+    for t1 in range(2):
+        c1 = l1 if t1 == 0 else h1
+        for t2 in range(2):
+            c2 = l2 if t2 == 0 else h2
+            xv = -(q01 * c1 + (q02 * c2 + q03)) / q00
+            if xv >= l0 and xv <= h0:
+                err = _energy_f32(q00, q01, q02, q03, q11, q12, q13, q22, q23, q33, xv, c1, c2)
                 if err < best:
-                    best = err
-                    out[0] = pp[0]
-                    out[1] = pp[1]
-                    out[2] = pp[2]
-    for fr in range(3):          # two coordinates on the box, one solved
-        a1 = (fr + 1) % 3
-        a2 = (fr + 2) % 3
-        aa = q[fr, fr]
-        for t1 in range(2):
-            for t2 in range(2):
-                q1 = lo[a1] if t1 == 0 else hi[a1]
-                q2 = hi[a2] if t2 == 1 else lo[a2]
-                xv = -(q[fr, a1] * q1 + (q[fr, a2] * q2 + q[fr, 3])) / aa
-                if xv >= lo[fr] and xv <= hi[fr]:
-                    pp[fr] = xv
-                    pp[a1] = q1
-                    pp[a2] = q2
-                    err = _energy_f32(q, pp[0], pp[1], pp[2])
-                    if err < best:
-                        best = err
-                        out[0] = pp[0]
-                        out[1] = pp[1]
-                        out[2] = pp[2]
-    for cx in range(2):          # corners (the official loop starts at the max corner)
+                    best, o0, o1, o2 = err, xv, c1, c2
+    for t1 in range(2):
+        c2 = l2 if t1 == 0 else h2
+        for t2 in range(2):
+            c0 = l0 if t2 == 0 else h0
+            xv = -(q12 * c2 + (q01 * c0 + q13)) / q11
+            if xv >= l1 and xv <= h1:
+                err = _energy_f32(q00, q01, q02, q03, q11, q12, q13, q22, q23, q33, c0, xv, c2)
+                if err < best:
+                    best, o0, o1, o2 = err, c0, xv, c2
+    for t1 in range(2):
+        c0 = l0 if t1 == 0 else h0
+        for t2 in range(2):
+            c1 = l1 if t2 == 0 else h1
+            xv = -(q02 * c0 + (q12 * c1 + q23)) / q22
+            if xv >= l2 and xv <= h2:
+                err = _energy_f32(q00, q01, q02, q03, q11, q12, q13, q22, q23, q33, c0, c1, xv)
+                if err < best:
+                    best, o0, o1, o2 = err, c0, c1, xv
+    # corners (the official loop starts at the max corner)
+    for cx in range(2):
+        c0 = h0 if cx == 0 else l0
         for cy in range(2):
+            c1 = h1 if cy == 0 else l1
             for cz in range(2):
-                p0 = lo[0] if cx else hi[0]
-                p1 = lo[1] if cy else hi[1]
-                p2 = lo[2] if cz else hi[2]
-                err = _energy_f32(q, p0, p1, p2)
+                c2 = h2 if cz == 0 else l2
+                err = _energy_f32(q00, q01, q02, q03, q11, q12, q13, q22, q23, q33, c0, c1, c2)
                 if err < best:
-                    best = err
-                    out[0] = p0
-                    out[1] = p1
-                    out[2] = p2
+                    best, o0, o1, o2 = err, c0, c1, c2
+    return o0, o1, o2
 
 
 # Interior solutions closer than this (in voxels) to a face of the voxel go through the official float32
@@ -818,75 +933,68 @@ def _solve_official_one(q, lo, hi, out, a, hc, perm, nd, nu, trans, rhs, c, x, p
 _FACE_MARGIN = 1e-3
 
 
+@njit(cache=True, inline="always")
+def _to_local(w, vs, c):
+    val = w / vs - np.float32(c)
+    if val < _F32_ZERO:
+        return _F32_ZERO
+    if val > _F32_ONE:
+        return _F32_ONE
+    return val
+
+
 @njit(cache=True)
 def _solve_range(acc, keys, res, vs, reg_weight, official_precision, out, lo_i, hi_i):
     """Dual vertices (voxel-local units) of voxels ``lo_i:hi_i``; see :func:`solve_dual_vertices`."""
-    q = np.empty((4, 4), dtype=np.float32)
-    a = np.empty((3, 3), dtype=np.float32)
-    hc = np.empty(3, dtype=np.float32)
-    perm = np.empty(3, dtype=np.int64)
-    trans = np.empty(3, dtype=np.int64)
-    nd = np.empty(3, dtype=np.float32)
-    nu = np.empty(3, dtype=np.float32)
-    rhs = np.empty(3, dtype=np.float32)
-    c = np.empty(3, dtype=np.float32)
-    x = np.empty(3, dtype=np.float32)
-    lo = np.empty(3, dtype=np.float32)
-    hi = np.empty(3, dtype=np.float32)
-    v = np.empty(3, dtype=np.float32)
-    pp = np.empty(3, dtype=np.float32)
-    coord = np.empty(3, dtype=np.int64)
     rw = np.float32(reg_weight)
     rr = np.int64(res) * np.int64(res)
     vs_d = np.float64(vs)
+    w0 = w1 = w2 = _F32_ZERO      # the last official solution (kept where no candidate is finite)
     for i in range(lo_i, hi_i):
-        q[0, 0] = acc[i, 0]
-        q[0, 1] = acc[i, 1]
-        q[0, 2] = acc[i, 2]
-        q[0, 3] = acc[i, 3]
-        q[1, 1] = acc[i, 4]
-        q[1, 2] = acc[i, 5]
-        q[1, 3] = acc[i, 6]
-        q[2, 2] = acc[i, 7]
-        q[2, 3] = acc[i, 8]
-        q[3, 3] = acc[i, 9]
-        if rw > np.float32(0.0):    # official: Q += (rw·cnt)·[[I, −m], [−mᵀ, mᵀm]], m = mean crossing point
+        q00 = acc[i, 0]
+        q01 = acc[i, 1]
+        q02 = acc[i, 2]
+        q03 = acc[i, 3]
+        q11 = acc[i, 4]
+        q12 = acc[i, 5]
+        q13 = acc[i, 6]
+        q22 = acc[i, 7]
+        q23 = acc[i, 8]
+        q33 = acc[i, 9]
+        if rw > _F32_ZERO:    # official: Q += (rw·cnt)·[[I, −m], [−mᵀ, mᵀm]], m = mean crossing point
             cnt = acc[i, ACC_CNT]
             m0 = acc[i, ACC_PSUM] / cnt
             m1 = acc[i, ACC_PSUM + 1] / cnt
             m2 = acc[i, ACC_PSUM + 2] / cnt
             sw = rw * cnt
-            q[0, 0] = q[0, 0] + sw
-            q[1, 1] = q[1, 1] + sw
-            q[2, 2] = q[2, 2] + sw
-            q[0, 3] = q[0, 3] + sw * (-m0)
-            q[1, 3] = q[1, 3] + sw * (-m1)
-            q[2, 3] = q[2, 3] + sw * (-m2)
-            q[3, 3] = q[3, 3] + sw * (m0 * m0 + (m1 * m1 + m2 * m2))
-        for r in range(4):
-            for cc in range(r):
-                q[r, cc] = q[cc, r]
+            q00 = q00 + sw
+            q11 = q11 + sw
+            q22 = q22 + sw
+            q03 = q03 + sw * (-m0)
+            q13 = q13 + sw * (-m1)
+            q23 = q23 + sw * (-m2)
+            q33 = q33 + sw * (m0 * m0 + (m1 * m1 + m2 * m2))
         key = keys[i]
-        coord[0] = key // rr
-        coord[1] = (key // res) % res
-        coord[2] = key % res
-        for k in range(3):
-            lo[k] = np.float32(coord[k]) * vs
-            hi[k] = np.float32(coord[k] + 1) * vs
+        x = key // rr
+        y = (key // res) % res
+        z = key % res
+        l0 = np.float32(x) * vs
+        l1 = np.float32(y) * vs
+        l2 = np.float32(z) * vs
         if not official_precision:
             # the same quadric solved in float64 in the voxel's frame (x = lo + vs·u): A u = −(A lo + b) / vs
-            a00 = np.float64(q[0, 0])
-            a01 = np.float64(q[0, 1])
-            a02 = np.float64(q[0, 2])
-            a11 = np.float64(q[1, 1])
-            a12 = np.float64(q[1, 2])
-            a22 = np.float64(q[2, 2])
-            o0 = np.float64(lo[0])
-            o1 = np.float64(lo[1])
-            o2 = np.float64(lo[2])
-            b0 = -(a00 * o0 + a01 * o1 + a02 * o2 + np.float64(q[0, 3])) / vs_d
-            b1 = -(a01 * o0 + a11 * o1 + a12 * o2 + np.float64(q[1, 3])) / vs_d
-            b2 = -(a02 * o0 + a12 * o1 + a22 * o2 + np.float64(q[2, 3])) / vs_d
+            a00 = np.float64(q00)
+            a01 = np.float64(q01)
+            a02 = np.float64(q02)
+            a11 = np.float64(q11)
+            a12 = np.float64(q12)
+            a22 = np.float64(q22)
+            o0 = np.float64(l0)
+            o1 = np.float64(l1)
+            o2 = np.float64(l2)
+            b0 = -(a00 * o0 + a01 * o1 + a02 * o2 + np.float64(q03)) / vs_d
+            b1 = -(a01 * o0 + a11 * o1 + a12 * o2 + np.float64(q13)) / vs_d
+            b2 = -(a02 * o0 + a12 * o1 + a22 * o2 + np.float64(q23)) / vs_d
             c00 = a11 * a22 - a12 * a12
             c01 = a02 * a12 - a01 * a22
             c02 = a01 * a12 - a02 * a11
@@ -907,14 +1015,14 @@ def _solve_range(acc, keys, res, vs, reg_weight, official_precision, out, lo_i, 
                     out[i, 1] = np.float32(u1)
                     out[i, 2] = np.float32(u2)
                     continue
-        _solve_official_one(q, lo, hi, v, a, hc, perm, nd, nu, trans, rhs, c, x, pp)
-        for k in range(3):
-            val = v[k] / vs - np.float32(coord[k])
-            if val < np.float32(0.0):
-                val = np.float32(0.0)
-            elif val > np.float32(1.0):
-                val = np.float32(1.0)
-            out[i, k] = val
+        h0 = np.float32(x + 1) * vs
+        h1 = np.float32(y + 1) * vs
+        h2 = np.float32(z + 1) * vs
+        w0, w1, w2 = _solve_official_one(q00, q01, q02, q03, q11, q12, q13, q22, q23, q33,
+                                         l0, l1, l2, h0, h1, h2, w0, w1, w2)
+        out[i, 0] = _to_local(w0, vs, x)
+        out[i, 1] = _to_local(w1, vs, y)
+        out[i, 2] = _to_local(w2, vs, z)
 
 
 @njit(cache=True, parallel=True)

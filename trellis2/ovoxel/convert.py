@@ -316,8 +316,7 @@ def mesh_to_ovoxel(
         t2, t3, t4 = t1 + tm[0], t1 + tm[1], t1 + tm[2]
     else:
         keys, flags, dv, (t2, t3, t4) = _convert_serial(mesh, cfg, vox_est)
-    coords = np.stack([keys // (res * res), (keys // res) % res, keys % res], axis=1).astype(np.int32)
-    flag_bool = ((flags[:, None] >> np.arange(3, dtype=np.uint8)) & 1).astype(bool)
+    coords, flag_bool = K.decode_voxels(keys, flags, res)
     t5 = time.perf_counter()
     if timings is not None:
         timings.update(prepare=t1 - t0, intersect=t2 - t1, face=t3 - t2, boundary=t4 - t3, solve=t5 - t4,
