@@ -85,6 +85,20 @@ def _brick_local(x, y, z):
     return ((x & 3) << 4) | ((y & 3) << 2) | (z & 3)
 
 
+@njit(cache=True, inline="always")
+def _brick_find(bkeys, bvals, bshift, bmask, bk):
+    """Id of brick ``bk`` in the brick hash table, or -1 when it holds no active voxel."""
+    key1 = bk + 1
+    s = _slot(key1, bshift)
+    while True:
+        k = bkeys[s]
+        if k == key1:
+            return np.int64(bvals[s])
+        if k == 0:
+            return np.int64(-1)
+        s = (s + 1) & bmask
+
+
 @njit(cache=True)
 def map_lookup(bkeys, bvals, bvox, bshift, bmask, nb, x, y, z):
     """Index of voxel (x, y, z) (coordinates in range), or -1 when it is not active."""
@@ -100,23 +114,30 @@ def map_lookup(bkeys, bvals, bvox, bshift, bmask, nb, x, y, z):
 
 
 @njit(cache=True, inline="always")
-def _plane_quadric_f32(planes, f, out):
+def _plane_quadric_f32(planes, f):
     """The official float32 plane quadric ``[n; d][n; d]ᵀ`` of triangle ``f`` (float32 products: the
-    float64 product of two float32 values rounded once) into ``out`` in the accumulator layout."""
+    float64 product of two float32 values rounded once) in the accumulator layout (10 values)."""
     n0 = planes[f, 0]
     n1 = planes[f, 1]
     n2 = planes[f, 2]
     d = planes[f, 3]
-    out[0] = np.float32(n0 * n0)
-    out[1] = np.float32(n0 * n1)
-    out[2] = np.float32(n0 * n2)
-    out[3] = np.float32(n0 * d)
-    out[4] = np.float32(n1 * n1)
-    out[5] = np.float32(n1 * n2)
-    out[6] = np.float32(n1 * d)
-    out[7] = np.float32(n2 * n2)
-    out[8] = np.float32(n2 * d)
-    out[9] = np.float32(d * d)
+    return (np.float32(n0 * n0), np.float32(n0 * n1), np.float32(n0 * n2), np.float32(n0 * d),
+            np.float32(n1 * n1), np.float32(n1 * n2), np.float32(n1 * d), np.float32(n2 * n2),
+            np.float32(n2 * d), np.float32(d * d))
+
+
+@njit(cache=True, inline="always")
+def _add_quadric(acc, v, q0, q1, q2, q3, q4, q5, q6, q7, q8, q9):
+    acc[v, 0] += q0
+    acc[v, 1] += q1
+    acc[v, 2] += q2
+    acc[v, 3] += q3
+    acc[v, 4] += q4
+    acc[v, 5] += q5
+    acc[v, 6] += q6
+    acc[v, 7] += q7
+    acc[v, 8] += q8
+    acc[v, 9] += q9
 
 
 @njit(cache=True, inline="always")
@@ -189,7 +210,6 @@ def scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox, x
     order = np.empty(3, dtype=np.int64)
     coord = np.empty(3, dtype=np.int64)
     wpt = np.empty(3, dtype=np.float32)
-    q = np.empty(10, dtype=np.float32)
 
     for f in range(tri.shape[0]):
         # touched voxels have x within one voxel of the triangle's x-extent: skip triangles off the slab
@@ -197,7 +217,7 @@ def scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox, x
         tx_hi = max(tri[f, 0, 0], max(tri[f, 1, 0], tri[f, 2, 0])) * inv_vs_f
         if tx_hi < x_lo - 2 or tx_lo > x_hi + 1:
             continue
-        _plane_quadric_f32(planes, f, q)
+        q0, q1, q2, q3, q4, q5, q6, q7, q8, q9 = _plane_quadric_f32(planes, f)
         for ax2 in range(3):
             ax0 = (ax2 + 1) % 3
             ax1 = (ax2 + 2) % 3
@@ -284,8 +304,7 @@ def scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox, x
                                         stamps[n] = (((((f * 3 + ax2) * 2 + half) * res + yi) * res + xi) * 4
                                                      + dx * 2 + dy)
                                     n += 1
-                                for k in range(10):
-                                    acc[v, k] += q[k]
+                                _add_quadric(acc, v, q0, q1, q2, q3, q4, q5, q6, q7, q8, q9)
                                 acc[v, ACC_PSUM] += wpt[0]
                                 acc[v, ACC_PSUM + 1] += wpt[1]
                                 acc[v, ACC_PSUM + 2] += wpt[2]
@@ -328,9 +347,9 @@ def _face_term_slab(tri, normals, planes, res, vs, bkeys, bvals, bshift, bmask, 
     hi = np.empty(3, dtype=np.int64)
     e = np.empty((3, 3), dtype=np.float32)
     cst = np.empty(27, dtype=np.float32)
-    idx = np.empty(3, dtype=np.int64)
     nf = np.empty(3, dtype=np.float64)
-    q = np.empty(10, dtype=np.float32)
+    last_bk = -1
+    last_b = np.int64(-1)
     for f in range(tri.shape[0]):
         n0 = normals[f, 0]
         n1 = normals[f, 1]
@@ -385,7 +404,7 @@ def _face_term_slab(tri, normals, planes, res, vs, bkeys, bvals, bshift, bmask, 
         nk_vs = nf[ak] * vs_d
         plo = min(-np.float64(d1), -np.float64(d2))
         phi = max(-np.float64(d1), -np.float64(d2))
-        _plane_quadric_f32(planes, f, q)
+        q0, q1, q2, q3, q4, q5, q6, q7, q8, q9 = _plane_quadric_f32(planes, f)
         for ii in range(lo[ai], hi[ai]):
             for jj in range(lo[aj], hi[aj]):
                 sfix = nf[ai] * (ii * vs_d) + nf[aj] * (jj * vs_d)
@@ -396,12 +415,12 @@ def _face_term_slab(tri, normals, planes, res, vs, bkeys, bvals, bshift, bmask, 
                 k0 = max(lo[ak], _trunc(np.floor(ka)) - 1)
                 k1 = min(hi[ak], _trunc(np.ceil(kb)) + 2)
                 for kk in range(k0, k1):
-                    idx[ai] = ii
-                    idx[aj] = jj
-                    idx[ak] = kk
-                    p0 = np.float32(idx[0]) * vs
-                    p1 = np.float32(idx[1]) * vs
-                    p2 = np.float32(idx[2]) * vs
+                    ix = ii if ai == 0 else (jj if aj == 0 else kk)
+                    iy = ii if ai == 1 else (jj if aj == 1 else kk)
+                    iz = ii if ai == 2 else (jj if aj == 2 else kk)
+                    p0 = np.float32(ix) * vs
+                    p1 = np.float32(iy) * vs
+                    p2 = np.float32(iz) * vs
                     ndp = _dot3(n0, n1, n2, p0, p1, p2)
                     if (ndp + d1) * (ndp + d2) > zero:
                         continue
@@ -419,10 +438,15 @@ def _face_term_slab(tri, normals, planes, res, vs, bkeys, bvals, bshift, bmask, 
                             break
                     if not ok:
                         continue
-                    v = map_lookup(bkeys, bvals, bvox, bshift, bmask, nb, idx[0], idx[1], idx[2])
+                    bk = _brick_key(ix, iy, iz, nb)
+                    if bk != last_bk:
+                        last_bk = bk
+                        last_b = _brick_find(bkeys, bvals, bshift, bmask, bk)
+                    if last_b < 0:
+                        continue
+                    v = bvox[last_b, _brick_local(ix, iy, iz)] - 1
                     if v >= 0:
-                        for k in range(10):
-                            acc[v, k] += q[k]
+                        _add_quadric(acc, v, q0, q1, q2, q3, q4, q5, q6, q7, q8, q9)
 
 
 @njit(cache=True, parallel=True)

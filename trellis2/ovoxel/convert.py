@@ -172,10 +172,12 @@ def _convert_serial(mesh: _Triangles, cfg: _Settings, vox_est: float):
     keys, acc, flags = keys[:n], acc[:n], flags[:n]
     t1 = time.perf_counter()
     if face_weight > 0 and n:
-        with threads_for(n):
-            xs = np.sort(keys // (res * res))
-            cuts = xs[(np.arange(1, 8) * n) // 8]
-            slab_bounds = np.unique(np.concatenate([[0], cuts, [res]])).astype(np.int64)
+        with threads_for(n) as nt:
+            slab_bounds = np.array([0, res], dtype=np.int64)
+            if nt > 1:   # 8 x-slabs of about n / 8 voxels (the k-th cut: the x of the (k·n/8)-th voxel by x)
+                per_x = np.cumsum(np.bincount(keys // (res * res), minlength=res))
+                cuts = np.searchsorted(per_x, (np.arange(1, 8) * n) // 8, side="right")
+                slab_bounds = np.unique(np.concatenate([slab_bounds, cuts])).astype(np.int64)
             K.face_term(tri, normals, planes, res, vs, *vmap, acc, slab_bounds)
     t2 = time.perf_counter()
     if boundary_weight > 0 and n:
