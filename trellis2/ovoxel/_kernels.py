@@ -208,8 +208,6 @@ def scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox, x
     px = np.empty(3, dtype=np.float64)
     pz = np.empty(3, dtype=np.float64)
     order = np.empty(3, dtype=np.int64)
-    coord = np.empty(3, dtype=np.int64)
-    wpt = np.empty(3, dtype=np.float32)
 
     for f in range(tri.shape[0]):
         # touched voxels have x within one voxel of the triangle's x-extent: skip triangles off the slab
@@ -238,12 +236,15 @@ def scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox, x
                 if ax1 == 0:   # rows run along x: only rows whose voxels (yi, yi+1) meet the slab
                     r0 = max(r0, x_lo - 1)
                     r1 = min(r1, x_hi)
+                ya, yb, yc = py[a], py[b], py[c]
+                xa, xb, xc = px[a], px[b], px[c]
+                za, zb, zc = pz[a], pz[b], pz[c]
                 for yi in range(r0, r1):
                     y = np.float64(np.float32(yi + 1) * vs)
-                    t3x = _lerp(py[a], py[b], y, px[a], px[b])
-                    t3z = _lerp(py[a], py[b], y, pz[a], pz[b])
-                    t4x = _lerp(py[a], py[c], y, px[a], px[c])
-                    t4z = _lerp(py[a], py[c], y, pz[a], pz[c])
+                    t3x = _lerp(ya, yb, y, xa, xb)
+                    t3z = _lerp(ya, yb, y, za, zb)
+                    t4x = _lerp(ya, yc, y, xa, xc)
+                    t4z = _lerp(ya, yc, y, za, zc)
                     if t3x > t4x:
                         t3x, t4x = t4x, t3x
                         t3z, t4z = t4z, t3z
@@ -260,19 +261,20 @@ def scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox, x
                             continue
                         if ax2 == 0 and (zi < x_lo or zi >= x_hi):
                             continue
-                        wpt[ax0] = np.float32(x)
-                        wpt[ax1] = np.float32(y)
-                        wpt[ax2] = np.float32(z)
+                        # the crossing point and the 4 voxels around the crossed edge in (x, y, z) order
+                        fx, fy, fz = np.float32(x), np.float32(y), np.float32(z)
+                        w0 = fx if ax0 == 0 else (fy if ax1 == 0 else fz)
+                        w1 = fx if ax0 == 1 else (fy if ax1 == 1 else fz)
+                        w2 = fx if ax0 == 2 else (fy if ax1 == 2 else fz)
                         for dx in range(2):
                             for dy in range(2):
-                                coord[ax0] = xi + dx
-                                coord[ax1] = yi + dy
-                                coord[ax2] = zi
-                                cx = coord[0]
+                                ci = xi + dx
+                                cj = yi + dy
+                                cx = ci if ax0 == 0 else (cj if ax1 == 0 else zi)
                                 if cx < x_lo or cx >= x_hi:
                                     continue
-                                cy = coord[1]
-                                cz = coord[2]
+                                cy = ci if ax0 == 1 else (cj if ax1 == 1 else zi)
+                                cz = ci if ax0 == 2 else (cj if ax1 == 2 else zi)
                                 bk = _brick_key(cx, cy, cz, nb)
                                 if bk == last_bk:
                                     bi = last_b
@@ -305,9 +307,9 @@ def scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox, x
                                                      + dx * 2 + dy)
                                     n += 1
                                 _add_quadric(acc, v, q0, q1, q2, q3, q4, q5, q6, q7, q8, q9)
-                                acc[v, ACC_PSUM] += wpt[0]
-                                acc[v, ACC_PSUM + 1] += wpt[1]
-                                acc[v, ACC_PSUM + 2] += wpt[2]
+                                acc[v, ACC_PSUM] += w0
+                                acc[v, ACC_PSUM + 1] += w1
+                                acc[v, ACC_PSUM + 2] += w2
                                 acc[v, ACC_CNT] += np.float32(1.0)
                                 if dx == 0 and dy == 0:
                                     flags[v] |= np.uint8(1 << ax2)
@@ -601,18 +603,37 @@ def merge_slabs(counts, stamps, keys, flags, dv):
     return okeys, oflags, odv
 
 
+@njit(cache=True, inline="always")
+def _log2_or_minus1(res):
+    """log2(res) when ``res`` is a power of two, else -1 (keys then decode with shifts, not divisions)."""
+    sh = 0
+    while (1 << sh) < res:
+        sh += 1
+    return sh if (1 << sh) == res else -1
+
+
+@njit(cache=True, inline="always")
+def _key_xyz(key, res, sh):
+    """(x, y, z) of a linear key ``x·R²+y·R+z`` (non-negative); ``sh`` from :func:`_log2_or_minus1`."""
+    if sh >= 0:
+        m = np.int64(res - 1)
+        return key >> (2 * sh), (key >> sh) & m, key & m
+    r = np.int64(res)
+    return key // (r * r), (key // r) % r, key % r
+
+
 @njit(cache=True)
 def decode_voxels(keys, flags, res):
     """Linear keys ``x·R²+y·R+z`` → (N, 3) int32 coordinates, and the flag bits → (N, 3) bool (one pass)."""
     n = keys.shape[0]
     coords = np.empty((n, 3), dtype=np.int32)
     fb = np.empty((n, 3), dtype=np.bool_)
-    rr = np.int64(res) * np.int64(res)
+    sh = _log2_or_minus1(res)
     for i in range(n):
-        key = keys[i]
-        coords[i, 0] = key // rr
-        coords[i, 1] = (key // res) % res
-        coords[i, 2] = key % res
+        x, y, z = _key_xyz(keys[i], res, sh)
+        coords[i, 0] = x
+        coords[i, 1] = y
+        coords[i, 2] = z
         f = flags[i]
         fb[i, 0] = (f & 1) != 0
         fb[i, 1] = (f & 2) != 0
@@ -971,7 +992,7 @@ def _to_local(w, vs, c):
 def _solve_range(acc, keys, res, vs, reg_weight, official_precision, out, lo_i, hi_i):
     """Dual vertices (voxel-local units) of voxels ``lo_i:hi_i``; see :func:`solve_dual_vertices`."""
     rw = np.float32(reg_weight)
-    rr = np.int64(res) * np.int64(res)
+    sh = _log2_or_minus1(res)
     vs_d = np.float64(vs)
     w0 = w1 = w2 = _F32_ZERO      # the last official solution (kept where no candidate is finite)
     for i in range(lo_i, hi_i):
@@ -998,10 +1019,7 @@ def _solve_range(acc, keys, res, vs, reg_weight, official_precision, out, lo_i, 
             q13 = q13 + sw * (-m1)
             q23 = q23 + sw * (-m2)
             q33 = q33 + sw * (m0 * m0 + (m1 * m1 + m2 * m2))
-        key = keys[i]
-        x = key // rr
-        y = (key // res) % res
-        z = key % res
+        x, y, z = _key_xyz(keys[i], res, sh)
         l0 = np.float32(x) * vs
         l1 = np.float32(y) * vs
         l2 = np.float32(z) * vs
