@@ -167,7 +167,8 @@ def scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox, x
     ``tri``: (F, 3, 3) float32 vertex positions relative to the aabb minimum. ``planes``: (F, 4) float64
     copies of the float32 unit normal and offset of each triangle's plane (``n·x + d = 0``, world units
     relative to the aabb minimum). ``vs``: float32 voxel size.
-    Output buffers (zero-filled, allocated by the caller): ``keys`` (cap,) int64 linear keys ``x·R²+y·R+z``,
+    Output buffers (allocated by the caller; only ``bkeys`` must be zero-filled, the rows of the others are
+    initialised here as voxels and bricks are created): ``keys`` (cap,) int64 linear keys ``x·R²+y·R+z``,
     ``acc`` (cap, ACC_SIZE) float32, ``flags`` (cap,) uint8 (bit a: the axis-a edge at the max corner is
     crossed), and the voxel map ``bkeys``/``bvals`` (power-of-two brick hash table) and ``bvox`` (bricks,
     64). Voxels are numbered in first-touch order.
@@ -290,6 +291,8 @@ def scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox, x
                                         bvals[s] = nbricks
                                         bi = nbricks
                                         nbricks += 1
+                                        for k in range(BRICK_VOX):
+                                            bvox[bi, k] = 0
                                     else:
                                         bi = bvals[s]
                                     last_bk = bk
@@ -302,6 +305,9 @@ def scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox, x
                                     v = n
                                     bvox[bi, loc] = n + 1
                                     keys[n] = cx * rr + cy * res + cz
+                                    for k in range(ACC_SIZE):
+                                        acc[n, k] = np.float32(0.0)
+                                    flags[n] = 0
                                     if record:
                                         stamps[n] = (((((f * 3 + ax2) * 2 + half) * res + yi) * res + xi) * 4
                                                      + dx * 2 + dy)

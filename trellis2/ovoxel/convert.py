@@ -157,12 +157,13 @@ def _convert_serial(mesh: _Triangles, cfg: _Settings, vox_est: float):
     brick_cap = int(min(vox_cap // 6 + 1024, ((res + 3) // 4) ** 3))
     while True:
         bsize = 1 << int(np.ceil(np.log2(2 * brick_cap)))
-        keys = np.zeros(vox_cap, dtype=np.int64)
-        acc = np.zeros((vox_cap, K.ACC_SIZE), dtype=np.float32)
-        flags = np.zeros(vox_cap, dtype=np.uint8)
+        # only the brick hash table must start zeroed: the kernel initialises each row it creates
+        keys = np.empty(vox_cap, dtype=np.int64)
+        acc = np.empty((vox_cap, K.ACC_SIZE), dtype=np.float32)
+        flags = np.empty(vox_cap, dtype=np.uint8)
         bkeys = np.zeros(bsize, dtype=np.int64)
-        bvals = np.zeros(bsize, dtype=np.int32)
-        bvox = np.zeros((brick_cap, K.BRICK_VOX), dtype=np.int32)
+        bvals = np.empty(bsize, dtype=np.int32)
+        bvox = np.empty((brick_cap, K.BRICK_VOX), dtype=np.int32)
         n, _ = K.scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox)
         if n >= 0:
             break
@@ -205,13 +206,13 @@ def _convert_by_slabs(mesh: _Triangles, cfg: _Settings, weights, nslabs: int):
     ns = len(bounds) - 1
     while True:
         bsize = 1 << int(np.ceil(np.log2(2 * brick_cap)))
-        keys = np.zeros((ns, vox_cap), dtype=np.int64)
-        acc = np.zeros((ns, vox_cap, K.ACC_SIZE), dtype=np.float32)
-        flags = np.zeros((ns, vox_cap), dtype=np.uint8)
-        stamps = np.zeros((ns, vox_cap), dtype=np.int64)
+        keys = np.empty((ns, vox_cap), dtype=np.int64)
+        acc = np.empty((ns, vox_cap, K.ACC_SIZE), dtype=np.float32)
+        flags = np.empty((ns, vox_cap), dtype=np.uint8)
+        stamps = np.empty((ns, vox_cap), dtype=np.int64)
         bkeys = np.zeros((ns, bsize), dtype=np.int64)
-        bvals = np.zeros((ns, bsize), dtype=np.int32)
-        bvox = np.zeros((ns, brick_cap, K.BRICK_VOX), dtype=np.int32)
+        bvals = np.empty((ns, bsize), dtype=np.int32)
+        bvox = np.empty((ns, brick_cap, K.BRICK_VOX), dtype=np.int32)
         counts = K.scan_slabs(tri, planes, res, vs, bounds, keys, acc, flags, stamps, bkeys, bvals, bvox)
         if (counts >= 0).all():
             break
@@ -308,7 +309,8 @@ def mesh_to_ovoxel(
     tri_box = np.clip(tri.astype(np.float64), -1.0 * float(extent[0]), 2.0 * float(extent[0]))
     cross = np.cross(tri_box[:, 1] - tri_box[:, 0], tri_box[:, 2] - tri_box[:, 0])
     area_l1 = 0.5 * float(np.abs(cross).sum()) / float(vs) ** 2
-    # Buffers come from NumPy (lazily zeroed pages), so generous capacities cost address space only.
+    # Buffers are uninitialised NumPy memory (the kernels set the rows they use), so generous capacities
+    # cost address space only.
     vox_est = min(1.25 * area_l1 + 4096.0, float(res) ** 3)
     t1 = time.perf_counter()
     threads = numba.get_num_threads()
