@@ -432,19 +432,17 @@ def _face_term_slab(tri, normals, planes, res, vs, bkeys, bvals, bshift, bmask, 
                     ndp = _dot3(n0, n1, n2, p0, p1, p2)
                     if (ndp + d1) * (ndp + d2) > zero:
                         continue
-                    ok = True
-                    for ed in range(3):
-                        o = 9 * ed
-                        if cst[o] * p0 + cst[o + 1] * p1 + cst[o + 2] < zero:
-                            ok = False
-                            break
-                        if cst[o + 3] * p1 + cst[o + 4] * p2 + cst[o + 5] < zero:
-                            ok = False
-                            break
-                        if cst[o + 6] * p2 + cst[o + 7] * p0 + cst[o + 8] < zero:
-                            ok = False
-                            break
-                    if not ok:
+                    # the nine edge tests, evaluated without early exit (one branch instead of nine)
+                    out_ = ((cst[0] * p0 + cst[1] * p1 + cst[2] < zero)
+                            | (cst[3] * p1 + cst[4] * p2 + cst[5] < zero)
+                            | (cst[6] * p2 + cst[7] * p0 + cst[8] < zero)
+                            | (cst[9] * p0 + cst[10] * p1 + cst[11] < zero)
+                            | (cst[12] * p1 + cst[13] * p2 + cst[14] < zero)
+                            | (cst[15] * p2 + cst[16] * p0 + cst[17] < zero)
+                            | (cst[18] * p0 + cst[19] * p1 + cst[20] < zero)
+                            | (cst[21] * p1 + cst[22] * p2 + cst[23] < zero)
+                            | (cst[24] * p2 + cst[25] * p0 + cst[26] < zero))
+                    if out_:
                         continue
                     bk = _brick_key(ix, iy, iz, nb)
                     if bk != last_bk:
