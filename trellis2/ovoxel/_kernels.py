@@ -412,16 +412,30 @@ def _face_term_slab(tri, normals, planes, res, vs, bkeys, bvals, bshift, bmask, 
         nk_vs = nf[ak] * vs_d
         plo = min(-np.float64(d1), -np.float64(d2))
         phi = max(-np.float64(d1), -np.float64(d2))
+        # In exact arithmetic the plane test passes for k·vs in [ka, kb]·vs; the float32 test may also pass
+        # a little outside: ``tol`` (voxels) covers half a voxel plus a generous bound (64 ulps of every
+        # term) of its rounding and of ka, kb, so no voxel that passes the test is left out of the candidates.
+        mag = abs(plo) + abs(phi) + (abs(nf[0]) + abs(nf[1]) + abs(nf[2])) * (res + 1) * vs_d
+        tol = 0.5 + mag * 2.0 ** -18 / abs(nk_vs)
+        inv_nk_vs = 1.0 / nk_vs
+        # the three edge tests in the projection along ak do not depend on kk: tested once per column
+        s = 3 * ((ak + 1) % 3)
         q0, q1, q2, q3, q4, q5, q6, q7, q8, q9 = _plane_quadric_f32(planes, f)
         for ii in range(lo[ai], hi[ai]):
+            pi = np.float32(ii) * vs
             for jj in range(lo[aj], hi[aj]):
+                pj = np.float32(jj) * vs
+                if ((cst[s] * pi + cst[s + 1] * pj + cst[s + 2] < zero)
+                        | (cst[9 + s] * pi + cst[10 + s] * pj + cst[11 + s] < zero)
+                        | (cst[18 + s] * pi + cst[19 + s] * pj + cst[20 + s] < zero)):
+                    continue
                 sfix = nf[ai] * (ii * vs_d) + nf[aj] * (jj * vs_d)
-                ka = (plo - sfix) / nk_vs
-                kb = (phi - sfix) / nk_vs
+                ka = (plo - sfix) * inv_nk_vs
+                kb = (phi - sfix) * inv_nk_vs
                 if ka > kb:
                     ka, kb = kb, ka
-                k0 = max(lo[ak], _trunc(np.floor(ka)) - 1)
-                k1 = min(hi[ak], _trunc(np.ceil(kb)) + 2)
+                k0 = max(lo[ak], _trunc(np.floor(ka - tol)))
+                k1 = min(hi[ak], _trunc(np.floor(kb + tol)) + 1)
                 for kk in range(k0, k1):
                     ix = ii if ai == 0 else (jj if aj == 0 else kk)
                     iy = ii if ai == 1 else (jj if aj == 1 else kk)
