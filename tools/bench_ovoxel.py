@@ -8,15 +8,25 @@ mesh → O-Voxel time at 256³ (min of ``--repeats`` runs) next to the official 
 their ratio, and the round-trip surface distance (two-sided Hausdorff and mean, in voxels). Then 1024³ on
 bunny and Duck, and O-Voxel → mesh on a ≥ 4 M-voxel sphere. Prints Markdown tables.
 
+With ``--baseline REV``, the converter of git revision ``REV`` (its ``trellis2/ovoxel`` package, imported
+under another name) is timed side by side with the working tree's on every shared mesh at 256³: runs
+alternate between the two in one process and each takes the minimum of ``--repeats`` runs.
+
     python tools/bench_ovoxel.py [--shared ../shared] [--threads 2] [--repeats 5] [--out results.md]
+    python tools/bench_ovoxel.py --threads 1 --repeats 15 --baseline 66fffe5 --only-baseline
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import io
 import os
 import platform
+import subprocess
 import sys
+import tarfile
+import tempfile
 import time
 from pathlib import Path
 
@@ -54,6 +64,66 @@ def _best(fn, repeats: int):
         walls.append(time.perf_counter() - t0)
         cpus.append(time.process_time() - c0)
     return min(walls), min(cpus), out
+
+
+def cpu_model() -> str:
+    """The processor's model name (``/proc/cpuinfo`` on Linux, else what ``platform`` knows)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace").splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def import_baseline(rev: str, repo: Path, into: Path):
+    """Import the ``trellis2/ovoxel`` package of git revision ``rev`` of ``repo`` as a top-level package
+    extracted under ``into`` (its modules import each other relatively, so it runs on its own)."""
+    try:
+        sha = subprocess.run(["git", "-C", str(repo), "rev-parse", "--short", f"{rev}^{{commit}}"], check=True,
+                             capture_output=True, text=True).stdout.strip()
+        tar = subprocess.run(["git", "-C", str(repo), "archive", sha, "trellis2/ovoxel"], check=True,
+                             capture_output=True).stdout
+    except (OSError, subprocess.CalledProcessError) as exc:
+        detail = getattr(exc, "stderr", b"") or b""
+        detail = detail.decode(errors="replace") if isinstance(detail, bytes) else detail
+        raise SystemExit(f"--baseline {rev}: cannot read trellis2/ovoxel from git in {repo}: {detail.strip() or exc}")
+    name = f"ovoxel_baseline_{sha}"
+    with tarfile.open(fileobj=io.BytesIO(tar)) as tf:
+        if hasattr(tarfile, "data_filter"):   # Python >= 3.10.12 / 3.11.4
+            tf.extractall(into / "extract", filter="data")
+        else:
+            tf.extractall(into / "extract")
+    (into / "extract" / "trellis2" / "ovoxel").rename(into / name)
+    sys.path.insert(0, str(into))
+    return importlib.import_module(name), sha
+
+
+def baseline_table(emit, files, load_asset, ours, base, sha: str, repeats: int, res: int = 256) -> None:
+    """Working tree against the baseline revision on every shared mesh: alternating runs, min of ``repeats``."""
+    emit(f"| mesh @{res} | voxels | {sha} CPU s | ours CPU s | speed-up (CPU) | {sha} wall s | ours wall s |")
+    emit("|---|---|---|---|---|---|---|")
+    for name in OFFICIAL:
+        if name not in files:
+            continue
+        asset = load_asset(files[name], z_up=False)
+        fns = {"base": base.mesh_to_ovoxel, "ours": ours}
+        wall = {k: float("inf") for k in fns}
+        cpu = dict(wall)
+        counts = {}
+        for _ in range(repeats):
+            for key, fn in fns.items():
+                t0, c0 = time.perf_counter(), time.process_time()
+                ov = fn(asset.vertices, asset.faces, res)
+                wall[key] = min(wall[key], time.perf_counter() - t0)
+                cpu[key] = min(cpu[key], time.process_time() - c0)
+                counts[key] = ov.num_voxels
+        if counts["base"] != counts["ours"]:
+            raise SystemExit(f"{name}: {counts['ours']} voxels against {counts['base']} at {sha}")
+        emit(f"| {name} | {counts['ours']} | {cpu['base']:.4f} | {cpu['ours']:.4f} | {cpu['base'] / cpu['ours']:.2f}x "
+             f"| {wall['base']:.4f} | {wall['ours']:.4f} |")
+    emit()
 
 
 def _keys(coords, res):
@@ -117,8 +187,13 @@ def main(argv=None) -> None:
     p.add_argument("--distance-samples", type=int, default=100_000)
     p.add_argument("--skip-1024", action="store_true")
     p.add_argument("--skip-official-outputs", action="store_true")
+    p.add_argument("--baseline", metavar="REV",
+                   help="also time the converter of this git revision side by side with the working tree's")
+    p.add_argument("--only-baseline", action="store_true", help="with --baseline: print only that comparison")
     p.add_argument("--out", help="also write the tables to this Markdown file")
     args = p.parse_args(argv)
+    if args.only_baseline and not args.baseline:
+        p.error("--only-baseline needs --baseline REV")
 
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
     import numba
@@ -141,14 +216,23 @@ def main(argv=None) -> None:
         print(s, flush=True)
         lines.append(s)
 
-    cpu = platform.processor() or platform.machine()
-    emit(f"Machine: {os.cpu_count()} cores ({cpu}), {args.threads} threads (Numba + torch), "
+    emit(f"Machine: {os.cpu_count()} cores ({cpu_model()}), {args.threads} threads (Numba + torch), "
          f"min of {args.repeats} runs.")
     emit()
     # warm-up: load the cached Numba kernels
     a0 = load_asset(files["tube"])
     mesh_to_ovoxel(a0.vertices, a0.faces, 32)
     ovoxel_to_mesh(mesh_to_ovoxel(a0.vertices, a0.faces, 32))
+
+    if args.baseline:
+        with tempfile.TemporaryDirectory(prefix="bench-ovoxel-") as tmp:
+            base, sha = import_baseline(args.baseline, Path(__file__).resolve().parents[1], Path(tmp))
+            base.mesh_to_ovoxel(a0.vertices, a0.faces, 32)   # compiles the baseline's kernels
+            baseline_table(emit, files, load_asset, mesh_to_ovoxel, base, sha, args.repeats)
+        if args.only_baseline:
+            if args.out:
+                Path(args.out).write_text("\n".join(lines) + "\n", encoding="utf-8")
+            return
 
     official_dir = Path(args.shared) / "design" / "official-outputs"
     if official_dir.is_dir() and not args.skip_official_outputs:
