@@ -8,12 +8,12 @@ mesh → O-Voxel time at 256³ (min of ``--repeats`` runs) next to the official 
 their ratio, and the round-trip surface distance (two-sided Hausdorff and mean, in voxels). Then 1024³ on
 bunny and Duck, and O-Voxel → mesh on a ≥ 4 M-voxel sphere. Prints Markdown tables.
 
-With ``--baseline REV``, the converter of git revision ``REV`` (its ``trellis2/ovoxel`` package, imported
-under another name) is timed side by side with the working tree's on every shared mesh at 256³: runs
-alternate between the two in one process and each takes the minimum of ``--repeats`` runs.
+With ``--baseline REV [REV ...]``, the converter of each git revision (its ``trellis2/ovoxel`` package,
+imported under another name) is timed side by side with the working tree's on every shared mesh at 256³:
+runs alternate between the versions in one process and each takes the minimum of ``--repeats`` runs.
 
     python tools/bench_ovoxel.py [--shared ../shared] [--threads 2] [--repeats 5] [--out results.md]
-    python tools/bench_ovoxel.py --threads 1 --repeats 15 --baseline 66fffe5 --only-baseline
+    python tools/bench_ovoxel.py --threads 1 --repeats 15 --baseline 66fffe5 main --only-baseline
 """
 
 from __future__ import annotations
@@ -100,15 +100,17 @@ def import_baseline(rev: str, repo: Path, into: Path):
     return importlib.import_module(name), sha
 
 
-def baseline_table(emit, files, load_asset, ours, base, sha: str, repeats: int, res: int = 256) -> None:
-    """Working tree against the baseline revision on every shared mesh: alternating runs, min of ``repeats``."""
-    emit(f"| mesh @{res} | voxels | {sha} CPU s | ours CPU s | speed-up (CPU) | {sha} wall s | ours wall s |")
-    emit("|---|---|---|---|---|---|---|")
+def baseline_table(emit, files, load_asset, ours, bases: dict, repeats: int, res: int = 256) -> None:
+    """Working tree against baseline revisions (``{short sha: module}``) on every shared mesh at ``res``³:
+    the versions run in turn within each repeat (alternating), min of ``repeats`` CPU and wall seconds."""
+    head = "".join(f" {sha} CPU s | speed-up vs {sha} |" for sha in bases)
+    emit(f"| mesh @{res} | voxels | ours CPU s |{head} ours wall s |" + "".join(f" {sha} wall s |" for sha in bases))
+    emit("|---|---|---|" + "---|---|" * len(bases) + "---|" * (1 + len(bases)))
+    fns = {"ours": ours, **{sha: mod.mesh_to_ovoxel for sha, mod in bases.items()}}
     for name in OFFICIAL:
         if name not in files:
             continue
         asset = load_asset(files[name], z_up=False)
-        fns = {"base": base.mesh_to_ovoxel, "ours": ours}
         wall = {k: float("inf") for k in fns}
         cpu = dict(wall)
         counts = {}
@@ -119,10 +121,12 @@ def baseline_table(emit, files, load_asset, ours, base, sha: str, repeats: int, 
                 wall[key] = min(wall[key], time.perf_counter() - t0)
                 cpu[key] = min(cpu[key], time.process_time() - c0)
                 counts[key] = ov.num_voxels
-        if counts["base"] != counts["ours"]:
-            raise SystemExit(f"{name}: {counts['ours']} voxels against {counts['base']} at {sha}")
-        emit(f"| {name} | {counts['ours']} | {cpu['base']:.4f} | {cpu['ours']:.4f} | {cpu['base'] / cpu['ours']:.2f}x "
-             f"| {wall['base']:.4f} | {wall['ours']:.4f} |")
+        for key, count in counts.items():
+            if count != counts["ours"]:
+                raise SystemExit(f"{name}: {counts['ours']} voxels against {count} at {key}")
+        cells = "".join(f" {cpu[sha]:.4f} | {cpu[sha] / cpu['ours']:.2f}x |" for sha in bases)
+        walls = "".join(f" {wall[sha]:.4f} |" for sha in bases)
+        emit(f"| {name} | {counts['ours']} | {cpu['ours']:.4f} |{cells} {wall['ours']:.4f} |{walls}")
     emit()
 
 
@@ -187,8 +191,8 @@ def main(argv=None) -> None:
     p.add_argument("--distance-samples", type=int, default=100_000)
     p.add_argument("--skip-1024", action="store_true")
     p.add_argument("--skip-official-outputs", action="store_true")
-    p.add_argument("--baseline", metavar="REV",
-                   help="also time the converter of this git revision side by side with the working tree's")
+    p.add_argument("--baseline", metavar="REV", nargs="+",
+                   help="also time the converters of these git revisions side by side with the working tree's")
     p.add_argument("--only-baseline", action="store_true", help="with --baseline: print only that comparison")
     p.add_argument("--out", help="also write the tables to this Markdown file")
     args = p.parse_args(argv)
@@ -226,9 +230,12 @@ def main(argv=None) -> None:
 
     if args.baseline:
         with tempfile.TemporaryDirectory(prefix="bench-ovoxel-") as tmp:
-            base, sha = import_baseline(args.baseline, Path(__file__).resolve().parents[1], Path(tmp))
-            base.mesh_to_ovoxel(a0.vertices, a0.faces, 32)   # compiles the baseline's kernels
-            baseline_table(emit, files, load_asset, mesh_to_ovoxel, base, sha, args.repeats)
+            bases = {}
+            for i, rev in enumerate(args.baseline):
+                base, sha = import_baseline(rev, Path(__file__).resolve().parents[1], Path(tmp) / str(i))
+                base.mesh_to_ovoxel(a0.vertices, a0.faces, 32)   # compiles the baseline's kernels
+                bases[sha] = base
+            baseline_table(emit, files, load_asset, mesh_to_ovoxel, bases, args.repeats)
         if args.only_baseline:
             if args.out:
                 Path(args.out).write_text("\n".join(lines) + "\n", encoding="utf-8")

@@ -99,6 +99,25 @@ def _brick_find(bkeys, bvals, bshift, bmask, bk):
         s = (s + 1) & bmask
 
 
+@njit(cache=True, inline="always")
+def _brick_get_or_add(bkeys, bvals, bvox, bshift, bmask, bk, nbricks):
+    """``(id, nbricks)`` of brick ``bk``, created (its voxel row cleared) if absent; id -1 when the brick
+    buffer is full."""
+    key1 = bk + 1
+    s = _slot(key1, bshift)
+    while bkeys[s] != key1 and bkeys[s] != 0:
+        s = (s + 1) & bmask
+    if bkeys[s] != 0:
+        return np.int64(bvals[s]), nbricks
+    if nbricks >= bvox.shape[0]:
+        return np.int64(-1), nbricks
+    bkeys[s] = key1
+    bvals[s] = nbricks
+    for k in range(BRICK_VOX):
+        bvox[nbricks, k] = 0
+    return np.int64(nbricks), nbricks + 1
+
+
 @njit(cache=True)
 def map_lookup(bkeys, bvals, bvox, bshift, bmask, nb, x, y, z):
     """Index of voxel (x, y, z) (coordinates in range), or -1 when it is not active."""
@@ -199,8 +218,8 @@ def scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox, x
         return -1, -1
     n = 0
     nbricks = 0
-    last_bk = -1
-    last_b = -1
+    last_bk0 = last_bk1 = -1
+    last_b0 = last_b1 = np.int64(-1)
 
     rr = np.int64(res) * np.int64(res)
     vs_d = np.float64(vs)
@@ -277,26 +296,24 @@ def scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox, x
                                 cy = ci if ax0 == 1 else (cj if ax1 == 1 else zi)
                                 cz = ci if ax0 == 2 else (cj if ax1 == 2 else zi)
                                 bk = _brick_key(cx, cy, cz, nb)
-                                if bk == last_bk:
-                                    bi = last_b
-                                else:
-                                    key1 = bk + 1
-                                    s = _slot(key1, bshift)
-                                    while bkeys[s] != key1 and bkeys[s] != 0:
-                                        s = (s + 1) & bmask
-                                    if bkeys[s] == 0:
-                                        if nbricks >= bcap:
+                                # one last-brick cache per row offset dy: along a scan line each of the
+                                # two rows of voxels stays in a brick for up to 4 crossings
+                                if dy == 0:
+                                    if bk != last_bk0:
+                                        last_b0, nbricks = _brick_get_or_add(bkeys, bvals, bvox, bshift, bmask,
+                                                                             bk, nbricks)
+                                        if last_b0 < 0:
                                             return -1, -1
-                                        bkeys[s] = key1
-                                        bvals[s] = nbricks
-                                        bi = nbricks
-                                        nbricks += 1
-                                        for k in range(BRICK_VOX):
-                                            bvox[bi, k] = 0
-                                    else:
-                                        bi = bvals[s]
-                                    last_bk = bk
-                                    last_b = bi
+                                        last_bk0 = bk
+                                    bi = last_b0
+                                else:
+                                    if bk != last_bk1:
+                                        last_b1, nbricks = _brick_get_or_add(bkeys, bvals, bvox, bshift, bmask,
+                                                                             bk, nbricks)
+                                        if last_b1 < 0:
+                                            return -1, -1
+                                        last_bk1 = bk
+                                    bi = last_b1
                                 loc = _brick_local(cx, cy, cz)
                                 v = bvox[bi, loc] - 1
                                 if v < 0:
