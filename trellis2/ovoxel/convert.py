@@ -157,12 +157,13 @@ def _convert_serial(mesh: _Triangles, cfg: _Settings, vox_est: float):
     brick_cap = int(min(vox_cap // 6 + 1024, ((res + 3) // 4) ** 3))
     while True:
         bsize = 1 << int(np.ceil(np.log2(2 * brick_cap)))
-        keys = np.zeros(vox_cap, dtype=np.int64)
-        acc = np.zeros((vox_cap, K.ACC_SIZE), dtype=np.float32)
-        flags = np.zeros(vox_cap, dtype=np.uint8)
+        # only the brick hash table must start zeroed: the kernel initialises each row it creates
+        keys = np.empty(vox_cap, dtype=np.int64)
+        acc = np.empty((vox_cap, K.ACC_SIZE), dtype=np.float32)
+        flags = np.empty(vox_cap, dtype=np.uint8)
         bkeys = np.zeros(bsize, dtype=np.int64)
-        bvals = np.zeros(bsize, dtype=np.int32)
-        bvox = np.zeros((brick_cap, K.BRICK_VOX), dtype=np.int32)
+        bvals = np.empty(bsize, dtype=np.int32)
+        bvox = np.empty((brick_cap, K.BRICK_VOX), dtype=np.int32)
         n, _ = K.scan_crossings(tri, planes, res, vs, keys, acc, flags, bkeys, bvals, bvox)
         if n >= 0:
             break
@@ -172,10 +173,12 @@ def _convert_serial(mesh: _Triangles, cfg: _Settings, vox_est: float):
     keys, acc, flags = keys[:n], acc[:n], flags[:n]
     t1 = time.perf_counter()
     if face_weight > 0 and n:
-        with threads_for(n):
-            xs = np.sort(keys // (res * res))
-            cuts = xs[(np.arange(1, 8) * n) // 8]
-            slab_bounds = np.unique(np.concatenate([[0], cuts, [res]])).astype(np.int64)
+        with threads_for(n) as nt:
+            slab_bounds = np.array([0, res], dtype=np.int64)
+            if nt > 1:   # 8 x-slabs of about n / 8 voxels (the k-th cut: the x of the (k·n/8)-th voxel by x)
+                per_x = np.cumsum(np.bincount(keys // (res * res), minlength=res))
+                cuts = np.searchsorted(per_x, (np.arange(1, 8) * n) // 8, side="right")
+                slab_bounds = np.unique(np.concatenate([slab_bounds, cuts])).astype(np.int64)
             K.face_term(tri, normals, planes, res, vs, *vmap, acc, slab_bounds)
     t2 = time.perf_counter()
     if boundary_weight > 0 and n:
@@ -203,13 +206,13 @@ def _convert_by_slabs(mesh: _Triangles, cfg: _Settings, weights, nslabs: int):
     ns = len(bounds) - 1
     while True:
         bsize = 1 << int(np.ceil(np.log2(2 * brick_cap)))
-        keys = np.zeros((ns, vox_cap), dtype=np.int64)
-        acc = np.zeros((ns, vox_cap, K.ACC_SIZE), dtype=np.float32)
-        flags = np.zeros((ns, vox_cap), dtype=np.uint8)
-        stamps = np.zeros((ns, vox_cap), dtype=np.int64)
+        keys = np.empty((ns, vox_cap), dtype=np.int64)
+        acc = np.empty((ns, vox_cap, K.ACC_SIZE), dtype=np.float32)
+        flags = np.empty((ns, vox_cap), dtype=np.uint8)
+        stamps = np.empty((ns, vox_cap), dtype=np.int64)
         bkeys = np.zeros((ns, bsize), dtype=np.int64)
-        bvals = np.zeros((ns, bsize), dtype=np.int32)
-        bvox = np.zeros((ns, brick_cap, K.BRICK_VOX), dtype=np.int32)
+        bvals = np.empty((ns, bsize), dtype=np.int32)
+        bvox = np.empty((ns, brick_cap, K.BRICK_VOX), dtype=np.int32)
         counts = K.scan_slabs(tri, planes, res, vs, bounds, keys, acc, flags, stamps, bkeys, bvals, bvox)
         if (counts >= 0).all():
             break
@@ -306,7 +309,8 @@ def mesh_to_ovoxel(
     tri_box = np.clip(tri.astype(np.float64), -1.0 * float(extent[0]), 2.0 * float(extent[0]))
     cross = np.cross(tri_box[:, 1] - tri_box[:, 0], tri_box[:, 2] - tri_box[:, 0])
     area_l1 = 0.5 * float(np.abs(cross).sum()) / float(vs) ** 2
-    # Buffers come from NumPy (lazily zeroed pages), so generous capacities cost address space only.
+    # Buffers are uninitialised NumPy memory (the kernels set the rows they use), so generous capacities
+    # cost address space only.
     vox_est = min(1.25 * area_l1 + 4096.0, float(res) ** 3)
     t1 = time.perf_counter()
     threads = numba.get_num_threads()
@@ -316,8 +320,7 @@ def mesh_to_ovoxel(
         t2, t3, t4 = t1 + tm[0], t1 + tm[1], t1 + tm[2]
     else:
         keys, flags, dv, (t2, t3, t4) = _convert_serial(mesh, cfg, vox_est)
-    coords = np.stack([keys // (res * res), (keys // res) % res, keys % res], axis=1).astype(np.int32)
-    flag_bool = ((flags[:, None] >> np.arange(3, dtype=np.uint8)) & 1).astype(bool)
+    coords, flag_bool = K.decode_voxels(keys, flags, res)
     t5 = time.perf_counter()
     if timings is not None:
         timings.update(prepare=t1 - t0, intersect=t2 - t1, face=t3 - t2, boundary=t4 - t3, solve=t5 - t4,
