@@ -9,6 +9,7 @@ grad_checkpointing: null
 seed: ${seed}
 expect_init_from: false
 val_max_voxels: 4000000
+sample_posterior: true         # false: decode the posterior mean in training (short tiny CPU fits)
 resolution: ${data.resolution}
 loss:
   l1: 1.0

@@ -69,6 +69,23 @@ def test_loss_weights_are_applied_and_validated():
         ShapeVAE(model_cfg("scvae_material_decoder"))
 
 
+def test_material_fit_of_the_posterior_mean_decodes_the_mean_in_training():
+    """``sample_posterior=False`` (the tiny generator's material recipe) decodes the posterior mean in training:
+    the training loss is the evaluation loss; by default training decodes a posterior sample."""
+    g = torch.Generator().manual_seed(0)
+    c = shell(RES, 2)
+    batch = {"material": sp.SparseTensor(torch.rand(len(c), 6, generator=g) * 2 - 1, c), "keys": ["a", "b"]}
+    torch.manual_seed(0)
+    sampled = MaterialVAE(model_cfg("scvae_material_decoder"))
+    torch.manual_seed(0)
+    mean = MaterialVAE(model_cfg("scvae_material_decoder"), sample_posterior=False)
+    with torch.no_grad():
+        eval_loss = sampled.compute_losses(batch, train=False)["l1"]
+        torch.testing.assert_close(mean.compute_losses(batch, train=False)["l1"], eval_loss)  # same weights
+        torch.testing.assert_close(mean.compute_losses(batch, train=True)["l1"], eval_loss)
+        assert not torch.allclose(sampled.compute_losses(batch, train=True)["l1"], eval_loss)
+
+
 def test_validation_metrics_are_in_range():
     system = ShapeVAE(model_cfg("scvae_shape_decoder")).eval()
     with torch.no_grad():

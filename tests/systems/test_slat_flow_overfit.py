@@ -9,10 +9,10 @@ tiny random DINOv3's tokens of the official crop of each view. The flows train o
   SC-VAE (predicted structure and flags) gives a mesh whose mesh distance (MD) to that asset is at most
   3× the SC-VAE's own reconstruction MD and smaller than its MD to each of the other assets;
 * material: given the asset's true (normalised) shape latents as ``concat_cond``, the generated material
-  latent decoded along the asset's true structure reaches, on the asset's voxels, the base-colour PSNR of the
-  SC-VAE's own reconstruction (within 2 dB). The 25 dB target is not reached: the tiny material SC-VAE
-  fitted here (150 steps at a constant lr 1e-2) reconstructs 8–19 dB, below a constant colour per asset
-  (15.3 / 18.8 / 20.5 / 57.4 dB on these assets); see docs/training.md for the measured recipes.
+  latent decoded along the asset's true structure reaches a base-colour PSNR of at least 25 dB on the asset's
+  voxels (issue 12), on every asset, and within 2 dB of the SC-VAE's own reconstruction. The material SC-VAE
+  is fitted with the tiny generator's recipe (``trellis2.pipelines.train_tiny``: lr 1e-3, posterior mean
+  decoded in training) for 200 steps; see docs/training.md for the measured recipes.
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ from trellis2.models import preset_kwargs
 from trellis2.models.scvae import SubdivisionGuide, encode_shape_features
 from trellis2.ovoxel import from_bytes, ovoxel_to_mesh
 from trellis2.data import format as fmt
+from trellis2.pipelines.train_tiny import DEFAULT_LR, SYSTEM_OVERRIDES
 from trellis2.systems.flow import FlowInputs
 from trellis2.systems.scvae import MaterialVAE, ShapeVAE
 from trellis2.systems.slat_flow import MaterialFlowSystem, ShapeFlowSystem, attribute_psnr
@@ -44,7 +45,8 @@ from trellis2.systems.slat_flow import MaterialFlowSystem, ShapeFlowSystem, attr
 pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_torch_thread")]
 
 NUM_ASSETS, NUM_VIEWS, RES, VIEW_PX = 4, 2, 64, 64
-SHAPE_VAE_STEPS, MATERIAL_VAE_STEPS, FLOW_STEPS, MD_POINTS = 60, 150, 2500, 10000
+SHAPE_VAE_STEPS, MATERIAL_VAE_STEPS, FLOW_STEPS, MD_POINTS = 60, 200, 2500, 10000
+MATERIAL_PSNR_DB = 25.0
 DINO = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2,
         "num_register_tokens": 4, "patch_size": 16, "image_size": VIEW_PX}
 ENCODER = {"name": "scvae_encoder", **preset_kwargs("scvae_encoder", "tiny")}
@@ -117,8 +119,9 @@ def material_world(data, shape_world):
     tmp, batch = data["tmp"], data["batch"]
     torch.manual_seed(1)
     material_vae = MaterialVAE({"encoder": ENCODER, "decoder": {"name": "scvae_material_decoder", "out_channels": 6,
-                                                                **preset_kwargs("scvae_material_decoder", "tiny")}})
-    loss = _fit(material_vae, batch, MATERIAL_VAE_STEPS, 1e-2)
+                                                                **preset_kwargs("scvae_material_decoder", "tiny")}},
+                               **SYSTEM_OVERRIDES["scvae_material_stage1"])  # the tiny generator's recipe
+    loss = _fit(material_vae, batch, MATERIAL_VAE_STEPS, DEFAULT_LR["scvae_material_stage1"])
     material_vae.eval()
     with torch.no_grad():
         enc = material_vae.encoder(batch["material"], sample_posterior=False)
@@ -196,7 +199,7 @@ def test_tiny_shape_flow_overfits_four_assets_and_uses_the_condition(data, shape
         assert all(table[i, i] < table[i, j] for j in range(NUM_ASSETS) if j != i), table
 
 
-def test_tiny_material_flow_matches_its_scvae_base_colour_given_the_shape(data, shape_world, material_world):
+def test_tiny_material_flow_reaches_25_db_base_colour_given_the_shape(data, shape_world, material_world):
     start = time.perf_counter()
     tmp, shape_z, z = data["tmp"], shape_world["shape_z"], material_world["material_z"]
     system = MaterialFlowSystem(
@@ -224,5 +227,6 @@ def test_tiny_material_flow_matches_its_scvae_base_colour_given_the_shape(data, 
     print(f"\nmaterial flow: final loss {loss:.4f}; base-colour PSNR on the asset voxels: generated "
           f"{np.round(gen_db, 2).tolist()} dB, SC-VAE reconstruction {np.round(rec_db, 2).tolist()} dB; "
           f"{time.perf_counter() - start:.1f} s")
-    # the flow reproduces the SC-VAE's own reconstruction of each asset's material (the flow's part)
+    # issue 12's bound on every asset, and the flow reproduces the SC-VAE's own reconstruction (the flow's part)
+    assert all(g >= MATERIAL_PSNR_DB for g in gen_db), (gen_db, rec_db)
     assert all(g >= r - 2.0 for g, r in zip(gen_db, rec_db)), (gen_db, rec_db)

@@ -8,7 +8,9 @@
 2. **conditioner** — a tiny random DINOv3 ViT saved with ``save_pretrained`` (no download): the one image
    encoder of the three flows and of the pipeline;
 3. **scvae_stage1**, **scvae_material_stage1**, **ss_vae** — the experiments of the same names with their
-   ``debug=fast`` tiny setups, on those shards (``trellis2.train.train``);
+   ``debug=fast`` tiny setups, on those shards (``trellis2.train.train``), with the learning rates of
+   :data:`DEFAULT_LR` and the system settings of :data:`SYSTEM_OVERRIDES` (the material SC-VAE decodes the
+   posterior mean in training);
 4. **encode** — shape and material latents of every asset with the trained encoders and their statistics
    (:func:`trellis2.data.encode.encode_dataset`), joined into one latent set
    (:func:`trellis2.data.latents.join_latents`);
@@ -67,19 +69,24 @@ from trellis2.render import load_textured_mesh, textured_mesh_from_asset
 from trellis2.train import train
 from trellis2.utils.weights import export_checkpoint, load_exported_model
 
-__all__ = ["TinyGeneratorConfig", "DEFAULT_STEPS", "TRAINING_STAGES", "train_tiny_generator"]
+__all__ = ["TinyGeneratorConfig", "DEFAULT_STEPS", "DEFAULT_LR", "SYSTEM_OVERRIDES", "TRAINING_STAGES", "train_tiny_generator"]
 
 TRAINING_STAGES = ("scvae_stage1", "scvae_material_stage1", "ss_vae", "ss_flow", "shape_flow_512",
                    "material_flow_512")
 """The experiments trained, in order (each with ``debug=fast``)."""
 
-DEFAULT_STEPS = {"scvae_stage1": 100, "scvae_material_stage1": 100, "ss_vae": 200, "ss_flow": 350,
+DEFAULT_STEPS = {"scvae_stage1": 100, "scvae_material_stage1": 200, "ss_vae": 200, "ss_flow": 350,
                  "shape_flow_512": 1600, "material_flow_512": 800}
 """Optimiser steps per experiment at ``steps_scale=1``."""
 
-DEFAULT_LR = {"scvae_stage1": 5e-3, "scvae_material_stage1": 1e-2, "ss_vae": 5e-3, "ss_flow": 2e-3,
+DEFAULT_LR = {"scvae_stage1": 5e-3, "scvae_material_stage1": 1e-3, "ss_vae": 5e-3, "ss_flow": 2e-3,
               "shape_flow_512": 2e-3, "material_flow_512": 2e-3}
-"""AdamW learning rates of the tiny models (the experiments' own 1e-4 are the paper-size rates)."""
+"""AdamW learning rates of the tiny models (the experiments' own 1e-4 are the paper-size rates). The material
+SC-VAE diverges per asset at 2e-3 and more (one asset's base colour falls to 10 dB)."""
+
+SYSTEM_OVERRIDES = {"scvae_material_stage1": {"sample_posterior": False}}
+"""System settings of the tiny fits besides the learning rate: the material SC-VAE fits the posterior mean (a
+short fit keeps a wide posterior, and a decoder trained on its samples decodes the mean several dB worse)."""
 
 # the tiny random DINOv3 shared by the three flows and the pipeline (its width = the flows' cond_channels)
 CONDITIONER = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2,
@@ -136,7 +143,8 @@ class _Clock:
 
 
 def _train(experiment: str, run_dir: Path, overrides: Sequence[str], steps: int, lr: float, ema: float) -> Path:
-    cfg = compose_config([f"+experiment={experiment}", "debug=fast", f"trainer.max_steps={steps}",
+    system = [f"system.{k}={json.dumps(v)}" for k, v in SYSTEM_OVERRIDES.get(experiment, {}).items()]
+    cfg = compose_config([f"+experiment={experiment}", "debug=fast", f"trainer.max_steps={steps}", *system,
                           f"callbacks.ema.decay={ema}",
                           "trainer.limit_val_batches=0", "trainer.accumulate_grad_batches=1",
                           "trainer.precision=32-true", "trainer.plugins=null",  # reduced precision is slow on CPUs

@@ -91,6 +91,9 @@ class SCVAESystem(TrainingSystem):
         expect_init_from: warn at the start of training when no ``init_from`` weights were loaded
             (stage 2 fine-tunes a stage-1 checkpoint; without one it trains from scratch).
         val_max_voxels: voxel budget of the unguided (inference) decode in validation.
+        sample_posterior: decode a posterior sample in training (the VAE); False decodes the posterior
+            mean, the latent the flows are trained on (a deterministic fit, for short CPU fits whose
+            posterior is still wide: the decoder then learns on the latents it is later given).
         Other arguments: see :class:`~trellis2.systems.base.TrainingSystem`.
     """
 
@@ -105,6 +108,7 @@ class SCVAESystem(TrainingSystem):
         seed: int = 0,
         expect_init_from: bool = False,
         val_max_voxels: int = 4_000_000,
+        sample_posterior: bool = True,
     ):
         super().__init__(model, optimizer, scheduler, grad_checkpointing, seed)
         for part in ("encoder", "decoder"):
@@ -124,6 +128,7 @@ class SCVAESystem(TrainingSystem):
             )
         self.expect_init_from = bool(expect_init_from)
         self.val_max_voxels = int(val_max_voxels)
+        self.sample_posterior = bool(sample_posterior)
         self.init_source: Optional[Any] = None
         self._lpips_holder: list[nn.Module] = []  # kept out of the state dict (frozen, not trained)
         self._rasterizer_holder: list[Any] = []  # one rasterizer (and its per-device contexts) per system
@@ -201,8 +206,9 @@ class SCVAESystem(TrainingSystem):
                  prog_bar=True, batch_size=batch_size, sync_dist=not on_step)
 
     def _encode(self, x: sp.SparseTensor, train: bool):
-        gen = self.step_generator(x.device) if train else None
-        return self.encoder(x, sample_posterior=train, generator=gen)
+        sample = train and self.sample_posterior
+        gen = self.step_generator(x.device) if sample else None
+        return self.encoder(x, sample_posterior=sample, generator=gen)
 
     def training_step(self, batch, batch_idx):
         terms = self.compute_losses(batch, train=True)
@@ -431,6 +437,7 @@ class MaterialVAE(SCVAESystem):
         loss: weights ``{l1, kl}``.
         render: ``None`` (stage 1) or the stage-2 render settings (keys of ``render`` in conf/system/material_vae_stage2.yaml).
         resolution: the O-Voxel grid size (for placing voxels in the normalised box when rendering).
+        sample_posterior: see :class:`SCVAESystem` (conf/system/material_vae.yaml).
     """
 
     decoder_names = ("scvae_material_decoder",)
@@ -447,8 +454,10 @@ class MaterialVAE(SCVAESystem):
         loss: Optional[Mapping[str, float]] = None,
         render: Optional[Mapping[str, Any]] = None,
         resolution: int = 256,
+        sample_posterior: bool = True,
     ):
-        super().__init__(model, optimizer, scheduler, grad_checkpointing, seed, expect_init_from, val_max_voxels)
+        super().__init__(model, optimizer, scheduler, grad_checkpointing, seed, expect_init_from, val_max_voxels,
+                         sample_posterior)
         self.loss_weights = _merge(config_defaults("material_vae", "loss"), loss, "material_vae.loss")
         self.render_cfg = None if render is None else _merge(config_defaults("material_vae_stage2", "render"), render, "material_vae.render")
         self.resolution = int(resolution)
