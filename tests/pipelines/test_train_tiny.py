@@ -10,9 +10,10 @@ import json
 import numpy as np
 import pytest
 import trimesh
+from omegaconf import OmegaConf
 
 from trellis2.pipelines import ImageTo3DPipeline, read_pipeline_spec
-from trellis2.pipelines.train_tiny import TRAINING_STAGES, TinyGeneratorConfig, train_tiny_generator
+from trellis2.pipelines.train_tiny import SYSTEM_OVERRIDES, TRAINING_STAGES, TinyGeneratorConfig, train_tiny_generator
 from trellis2.utils.weights import EXPORT_FORMAT
 
 pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_torch_thread")]
@@ -31,6 +32,9 @@ def test_minimal_chain_writes_a_loadable_pipeline_and_a_glb(tmp_path):
     for stage in TRAINING_STAGES:  # each experiment ran its one step
         run = json.loads((out / "runs" / stage / "summary.json").read_text())
         assert run["status"] == "finished" and run["global_step"] == 1, stage
+    for stage, settings in SYSTEM_OVERRIDES.items():  # the tiny recipes' system settings reached the runs
+        run_cfg = OmegaConf.load(out / "runs" / stage / "config.yaml")
+        assert {k: run_cfg.system[k] for k in settings} == settings, stage
 
     spec = read_pipeline_spec(out / "pipeline")
     assert spec.source.endswith("pipeline.yaml") and spec.default_pipeline_type == "512"
