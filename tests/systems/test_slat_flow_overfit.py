@@ -12,7 +12,7 @@ tiny random DINOv3's tokens of the official crop of each view. The flows train o
   latent decoded along the asset's true structure reaches a base-colour PSNR of at least 25 dB on the asset's
   voxels (issue 12), on every asset, and within 2 dB of the SC-VAE's own reconstruction. The material SC-VAE
   is fitted with the tiny generator's recipe (``trellis2.pipelines.train_tiny``: lr 1e-3, posterior mean
-  decoded in training) for 200 steps; see docs/training.md for the measured recipes.
+  decoded in training) for 250 steps; see docs/training.md for the measured recipes.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ from trellis2.systems.slat_flow import MaterialFlowSystem, ShapeFlowSystem, attr
 pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_torch_thread")]
 
 NUM_ASSETS, NUM_VIEWS, RES, VIEW_PX = 4, 2, 64, 64
-SHAPE_VAE_STEPS, MATERIAL_VAE_STEPS, FLOW_STEPS, MD_POINTS = 60, 200, 2500, 10000
+SHAPE_VAE_STEPS, MATERIAL_VAE_STEPS, FLOW_STEPS, MD_POINTS = 60, 250, 2500, 10000
 MATERIAL_PSNR_DB = 25.0
 DINO = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2,
         "num_register_tokens": 4, "patch_size": 16, "image_size": VIEW_PX}

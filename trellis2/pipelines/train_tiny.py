@@ -75,7 +75,7 @@ TRAINING_STAGES = ("scvae_stage1", "scvae_material_stage1", "ss_vae", "ss_flow",
                    "material_flow_512")
 """The experiments trained, in order (each with ``debug=fast``)."""
 
-DEFAULT_STEPS = {"scvae_stage1": 100, "scvae_material_stage1": 200, "ss_vae": 200, "ss_flow": 350,
+DEFAULT_STEPS = {"scvae_stage1": 100, "scvae_material_stage1": 250, "ss_vae": 200, "ss_flow": 350,
                  "shape_flow_512": 1600, "material_flow_512": 800}
 """Optimiser steps per experiment at ``steps_scale=1``."""
 
