@@ -66,6 +66,12 @@ def test_training_samples_the_posterior_reproducibly():
     a, b = system.compute_losses(x, train=True), system.compute_losses(x, train=True)
     mean = system.compute_losses(x, train=False)
     assert torch.equal(a["loss"], b["loss"]) and not torch.equal(a["loss"], mean["loss"])
+    # a generator of the caller's own (a training loop outside a Trainer) gives fresh noise per call
+    gen = torch.Generator().manual_seed(5)
+    c, d = system.compute_losses(x, train=True, generator=gen), system.compute_losses(x, train=True, generator=gen)
+    again = system.compute_losses(x, train=True, generator=torch.Generator().manual_seed(5))
+    assert not torch.equal(c["loss"], d["loss"]) and torch.equal(c["loss"], again["loss"])
+    assert torch.equal(system.compute_losses(x, train=False, generator=gen)["loss"], mean["loss"])
 
 
 def test_views_and_reconstruction_image():

@@ -158,18 +158,23 @@ class SSVAESystem(TrainingSystem):
             raise ValueError(f"batch['occupancy'] must be (B, {self.encoder.in_channels}, G, G, G), got {tuple(x.shape)}")
         return x.float()
 
-    def forward(self, x: torch.Tensor, sample_posterior: bool = False):
-        """``(logits, encoder output)`` of an occupancy batch."""
-        gen = self.step_generator(x.device) if sample_posterior else None
-        enc = self.encoder(x, sample_posterior=sample_posterior, generator=gen)
+    def forward(self, x: torch.Tensor, sample_posterior: bool = False, generator: Optional[torch.Generator] = None):
+        """``(logits, encoder output)`` of an occupancy batch. The posterior sample draws its noise from
+        ``generator``, by default :meth:`step_generator` (fresh per optimizer step inside a Trainer; outside
+        one ``global_step`` stays 0, so a loop of its own passes a generator to get fresh noise per step)."""
+        if sample_posterior and generator is None:
+            generator = self.step_generator(x.device)
+        enc = self.encoder(x, sample_posterior=sample_posterior, generator=generator if sample_posterior else None)
         return self.decoder(enc.latent), enc
 
-    def compute_losses(self, batch: Mapping[str, Any], train: bool) -> dict[str, torch.Tensor]:
-        """Loss terms and the weighted total ``loss`` (``train``: decode a posterior sample)."""
-        return self._losses(self._occupancy(batch), train)[0]
+    def compute_losses(self, batch: Mapping[str, Any], train: bool,
+                       generator: Optional[torch.Generator] = None) -> dict[str, torch.Tensor]:
+        """Loss terms and the weighted total ``loss`` (``train``: decode a posterior sample, its noise drawn
+        from ``generator``, by default :meth:`step_generator`)."""
+        return self._losses(self._occupancy(batch), train, generator)[0]
 
-    def _losses(self, x: torch.Tensor, train: bool):
-        logits, enc = self(x, sample_posterior=train)
+    def _losses(self, x: torch.Tensor, train: bool, generator: Optional[torch.Generator] = None):
+        logits, enc = self(x, sample_posterior=train, generator=generator)
         terms = {self.loss_type: occupancy_losses(logits, x, self.loss_type), "kl": kl_divergence(enc.mean, enc.logvar)}
         terms["loss"] = terms[self.loss_type] + self.kl_weight * terms["kl"]
         return terms, logits
