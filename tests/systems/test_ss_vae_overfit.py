@@ -20,7 +20,9 @@ was decoding the posterior mean instead of a sample. On soup + bunny (500 steps,
 each): lr 1e-3 0.65 / 0.70, lr 3e-3 after a 200-step warm-up 0.77 / 0.83, lr 6e-3 after 300 steps 0.76 /
 0.82. The 15 meshes with this recipe, 1 core: step 1000 min 0.674 / mean 0.850, 2000 0.719 / 0.902,
 3000 0.746 / 0.921, 4000 (966 s) 0.768 / 0.941. The minimum is soup (100 random triangles crossing
-the cube, 26 % of the cells occupied); bunny 0.90 and monkey 0.89 come next.
+the cube, 26 % of the cells occupied); bunny 0.90 and monkey 0.89 come next. A cosine decay of the lr to 0
+over the 4000 steps ends at the same place (min 0.756 / mean 0.945, in 846 s), so the step noise of a
+constant lr is not what holds soup back.
 """
 
 from __future__ import annotations
