@@ -22,8 +22,8 @@ from typing import Any, Callable, Mapping, Optional, Union
 
 from PIL import Image
 
-from trellis2.pipelines import (PIPELINE_TYPES, GenerationResult, ImageTo3DPipeline, PipelineConfigError,
-                                PipelineSpec, SamplerSpec, TexturingPipeline, TexturingResult, preprocess_image)
+from trellis2.pipelines import (PIPELINE_TYPES, GenerationResult, ImageTo3DPipeline, PipelineSpec, SamplerSpec,
+                                TexturingPipeline, TexturingResult, preprocess_image)
 from trellis2.pipelines.release import MODEL_KEYS, STAGES, TEXTURING_MODEL_KEYS, TEXTURING_STAGES
 from trellis2.pipelines.spec import model_files
 
@@ -136,8 +136,6 @@ class DemoBackend:
         for key in MODEL_KEYS:
             model_files(spec, key)
         if texturing_spec is not None:
-            if "tex_slat" not in texturing_spec.samplers:
-                raise PipelineConfigError(f"{texturing_spec.source}: not a texturing pipeline (no tex_slat sampler)")
             for key in TEXTURING_MODEL_KEYS:
                 model_files(texturing_spec, key)
 
