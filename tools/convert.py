@@ -28,7 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from trellis2.data.checks import AssetCheckError, check_asset_file, check_mesh_arrays, check_voxel_count  # noqa: E402
+from trellis2.data.checks import AssetCheckError, inspect_asset_file, check_mesh_arrays, check_voxel_count  # noqa: E402
 from trellis2.ovoxel.errors import OVoxelError  # noqa: E402
 
 
@@ -49,7 +49,7 @@ def cmd_to_ovoxel(args: argparse.Namespace) -> None:
     from trellis2.ovoxel.storage import write_ovoxel
 
     name = Path(args.input).name
-    for warning in check_asset_file(args.input):
+    for warning in inspect_asset_file(args.input):
         print(f"  warning: {name}: {warning}")
     asset = _timed("load + normalise", load_asset, args.input, z_up=UP_TO_Z_UP[args.up])
     check_mesh_arrays(asset.vertices, asset.faces, name=name)

@@ -8,10 +8,11 @@ from trellis2.data.checks import (
     InvalidMeshError,
     MissingResourceError,
     UnsupportedFormatError,
-    check_asset_file,
+    inspect_asset_file,
     check_mesh_arrays,
 )
 from trellis2.data.synthetic import make_asset
+from trellis2.ovoxel.asset import SUPPORTED_SUFFIXES
 
 
 def test_truncated_glb(tmp_path):
@@ -19,16 +20,16 @@ def test_truncated_glb(tmp_path):
     p = tmp_path / "t.glb"
     p.write_bytes(glb[: len(glb) // 2])
     with pytest.raises(CorruptAssetError, match="truncated"):
-        check_asset_file(p)
+        inspect_asset_file(p)
     p.write_bytes(glb)
-    assert check_asset_file(p) == []
+    assert inspect_asset_file(p) == []
 
 
 def test_text_file_named_obj(tmp_path):
     p = tmp_path / "notes.obj"
     p.write_text("this is not a mesh\njust some notes\n")
     with pytest.raises(CorruptAssetError, match="not an OBJ mesh"):
-        check_asset_file(p)
+        inspect_asset_file(p)
 
 
 def test_missing_texture_referenced_by_mtl(tmp_path):
@@ -36,16 +37,16 @@ def test_missing_texture_referenced_by_mtl(tmp_path):
     p = tmp_path / "m.obj"
     p.write_text("mtllib m.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl a\nf 1 2 3\n")
     with pytest.raises(MissingResourceError, match="missing file.png"):
-        check_asset_file(p)
+        inspect_asset_file(p)
     (tmp_path / "textures").mkdir()
     (tmp_path / "textures" / "missing file.png").write_bytes(b"x")
-    assert check_asset_file(p) == []
+    assert inspect_asset_file(p) == []
 
 
 def test_dangling_mtllib_is_only_a_warning(tmp_path):
     p = tmp_path / "m.obj"
     p.write_text("mtllib gone.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
-    warnings = check_asset_file(p)
+    warnings = inspect_asset_file(p)
     assert len(warnings) == 1 and "gone.mtl" in warnings[0]
 
 
@@ -53,18 +54,18 @@ def test_gltf_with_missing_buffer(tmp_path):
     p = tmp_path / "a.gltf"
     p.write_text('{"asset": {"version": "2.0"}, "buffers": [{"uri": "a.bin", "byteLength": 12}]}')
     with pytest.raises(MissingResourceError, match="a.bin"):
-        check_asset_file(p)
+        inspect_asset_file(p)
 
 
 def test_truncated_binary_stl_and_unknown_extension(tmp_path):
     p = tmp_path / "a.stl"
     p.write_bytes(b"\0" * 80 + struct.pack("<I", 10) + b"\0" * 100)
     with pytest.raises(CorruptAssetError, match="truncated binary STL"):
-        check_asset_file(p)
+        inspect_asset_file(p)
     q = tmp_path / "a.fbx"
     q.write_bytes(b"x")
     with pytest.raises(UnsupportedFormatError):
-        check_asset_file(q)
+        inspect_asset_file(q)
 
 
 def test_shared_meshes_pass(shared_meshes):
@@ -73,7 +74,7 @@ def test_shared_meshes_pass(shared_meshes):
     paths = [p for p in sorted(shared_meshes.iterdir()) if p.suffix.lower() in SUPPORTED_EXTENSIONS]
     assert len(paths) >= 10
     for p in paths:
-        check_asset_file(p)
+        inspect_asset_file(p)
 
 
 def test_mesh_arrays():
@@ -88,3 +89,12 @@ def test_mesh_arrays():
         check_mesh_arrays(bad, f)
     with pytest.raises(InvalidMeshError, match="out of range"):
         check_mesh_arrays(v, f + 1)
+
+
+@pytest.mark.parametrize("suffix", SUPPORTED_SUFFIXES)
+def test_every_loader_format_has_a_container_check(tmp_path, suffix):
+    """A format the loader accepts is inspected, not rejected as unsupported (one list of formats)."""
+    p = tmp_path / f"garbage{suffix}"
+    p.write_bytes(b"\x00not a mesh\x00" * 4)
+    with pytest.raises(CorruptAssetError):
+        inspect_asset_file(p)

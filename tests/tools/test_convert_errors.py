@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from trellis2.data.checks import check_asset_file
+from trellis2.data.checks import inspect_asset_file
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -75,6 +75,6 @@ def test_bad_input_is_one_line_and_a_nonzero_status(tmp_path, capsys, case):
 def test_prepare_and_convert_reject_the_same_file_for_the_same_reason(tmp_path, capsys):
     path = _tri_gltf(tmp_path / "tex", image="albedo.png")
     with pytest.raises(Exception) as info:
-        check_asset_file(path)                                         # prepare's check stage
+        inspect_asset_file(path)                                         # prepare's check stage
     assert _cli().main(["to-ovoxel", str(path), str(tmp_path / "o.ovx"), "-r", "16"]) != 0
     assert str(info.value) in capsys.readouterr().err

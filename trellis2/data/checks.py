@@ -3,7 +3,7 @@
 Mesh loaders are lenient: trimesh turns a truncated GLB into a trimmed scene or an exception deep inside
 its parser, a text file named ``.obj`` into an empty mesh, and a missing texture into a warning and an
 untextured mesh. Data preparation wants each of these recorded as a failure with a reason a person can act
-on, so :func:`check_asset_file` inspects the container before any loader sees it, and
+on, so :func:`inspect_asset_file` inspects the container before any loader sees it, and
 :func:`check_mesh_arrays` checks the arrays a loader produced.
 """
 
@@ -15,6 +15,7 @@ import struct
 from pathlib import Path
 from typing import Iterator
 from urllib.parse import unquote
+from trellis2.ovoxel.asset import SUPPORTED_SUFFIXES
 from trellis2.ovoxel.convert import check_mesh_arrays as check_ovoxel_input
 from trellis2.ovoxel.errors import MeshInputError
 
@@ -28,13 +29,13 @@ __all__ = [
     "MissingResourceError",
     "InvalidMeshError",
     "EmptyOVoxelError",
-    "check_asset_file",
+    "inspect_asset_file",
     "check_mesh_arrays",
     "check_voxel_count",
     "referenced_files",
 ]
 
-SUPPORTED_EXTENSIONS = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off")
+SUPPORTED_EXTENSIONS = SUPPORTED_SUFFIXES  # the loader's formats (trellis2.ovoxel.load_asset)
 # warning prefix of an OBJ whose material library is missing: its geometry is used, its "material" (a
 # loader default) is not
 MISSING_MATERIAL_LIBRARY = "material library"
@@ -247,7 +248,7 @@ def referenced_files(path: str | os.PathLike) -> list[Path]:
     """The existing files an asset file references, in reference order without repeats: glTF/GLB
     buffers and images with external URIs, an OBJ's material libraries and their texture maps.
 
-    Missing references are left out (:func:`check_asset_file` reports them); a container too malformed
+    Missing references are left out (:func:`inspect_asset_file` reports them); a container too malformed
     to list its references gives ``[]`` (the check reports that as well). Raises ``OSError`` when the
     asset or a material library cannot be read."""
     p = Path(path)
@@ -282,7 +283,7 @@ def referenced_files(path: str | os.PathLike) -> list[Path]:
     return unique
 
 
-def check_asset_file(path: str | os.PathLike) -> list[str]:
+def inspect_asset_file(path: str | os.PathLike) -> list[str]:
     """Raise an :class:`AssetCheckError` subclass naming the problem; else return a list of warnings
     about things that do not stop the asset from being used (e.g. a dangling OBJ ``mtllib``)."""
     p = Path(path)

@@ -34,7 +34,7 @@ from trellis2.render.shading import sample_point_lights
 from trellis2.render.textured import render_textured, textured_mesh_from_asset
 
 from . import format as fmt
-from .checks import MISSING_MATERIAL_LIBRARY, check_asset_file, check_mesh_arrays, check_voxel_count
+from .checks import MISSING_MATERIAL_LIBRARY, inspect_asset_file, check_mesh_arrays, check_voxel_count
 from .filters import voxel_count_key
 
 __all__ = [
@@ -142,7 +142,7 @@ class OVoxelSampleBuilder:
         members: dict[str, bytes] = {}
 
         with self.stage("check", timings):
-            warnings = check_asset_file(task.path)
+            warnings = inspect_asset_file(task.path)
         with self.stage("load", timings):
             asset = load_asset(task.path, z_up=z_up_argument(cfg.z_up))
             z_up = bool(getattr(asset, "converted_from_y_up", False))
