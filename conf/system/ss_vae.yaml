@@ -8,6 +8,8 @@ optimizer:
 scheduler: null
 grad_checkpointing: null       # null keeps the model config's use_checkpoint
 seed: ${seed}
+sample_posterior: true         # false: decode the posterior mean in training (short tiny CPU fits)
 loss:
-  type: dice                   # dice | bce | l1 (official: dice, over the whole batch, smoothing 1)
+  type: dice                   # dice | bce | l1 | dice_bce (official: dice, over the whole batch, smoothing 1;
+                               # dice_bce = dice + bce, not official)
   kl: 1.0e-3                   # official lambda_kl

@@ -31,6 +31,8 @@ def test_losses_follow_the_official_formulas():
     assert torch.allclose(occupancy_losses(logits, y, "dice"), dice)
     assert torch.allclose(occupancy_losses(logits, y, "l1"), (p - y).abs().mean())
     assert torch.allclose(occupancy_losses(logits, y, "bce"), torch.nn.functional.binary_cross_entropy(p, y), atol=1e-6)
+    assert torch.allclose(occupancy_losses(logits, y, "dice_bce"),
+                          dice + torch.nn.functional.binary_cross_entropy(p, y), atol=1e-6)
     perfect = (y * 2 - 1) * 30
     assert occupancy_losses(perfect, y, "dice") < 1e-6 and occupancy_losses(-perfect, y, "dice") > 0.999
     with pytest.raises(ValueError, match="unknown loss type"):
@@ -72,6 +74,14 @@ def test_training_samples_the_posterior_reproducibly():
     again = system.compute_losses(x, train=True, generator=torch.Generator().manual_seed(5))
     assert not torch.equal(c["loss"], d["loss"]) and torch.equal(c["loss"], again["loss"])
     assert torch.equal(system.compute_losses(x, train=False, generator=gen)["loss"], mean["loss"])
+
+
+def test_training_on_the_posterior_mean_is_the_validation_loss():
+    system = SSVAESystem(_model(), loss={"type": "dice_bce", "kl": 1e-3}, seed=3, sample_posterior=False)
+    x = {"occupancy": _grids()}
+    train = system.compute_losses(x, train=True, generator=torch.Generator().manual_seed(5))
+    assert set(train) == {"dice_bce", "kl", "loss"}
+    assert torch.equal(train["loss"], system.compute_losses(x, train=False)["loss"])
 
 
 def test_views_and_reconstruction_image():

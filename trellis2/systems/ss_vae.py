@@ -10,6 +10,9 @@ the weights live in ``conf/system/ss_vae.yaml``): encode with a posterior sample
 * ``dice`` (official choice): ``1 − (2·Σ p·y + 1) / (Σ p + Σ y + 1)`` with p = sigmoid(logits), the
   sums running over the whole batch (one soft-Dice term per batch, smoothing 1);
   ``bce`` (mean BCE on the logits) and ``l1`` (mean |p − y|) are the official alternatives;
+  ``dice_bce`` (not official) is the sum of the soft Dice and the mean BCE: the BCE gradient ``p − y`` does
+  not vanish on confidently wrong cells, so a large learning rate cannot park the Dice in its dead
+  all-one-sign state, and it fits short CPU runs faster (``tests/systems/test_ss_vae_overfit.py``);
 * ``kl = 0.5·mean(μ² + e^logvar − logvar − 1)`` over all latent entries, weighted by ``loss.kl``
   (official ``lambda_kl`` 1e-3).
 
@@ -43,11 +46,12 @@ from trellis2.utils.weights import LoadReport, load_state_dict_tolerant
 
 __all__ = ["SSVAESystem", "LOSS_TYPES", "occupancy_losses", "occupancy_iou", "occupancy_views"]
 
-LOSS_TYPES = ("dice", "bce", "l1")
+LOSS_TYPES = ("dice", "bce", "l1", "dice_bce")
 
 
 def occupancy_losses(logits: torch.Tensor, target: torch.Tensor, kind: str) -> torch.Tensor:
-    """The official reconstruction term ``kind`` ∈ {dice, bce, l1} of logits vs a {0, 1} target (fp32)."""
+    """The reconstruction term ``kind`` ∈ :data:`LOSS_TYPES` of logits vs a {0, 1} target (fp32): the official
+    ``dice``, ``bce``, ``l1``, and ``dice_bce`` = ``dice`` + ``bce``."""
     logits, target = logits.float(), target.float()
     if kind == "dice":
         p = torch.sigmoid(logits)
@@ -56,6 +60,8 @@ def occupancy_losses(logits: torch.Tensor, target: torch.Tensor, kind: str) -> t
         return F.binary_cross_entropy_with_logits(logits, target)
     if kind == "l1":
         return F.l1_loss(torch.sigmoid(logits), target)
+    if kind == "dice_bce":
+        return occupancy_losses(logits, target, "dice") + occupancy_losses(logits, target, "bce")
     raise ValueError(f"ss_vae: unknown loss type {kind!r}; known: {', '.join(LOSS_TYPES)}")
 
 
@@ -92,14 +98,18 @@ class SSVAESystem(TrainingSystem):
 
     Args:
         model: ``{encoder: {name: ss_vae_encoder, ...}, decoder: {name: ss_vae_decoder, ...}}``.
-        loss: ``{type: dice | bce | l1, kl: <weight>}``.
+        loss: ``{type: dice | bce | l1 | dice_bce, kl: <weight>}``.
+        sample_posterior: decode a posterior sample in training (official); False decodes the posterior
+            mean, the latent that :meth:`reconstruct` and the SS flow use (a deterministic fit; the KL then
+            only holds the means near 0). Validation always decodes the mean.
         Other arguments: see :class:`~trellis2.systems.base.TrainingSystem`.
     """
 
     def __init__(self, model: Mapping[str, Any], loss: Mapping[str, Any], optimizer: Optional[Mapping[str, Any]] = None,
                  scheduler: Optional[Mapping[str, Any]] = None, grad_checkpointing: Optional[bool] = None,
-                 seed: int = 0):
+                 seed: int = 0, sample_posterior: bool = True):
         super().__init__(model, optimizer, scheduler, grad_checkpointing, seed)
+        self.sample_posterior = bool(sample_posterior)
         for part in ("encoder", "decoder"):
             if not isinstance(self.model_config.get(part), Mapping):
                 raise ValueError(f"ss_vae: model needs an `{part}` sub-config with a MODELS name")
@@ -169,12 +179,12 @@ class SSVAESystem(TrainingSystem):
 
     def compute_losses(self, batch: Mapping[str, Any], train: bool,
                        generator: Optional[torch.Generator] = None) -> dict[str, torch.Tensor]:
-        """Loss terms and the weighted total ``loss`` (``train``: decode a posterior sample, its noise drawn
-        from ``generator``, by default :meth:`step_generator`)."""
+        """Loss terms and the weighted total ``loss`` (``train`` with ``sample_posterior``: decode a posterior
+        sample, its noise drawn from ``generator``, by default :meth:`step_generator`; else the mean)."""
         return self._losses(self._occupancy(batch), train, generator)[0]
 
     def _losses(self, x: torch.Tensor, train: bool, generator: Optional[torch.Generator] = None):
-        logits, enc = self(x, sample_posterior=train, generator=generator)
+        logits, enc = self(x, sample_posterior=train and self.sample_posterior, generator=generator)
         terms = {self.loss_type: occupancy_losses(logits, x, self.loss_type), "kl": kl_divergence(enc.mean, enc.logvar)}
         terms["loss"] = terms[self.loss_type] + self.kl_weight * terms["kl"]
         return terms, logits
