@@ -85,7 +85,8 @@ def occupancies(shared_meshes):
 def _ious(system: SSVAESystem, x: torch.Tensor) -> torch.Tensor:
     system.eval()
     # two grids per call: at batch 1 the coarse convolutions take PyTorch's slow non-oneDNN CPU kernel
-    iou = torch.cat([occupancy_iou(system.reconstruct(x[i : i + 2]), x[i : i + 2] > 0.5) for i in range(0, x.shape[0], 2)])
+    iou = torch.cat([occupancy_iou(system.reconstruct(x[i : i + 2]), x[i : i + 2] > 0.5)
+                     for i in range(0, x.shape[0], 2)])
     system.train()
     return iou
 
