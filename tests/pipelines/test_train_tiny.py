@@ -13,7 +13,8 @@ import trimesh
 from omegaconf import OmegaConf
 
 from trellis2.pipelines import ImageTo3DPipeline, read_pipeline_spec
-from trellis2.pipelines.train_tiny import SYSTEM_OVERRIDES, TRAINING_STAGES, TinyGeneratorConfig, train_tiny_generator
+from trellis2.pipelines.train_tiny import (COSINE_DECAY, SYSTEM_OVERRIDES, TRAINING_STAGES, TinyGeneratorConfig,
+                                          train_tiny_generator)
 from trellis2.utils.weights import EXPORT_FORMAT
 
 pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_torch_thread")]
@@ -35,6 +36,10 @@ def test_minimal_chain_writes_a_loadable_pipeline_and_a_glb(tmp_path):
     for stage, settings in SYSTEM_OVERRIDES.items():  # the tiny recipes' system settings reached the runs
         run_cfg = OmegaConf.load(out / "runs" / stage / "config.yaml")
         assert {k: run_cfg.system[k] for k in settings} == settings, stage
+    for stage in TRAINING_STAGES:  # the cosine decay spans each run's own steps; the others keep a constant rate
+        scheduler = OmegaConf.load(out / "runs" / stage / "config.yaml").system.scheduler
+        expected = {"name": "warmup_cosine", "total_steps": 1} if stage in COSINE_DECAY else None
+        assert (None if scheduler is None else OmegaConf.to_container(scheduler)) == expected, stage
 
     spec = read_pipeline_spec(out / "pipeline")
     assert spec.source.endswith("pipeline.yaml") and spec.default_pipeline_type == "512"

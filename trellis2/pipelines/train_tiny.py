@@ -69,14 +69,15 @@ from trellis2.render import load_textured_mesh, textured_mesh_from_asset
 from trellis2.train import train
 from trellis2.utils.weights import export_checkpoint, load_exported_model
 
-__all__ = ["TinyGeneratorConfig", "DEFAULT_STEPS", "DEFAULT_LR", "SYSTEM_OVERRIDES", "TRAINING_STAGES", "train_tiny_generator"]
+__all__ = ["TinyGeneratorConfig", "DEFAULT_STEPS", "DEFAULT_LR", "SYSTEM_OVERRIDES", "COSINE_DECAY", "TRAINING_STAGES",
+           "train_tiny_generator"]
 
 TRAINING_STAGES = ("scvae_stage1", "scvae_material_stage1", "ss_vae", "ss_flow", "shape_flow_512",
                    "material_flow_512")
 """The experiments trained, in order (each with ``debug=fast``)."""
 
-DEFAULT_STEPS = {"scvae_stage1": 100, "scvae_material_stage1": 250, "ss_vae": 200, "ss_flow": 350,
-                 "shape_flow_512": 1600, "material_flow_512": 800}
+DEFAULT_STEPS = {"scvae_stage1": 300, "scvae_material_stage1": 250, "ss_vae": 1500, "ss_flow": 1500,
+                 "shape_flow_512": 8000, "material_flow_512": 1500}
 """Optimiser steps per experiment at ``steps_scale=1``."""
 
 DEFAULT_LR = {"scvae_stage1": 5e-3, "scvae_material_stage1": 1e-3, "ss_vae": 5e-3, "ss_flow": 2e-3,
@@ -87,6 +88,11 @@ SC-VAE diverges per asset at 2e-3 and more (one asset's base colour falls to 10 
 SYSTEM_OVERRIDES = {"scvae_material_stage1": {"sample_posterior": False}}
 """System settings of the tiny fits besides the learning rate: the material SC-VAE fits the posterior mean (a
 short fit keeps a wide posterior, and a decoder trained on its samples decodes the mean several dB worse)."""
+
+COSINE_DECAY = ("scvae_stage1", "ss_vae", "ss_flow", "shape_flow_512", "material_flow_512")
+"""Experiments whose learning rate decays to 0 over their steps (``warmup_cosine``; the others keep it
+constant): memorising 8 assets needs the final weights to settle, and the decoders downstream of the flows
+are sensitive to small latent errors."""
 
 # the tiny random DINOv3 shared by the three flows and the pipeline (its width = the flows' cond_channels)
 CONDITIONER = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2,
@@ -144,6 +150,8 @@ class _Clock:
 
 def _train(experiment: str, run_dir: Path, overrides: Sequence[str], steps: int, lr: float, ema: float) -> Path:
     system = [f"system.{k}={json.dumps(v)}" for k, v in SYSTEM_OVERRIDES.get(experiment, {}).items()]
+    if experiment in COSINE_DECAY:
+        system.append(f"system.scheduler={{name:warmup_cosine,total_steps:{steps}}}")
     cfg = compose_config([f"+experiment={experiment}", "debug=fast", f"trainer.max_steps={steps}", *system,
                           f"callbacks.ema.decay={ema}",
                           "trainer.limit_val_batches=0", "trainer.accumulate_grad_batches=1",
