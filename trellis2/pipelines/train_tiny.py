@@ -9,8 +9,8 @@
    encoder of the three flows and of the pipeline;
 3. **scvae_stage1**, **scvae_material_stage1**, **ss_vae** — the experiments of the same names with their
    ``debug=fast`` tiny setups, on those shards (``trellis2.train.train``), with the learning rates of
-   :data:`DEFAULT_LR` and the system settings of :data:`SYSTEM_OVERRIDES` (the material SC-VAE decodes the
-   posterior mean in training);
+   :data:`DEFAULT_LR`, decayed to 0 over the run for the experiments of :data:`COSINE_DECAY`, and the system
+   settings of :data:`SYSTEM_OVERRIDES` (the material SC-VAE decodes the posterior mean in training);
 4. **encode** — shape and material latents of every asset with the trained encoders and their statistics
    (:func:`trellis2.data.encode.encode_dataset`), joined into one latent set
    (:func:`trellis2.data.latents.join_latents`);
