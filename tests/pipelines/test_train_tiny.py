@@ -13,8 +13,9 @@ import trimesh
 from omegaconf import OmegaConf
 
 from trellis2.pipelines import ImageTo3DPipeline, read_pipeline_spec
-from trellis2.pipelines.train_tiny import (COSINE_DECAY, SYSTEM_OVERRIDES, TRAINING_STAGES, TinyGeneratorConfig,
-                                          train_tiny_generator)
+from trellis2.pipelines.release import OFFICIAL_SAMPLER_PARAMS, STAGES
+from trellis2.pipelines.train_tiny import (COSINE_DECAY, SAMPLER_OVERRIDES, SYSTEM_OVERRIDES, TRAINING_STAGES,
+                                          TinyGeneratorConfig, train_tiny_generator)
 from trellis2.utils.weights import EXPORT_FORMAT
 
 pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_torch_thread")]
@@ -45,6 +46,10 @@ def test_minimal_chain_writes_a_loadable_pipeline_and_a_glb(tmp_path):
     assert spec.source.endswith("pipeline.yaml") and spec.default_pipeline_type == "512"
     for key in spec.models:  # trellis2 exports, not official checkpoints
         assert json.loads(spec.model_path(key).with_suffix(".json").read_text())["format"] == EXPORT_FORMAT, key
+    for stage in STAGES:  # the official sampler parameters, the tiny overrides on top (the shape flow without CFG)
+        expected = {**OFFICIAL_SAMPLER_PARAMS[stage], "steps": 1, **SAMPLER_OVERRIDES.get(stage, {})}
+        assert spec.samplers[stage].params == expected, stage
+    assert spec.samplers["shape_slat"].params["guidance_strength"] == 1.0
     pipe = ImageTo3DPipeline.from_spec(spec)
     assert pipe.conditioner.image_size == cfg.image_size
     assert pipe.models["shape_slat_flow_model_512"] is not pipe.models["tex_slat_flow_model_512"]

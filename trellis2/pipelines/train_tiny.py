@@ -19,8 +19,9 @@
 6. **export** — each module's EMA weights (:func:`trellis2.utils.weights.export_checkpoint`) into a pipeline
    folder in trellis2's own layout (``pipeline.yaml`` + exported modules, :mod:`trellis2.pipelines.spec`);
 7. **generate** — :class:`~trellis2.pipelines.image_to_3d.ImageTo3DPipeline` from that folder (type
-   ``512``) on rendered view 0 of asset ``prompt_asset`` in the crop the flows were trained on (the
-   pipeline's own preprocessing is skipped), written as a GLB;
+   ``512``; the official sampler parameters with :data:`SAMPLER_OVERRIDES`) on rendered view 0 of asset
+   ``prompt_asset`` in the crop the flows were trained on (the pipeline's own preprocessing is skipped),
+   written as a GLB;
 8. **evaluate** — the GLB's mesh distance (MD, :func:`trellis2.metrics.geometry.mesh_distance`) to every
    training asset, the shape SC-VAE's reconstruction MD of the prompted asset (its latent decoded by the
    exported decoder), the base-colour PSNR of the GLB against the asset on the 4 evaluation views
@@ -69,8 +70,8 @@ from trellis2.render import load_textured_mesh, textured_mesh_from_asset
 from trellis2.train import train
 from trellis2.utils.weights import export_checkpoint, load_exported_model
 
-__all__ = ["TinyGeneratorConfig", "DEFAULT_STEPS", "DEFAULT_LR", "SYSTEM_OVERRIDES", "COSINE_DECAY", "TRAINING_STAGES",
-           "train_tiny_generator"]
+__all__ = ["TinyGeneratorConfig", "DEFAULT_STEPS", "DEFAULT_LR", "SYSTEM_OVERRIDES", "SAMPLER_OVERRIDES", "COSINE_DECAY",
+           "TRAINING_STAGES", "train_tiny_generator"]
 
 TRAINING_STAGES = ("scvae_stage1", "scvae_material_stage1", "ss_vae", "ss_flow", "shape_flow_512",
                    "material_flow_512")
@@ -88,6 +89,12 @@ SC-VAE diverges per asset at 2e-3 and more (one asset's base colour falls to 10 
 SYSTEM_OVERRIDES = {"scvae_material_stage1": {"sample_posterior": False}}
 """System settings of the tiny fits besides the learning rate: the material SC-VAE fits the posterior mean (a
 short fit keeps a wide posterior, and a decoder trained on its samples decodes the mean several dB worse)."""
+
+SAMPLER_OVERRIDES = {"shape_slat": {"guidance_strength": 1.0}}
+"""Pipeline sampler parameters replacing the official ones (per stage): the tiny shape flow samples without
+classifier-free guidance. Its 7.5 extrapolates the memorised latents away from the unconditional prediction and
+amplifies the flow's small errors (one training draw: generated MD 1.7-6.9x the SC-VAE's reconstruction over 4
+noise seeds with guidance 7.5, 1.0-1.35x without)."""
 
 COSINE_DECAY = ("scvae_stage1", "ss_vae", "ss_flow", "shape_flow_512", "material_flow_512")
 """Experiments whose learning rate decays to 0 over their steps (``warmup_cosine``; the others keep it
@@ -212,7 +219,8 @@ def _write_pipeline(cfg: TinyGeneratorConfig, root: Path, exports: Mapping[str, 
             "tex_slat_flow_model_1024": rel["material_flow"],
             "tex_slat_decoder": rel["material_decoder"],
         },
-        **{f"{s}_sampler": {"name": "euler", "params": {**OFFICIAL_SAMPLER_PARAMS[s], "steps": int(cfg.sampler_steps)}}
+        **{f"{s}_sampler": {"name": "euler", "params": {**OFFICIAL_SAMPLER_PARAMS[s], "steps": int(cfg.sampler_steps),
+                                                        **SAMPLER_OVERRIDES.get(s, {})}}
            for s in STAGES},
         "shape_slat_normalization": _stats(latents / f"latent_shape_{res}_stats.json"),
         "tex_slat_normalization": _stats(latents / f"latent_material_{res}_stats.json"),
