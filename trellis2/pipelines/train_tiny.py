@@ -9,8 +9,8 @@
    encoder of the three flows and of the pipeline;
 3. **scvae_stage1**, **scvae_material_stage1**, **ss_vae** — the experiments of the same names with their
    ``debug=fast`` tiny setups, on those shards (``trellis2.train.train``), with the learning rates of
-   :data:`DEFAULT_LR` and the system settings of :data:`SYSTEM_OVERRIDES` (the material SC-VAE decodes the
-   posterior mean in training);
+   :data:`DEFAULT_LR`, decayed to 0 over the run for the experiments of :data:`COSINE_DECAY`, and the system
+   settings of :data:`SYSTEM_OVERRIDES` (the material SC-VAE decodes the posterior mean in training);
 4. **encode** — shape and material latents of every asset with the trained encoders and their statistics
    (:func:`trellis2.data.encode.encode_dataset`), joined into one latent set
    (:func:`trellis2.data.latents.join_latents`);
@@ -19,8 +19,9 @@
 6. **export** — each module's EMA weights (:func:`trellis2.utils.weights.export_checkpoint`) into a pipeline
    folder in trellis2's own layout (``pipeline.yaml`` + exported modules, :mod:`trellis2.pipelines.spec`);
 7. **generate** — :class:`~trellis2.pipelines.image_to_3d.ImageTo3DPipeline` from that folder (type
-   ``512``) on rendered view 0 of asset ``prompt_asset`` in the crop the flows were trained on (the
-   pipeline's own preprocessing is skipped), written as a GLB;
+   ``512``; the official sampler parameters with :data:`SAMPLER_OVERRIDES`) on rendered view 0 of asset
+   ``prompt_asset`` in the crop the flows were trained on (the pipeline's own preprocessing is skipped),
+   written as a GLB;
 8. **evaluate** — the GLB's mesh distance (MD, :func:`trellis2.metrics.geometry.mesh_distance`) to every
    training asset, the shape SC-VAE's reconstruction MD of the prompted asset (its latent decoded by the
    exported decoder), the base-colour PSNR of the GLB against the asset on the 4 evaluation views
@@ -69,14 +70,15 @@ from trellis2.render import load_textured_mesh, textured_mesh_from_asset
 from trellis2.train import train
 from trellis2.utils.weights import export_checkpoint, load_exported_model
 
-__all__ = ["TinyGeneratorConfig", "DEFAULT_STEPS", "DEFAULT_LR", "SYSTEM_OVERRIDES", "TRAINING_STAGES", "train_tiny_generator"]
+__all__ = ["TinyGeneratorConfig", "DEFAULT_STEPS", "DEFAULT_LR", "SYSTEM_OVERRIDES", "SAMPLER_OVERRIDES", "COSINE_DECAY",
+           "TRAINING_STAGES", "train_tiny_generator"]
 
 TRAINING_STAGES = ("scvae_stage1", "scvae_material_stage1", "ss_vae", "ss_flow", "shape_flow_512",
                    "material_flow_512")
 """The experiments trained, in order (each with ``debug=fast``)."""
 
-DEFAULT_STEPS = {"scvae_stage1": 100, "scvae_material_stage1": 250, "ss_vae": 200, "ss_flow": 350,
-                 "shape_flow_512": 1600, "material_flow_512": 800}
+DEFAULT_STEPS = {"scvae_stage1": 300, "scvae_material_stage1": 250, "ss_vae": 1500, "ss_flow": 1500,
+                 "shape_flow_512": 8000, "material_flow_512": 1500}
 """Optimiser steps per experiment at ``steps_scale=1``."""
 
 DEFAULT_LR = {"scvae_stage1": 5e-3, "scvae_material_stage1": 1e-3, "ss_vae": 5e-3, "ss_flow": 2e-3,
@@ -87,6 +89,17 @@ SC-VAE diverges per asset at 2e-3 and more (one asset's base colour falls to 10 
 SYSTEM_OVERRIDES = {"scvae_material_stage1": {"sample_posterior": False}}
 """System settings of the tiny fits besides the learning rate: the material SC-VAE fits the posterior mean (a
 short fit keeps a wide posterior, and a decoder trained on its samples decodes the mean several dB worse)."""
+
+SAMPLER_OVERRIDES = {"shape_slat": {"guidance_strength": 1.0}}
+"""Pipeline sampler parameters replacing the official ones (per stage): the tiny shape flow samples without
+classifier-free guidance. Its 7.5 extrapolates the memorised latents away from the unconditional prediction and
+amplifies the flow's small errors (one training draw: generated MD 1.7-6.9x the SC-VAE's reconstruction over 4
+noise seeds with guidance 7.5, 1.0-1.35x without)."""
+
+COSINE_DECAY = ("scvae_stage1", "ss_vae", "ss_flow", "shape_flow_512", "material_flow_512")
+"""Experiments whose learning rate decays to 0 over their steps (``warmup_cosine``; the others keep it
+constant): memorising 8 assets needs the final weights to settle, and the decoders downstream of the flows
+are sensitive to small latent errors."""
 
 # the tiny random DINOv3 shared by the three flows and the pipeline (its width = the flows' cond_channels)
 CONDITIONER = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2,
@@ -144,6 +157,8 @@ class _Clock:
 
 def _train(experiment: str, run_dir: Path, overrides: Sequence[str], steps: int, lr: float, ema: float) -> Path:
     system = [f"system.{k}={json.dumps(v)}" for k, v in SYSTEM_OVERRIDES.get(experiment, {}).items()]
+    if experiment in COSINE_DECAY:
+        system.append(f"system.scheduler={{name:warmup_cosine,total_steps:{steps}}}")
     cfg = compose_config([f"+experiment={experiment}", "debug=fast", f"trainer.max_steps={steps}", *system,
                           f"callbacks.ema.decay={ema}",
                           "trainer.limit_val_batches=0", "trainer.accumulate_grad_batches=1",
@@ -204,7 +219,8 @@ def _write_pipeline(cfg: TinyGeneratorConfig, root: Path, exports: Mapping[str, 
             "tex_slat_flow_model_1024": rel["material_flow"],
             "tex_slat_decoder": rel["material_decoder"],
         },
-        **{f"{s}_sampler": {"name": "euler", "params": {**OFFICIAL_SAMPLER_PARAMS[s], "steps": int(cfg.sampler_steps)}}
+        **{f"{s}_sampler": {"name": "euler", "params": {**OFFICIAL_SAMPLER_PARAMS[s], "steps": int(cfg.sampler_steps),
+                                                        **SAMPLER_OVERRIDES.get(s, {})}}
            for s in STAGES},
         "shape_slat_normalization": _stats(latents / f"latent_shape_{res}_stats.json"),
         "tex_slat_normalization": _stats(latents / f"latent_material_{res}_stats.json"),
