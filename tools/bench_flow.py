@@ -16,6 +16,7 @@ Examples::
     python tools/bench_flow.py --presets tiny small     # small presets too (many minutes on a CPU)
     python tools/bench_flow.py --presets small --models shape_flow --tokens 1024 --changes baseline checkpoint
     python tools/bench_flow.py --device cuda --threads 4 --presets tiny small --repeats 5
+    python tools/bench_flow.py --presets small --models ss_flow --changes bf16 --repeats 0   # one step each
 """
 
 from __future__ import annotations
@@ -95,13 +96,23 @@ def measure(step: Callable[[], None], model: torch.nn.Module, device: torch.devi
             repeats: int) -> tuple[float, float, int, int]:
     """(min wall seconds, min process-CPU seconds, saved-activation bytes, CUDA peak bytes or 0) of a step.
 
-    The first step (the warm-up) also counts the saved activations."""
+    The first step (the warm-up) also counts the saved activations; ``repeats=0`` reports that step's own
+    time (first-call overheads included), for cases where one step takes many minutes (bf16 on CPUs
+    without bf16 units)."""
     meter = SavedTensorMeter(exclude=tuple(model.parameters()))
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    t0, c0 = time.perf_counter(), time.process_time()
     with meter.track():
         step()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    first_wall, first_cpu = time.perf_counter() - t0, time.process_time() - c0
     peak = torch.cuda.max_memory_allocated(device) if device.type == "cuda" else 0
+    if repeats == 0:
+        return first_wall, first_cpu, meter.bytes, peak
     wall = cpu = float("inf")
     for _ in range(repeats):
         if device.type == "cuda":
@@ -147,10 +158,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--changes", nargs="+", default=list(CHANGES), choices=list(CHANGES))
     ap.add_argument("--elastic-k", nargs="*", type=int, default=[],
                     help="also time k checkpointed blocks (elastic checkpointing), e.g. 1 2 3: memory against k")
-    ap.add_argument("--repeats", type=int, default=1, help="timed steps per case after the warm-up (min)")
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="timed steps per case after the warm-up (min); 0: time the warm-up step itself")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1: steadiest on a shared CPU)")
     ap.add_argument("--device", default="cpu")
     args = ap.parse_args(argv)
+    if args.repeats < 0:
+        ap.error(f"--repeats must be >= 0, got {args.repeats}")
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
