@@ -3,7 +3,8 @@
 Four procedural assets are prepared at 64³ with 2 rendered views each; tiny shape and material SC-VAEs are
 fitted to them (8 channels on the 4³ latent grid), and their latents are the flows' data. The condition is a
 tiny random DINOv3's tokens of the official crop of each view. The flows train on all 8 (latent, view) pairs
-(the shape flow with a cosine-decayed learning rate, the material flow at a constant one).
+(the shape flow with a cosine-decayed learning rate, on times shifted like the sampler's grid and two copies
+of each pair per step; the material flow at a constant learning rate).
 
 * shape: generating on an asset's latent voxels from its training view 0 and decoding with the shape
   SC-VAE (predicted structure and flags) gives a mesh whose mesh distance (MD) to that asset is at most
@@ -47,6 +48,9 @@ pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_torch_thread")]
 NUM_ASSETS, NUM_VIEWS, RES, VIEW_PX = 4, 2, 64, 64
 SHAPE_VAE_STEPS, MATERIAL_VAE_STEPS, FLOW_STEPS, MD_POINTS = 60, 250, 2500, 10000
 MATERIAL_PSNR_DB = 25.0
+RESCALE_T = 3.0  # the sampling grid's time shift; the shape flow also trains on times with this shift
+SHAPE_FLOW_SEED = 11  # the shape flow's draws: initial weights, training, sampling (+ 1000)
+SHAPE_FLOW_REPEATS = 2  # copies of the 8 (latent, view) pairs in each shape-flow step
 DINO = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num_attention_heads": 2,
         "num_register_tokens": 4, "patch_size": 16, "image_size": VIEW_PX}
 ENCODER = {"name": "scvae_encoder", **preset_kwargs("scvae_encoder", "tiny")}
@@ -142,14 +146,15 @@ def _per_view(z: sp.SparseTensor) -> sp.SparseTensor:
 
 def _common(tmp) -> dict:
     return dict(conditioner={"name": "dinov3", "model": str(tmp / "dino"), "image_size": VIEW_PX},
-                p_uncond=0.1, sampler={"name": "euler", "steps": 12, "rescale_t": 3.0})
+                p_uncond=0.1, sampler={"name": "euler", "steps": 12, "rescale_t": RESCALE_T})
 
 
-def _train_flow(system, inputs: FlowInputs, cosine: bool) -> float:
-    """``FLOW_STEPS`` AdamW steps on all 8 (latent, view) pairs at lr 2e-3, constant or with a cosine decay to 0."""
+def _train_flow(system, inputs: FlowInputs, cosine: bool, seed: int = 0) -> float:
+    """``FLOW_STEPS`` AdamW steps on ``inputs`` at lr 2e-3, constant or with a cosine decay to 0; times, noise and
+    condition dropout drawn from a generator seeded with ``seed``."""
     opt = torch.optim.AdamW(system.model.parameters(), lr=2e-3, betas=(0.9, 0.95), weight_decay=0.0)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=FLOW_STEPS) if cosine else None
-    gen = torch.Generator().manual_seed(0)
+    gen = torch.Generator().manual_seed(seed)
     system.train()
     for _ in range(FLOW_STEPS):
         loss = system.flow_loss(inputs, gen, train=True)["loss"]
@@ -163,24 +168,33 @@ def _train_flow(system, inputs: FlowInputs, cosine: bool) -> float:
     return float(loss.detach())
 
 
-@pytest.mark.skip(reason="open: the recipe is not robust. With the fixed seeds it meets the bound on an AMD EPYC "
-                         "(MD x1e6 to its own asset 11.14 / 162.34 / 105.57 / 97.07 against 3x reconstruction 33.6 / "
-                         "250.0 / 198.3 / 261.3), but with 3 of 4 other flow seeds one asset misses it (e.g. 414.23 "
-                         "against 250.0), so another CPU's rounding can fail it")
+def _repeat(inputs: FlowInputs, k: int) -> FlowInputs:
+    """``k`` copies of every (latent, condition) pair in one batch (each copy draws its own time and noise)."""
+    n = inputs.x0.batch_size
+    return FlowInputs(inputs.x0.select([i for _ in range(k) for i in range(n)]), inputs.cond.repeat(k, 1, 1))
+
+
+@pytest.mark.skip(reason="open: asset 0 is not robust. Training on shifted times (the sampler's rescale_t) with 16 "
+                         "samples per step brings the generated latents close (normalised MSE <= 0.008 per asset) and "
+                         "6 of 6 draws met every bound (MD at most 1.82x the reconstruction), but this test's own "
+                         "draw (seed 11) decodes asset 0 at 62.97 against 3x reconstruction 33.6: asset 0 (20 tokens) "
+                         "sits next to a decoder subdivision decision, and its sampling noise flips it (docs/training.md)")
 def test_tiny_shape_flow_overfits_four_assets_and_uses_the_condition(data, shape_world):
     start = time.perf_counter()
     tmp, z = data["tmp"], shape_world["shape_z"]
+    torch.manual_seed(SHAPE_FLOW_SEED)  # the flow's initial weights
     system = ShapeFlowSystem(
         {"name": "shape_flow", **dict(preset_kwargs("shape_flow", "tiny"), in_channels=8, out_channels=8,
                                       cond_channels=32)},
         scvae={"name": "scvae_shape_decoder", "resolution": RES, **preset_kwargs("scvae_shape_decoder", "tiny")},
-        scvae_weights=str(tmp / "shape_dec.safetensors"), latent_stats=_stats(z), **_common(tmp))
+        scvae_weights=str(tmp / "shape_dec.safetensors"), latent_stats=_stats(z),
+        timestep_sampler={"name": "uniform", "shift": RESCALE_T}, **_common(tmp))
     with torch.no_grad():
         inputs = system.flow_inputs({"latent": _per_view(z), "image": data["images"]})
-    loss = _train_flow(system, inputs, cosine=True)
+    loss = _train_flow(system, _repeat(inputs, SHAPE_FLOW_REPEATS), cosine=True, seed=SHAPE_FLOW_SEED)
 
     view0 = inputs.cond.view(NUM_ASSETS, NUM_VIEWS, *inputs.cond.shape[1:])[:, 0]
-    generated = system.sample_latents(z, view0, generator=torch.Generator().manual_seed(1))
+    generated = system.sample_latents(z, view0, generator=torch.Generator().manual_seed(SHAPE_FLOW_SEED + 1000))
     gen_meshes, rec_meshes = system.decode_meshes(generated), system.decode_meshes(z)
     gt = [(v.numpy(), f.numpy()) for v, f in data["meshes"]]
 
@@ -189,7 +203,10 @@ def test_tiny_shape_flow_overfits_four_assets_and_uses_the_condition(data, shape
 
     recon = [md(rec_meshes[i], i) for i in range(NUM_ASSETS)]
     table = np.array([[md(gen_meshes[i], j) for j in range(NUM_ASSETS)] for i in range(NUM_ASSETS)])
-    print(f"\nshape flow: final loss {loss:.4f}; SC-VAE reconstruction MD (×1e6) {np.round(recon, 2).tolist()}")
+    truth, gen_n = system.normalization.normalize(z), system.normalization.normalize(generated)
+    mse = [float((gen_n.feats[sl] - truth.feats[sl]).square().mean()) for sl in z.layout]
+    print(f"\nshape flow: final loss {loss:.4f}; generated-to-true latent MSE (normalised) {np.round(mse, 4).tolist()}; "
+          f"SC-VAE reconstruction MD (×1e6) {np.round(recon, 2).tolist()}")
     print("generated-vs-asset MD ×1e6 (rows: conditioning asset, columns: asset):")
     for row in table:
         print("  " + "  ".join(f"{v:9.2f}" for v in row))
