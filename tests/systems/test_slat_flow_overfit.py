@@ -178,7 +178,7 @@ def _repeat(inputs: FlowInputs, k: int) -> FlowInputs:
                          "samples per step brings the generated latents close (normalised MSE <= 0.008 per asset) and "
                          "6 of 6 draws met every bound (MD at most 1.82x the reconstruction), but this test's own "
                          "draw (seed 11) decodes asset 0 at 62.97 against 3x reconstruction 33.6: asset 0 (20 tokens) "
-                         "sits next to a decoder subdivision decision, and its sampling noise flips it (docs/training.md)")
+                         "sits next to a decoder subdivision decision, and that draw's latent error flips it (docs/training.md)")
 def test_tiny_shape_flow_overfits_four_assets_and_uses_the_condition(data, shape_world):
     start = time.perf_counter()
     tmp, z = data["tmp"], shape_world["shape_z"]
