@@ -221,6 +221,8 @@ def test_tiny_shape_flow_overfits_four_assets_and_uses_the_condition(data, shape
         assert all(table[i, i] < table[i, j] for j in range(NUM_ASSETS) if j != i), table
 
 
+# the module's fixtures (data, both SC-VAE fits: ~330 s of one idle core) are set up inside this test's time limit
+@pytest.mark.timeout(1800)
 def test_tiny_material_flow_reaches_25_db_base_colour_given_the_shape(data, shape_world, material_world):
     start = time.perf_counter()
     tmp, shape_z, z = data["tmp"], shape_world["shape_z"], material_world["material_z"]

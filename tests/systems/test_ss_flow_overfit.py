@@ -67,6 +67,7 @@ def _fit_ss_vae(occ):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # ~6 CPU-minutes: twice that on a loaded machine would pass the 600 s default
 def test_tiny_ss_flow_overfits_four_assets_and_uses_the_condition(tmp_path):
     start = time.perf_counter()
     occ, raws = _assets(tmp_path)
