@@ -3,7 +3,8 @@
     python tools/train_tiny_generator.py OUT [--steps-scale 1.0] [--steps ss_flow=800 ...] [--lr ss_flow=1e-3 ...]
 
 Exit status 0 when every bound holds (MD ≤ 3× the shape SC-VAE's reconstruction MD and smallest to the
-prompted asset, base-colour PSNR ≥ 20 dB), 1 otherwise.
+prompted asset, base-colour PSNR ≥ 20 dB), 1 otherwise, 2 for a bad setting or an output folder that
+already holds a run (an interrupted one too: delete it or choose another).
 
 Writes OUT/shards (8 synthetic assets with rendered views), OUT/runs/<experiment> (the six trainings),
 OUT/latents, OUT/pipeline (``pipeline.yaml`` + exported modules: load with
@@ -49,7 +50,11 @@ def main(argv=None) -> int:
                               steps=_pairs(args.steps, "steps", int), lr=_pairs(args.lr, "lr", float),
                               sampler_steps=args.sampler_steps, prompt_asset=args.prompt_asset,
                               threads=args.threads or None)
-    summary = train_tiny_generator(args.out_dir, cfg)
+    try:
+        summary = train_tiny_generator(args.out_dir, cfg)
+    except (FileExistsError, ValueError) as exc:  # a used output folder, a bad setting: the reason, no traceback
+        print(f"train_tiny_generator: {exc}", file=sys.stderr)
+        return 2
     keys = ("total_wall_s", "total_cpu_s", "md_prompted", "scvae_recon_md_prompted", "md_ratio_to_recon",
             "md_to_each_asset", "base_color_psnr_db", "verdicts")
     print(json.dumps({k: summary[k] for k in keys}, indent=2))
