@@ -102,7 +102,6 @@ def measure(step: Callable[[], None], model: torch.nn.Module, device: torch.devi
     meter = SavedTensorMeter(exclude=tuple(model.parameters()))
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
-    if device.type == "cuda":
         torch.cuda.synchronize(device)
     t0, c0 = time.perf_counter(), time.process_time()
     with meter.track():

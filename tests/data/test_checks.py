@@ -69,9 +69,8 @@ def test_truncated_binary_stl_and_unknown_extension(tmp_path):
 
 
 def test_shared_meshes_pass(shared_meshes):
-    from trellis2.data.checks import SUPPORTED_EXTENSIONS
 
-    paths = [p for p in sorted(shared_meshes.iterdir()) if p.suffix.lower() in SUPPORTED_EXTENSIONS]
+    paths = [p for p in sorted(shared_meshes.iterdir()) if p.suffix.lower() in SUPPORTED_SUFFIXES]
     assert len(paths) >= 10
     for p in paths:
         inspect_asset_file(p)

@@ -21,7 +21,6 @@ from trellis2.ovoxel.errors import MeshInputError
 
 
 __all__ = [
-    "SUPPORTED_EXTENSIONS",
     "MISSING_MATERIAL_LIBRARY",
     "AssetCheckError",
     "UnsupportedFormatError",
@@ -35,7 +34,6 @@ __all__ = [
     "referenced_files",
 ]
 
-SUPPORTED_EXTENSIONS = SUPPORTED_SUFFIXES  # the loader's formats (trellis2.ovoxel.load_asset)
 # warning prefix of an OBJ whose material library is missing: its geometry is used, its "material" (a
 # loader default) is not
 MISSING_MATERIAL_LIBRARY = "material library"
@@ -292,7 +290,7 @@ def inspect_asset_file(path: str | os.PathLike) -> list[str]:
         raise MissingResourceError(f"{p.name}: {what}")
     ext = p.suffix.lower()
     if ext not in _CHECKERS:
-        raise UnsupportedFormatError(f"{p.name}: unsupported extension {ext!r}; supported: {', '.join(SUPPORTED_EXTENSIONS)}")
+        raise UnsupportedFormatError(f"{p.name}: unsupported extension {ext!r}; supported: {', '.join(SUPPORTED_SUFFIXES)}")
     if p.stat().st_size == 0:
         raise CorruptAssetError(f"{p.name}: empty file")
     return list(_CHECKERS[ext](p) or [])

@@ -37,7 +37,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Optional, Sequence
 
-from .checks import SUPPORTED_EXTENSIONS
+from trellis2.ovoxel.asset import SUPPORTED_SUFFIXES
 from .stages import StageFailure
 from .shards import (FailureLog, ShardWriter, asset_key, atomic_write_text, scan_shards, split_for_key, split_score,
                      write_manifest)
@@ -123,7 +123,7 @@ def _expand_folder(folder: Path, recursive: bool) -> list[Path]:
     its reason instead of vanishing from the run)."""
     pattern = "**/*" if recursive else "*"
     return sorted(p for p in folder.glob(pattern)
-                  if (p.is_file() or (p.is_symlink() and not p.exists())) and p.suffix.lower() in SUPPORTED_EXTENSIONS)
+                  if (p.is_file() or (p.is_symlink() and not p.exists())) and p.suffix.lower() in SUPPORTED_SUFFIXES)
 
 
 def _read_csv(path: Path) -> list[dict]:
@@ -166,7 +166,7 @@ def discover_inputs(inputs: Sequence[str], recursive: bool = True) -> list[dict]
             if not matches:
                 raise FileNotFoundError(f"input glob {item!r} matches no files")
             for q in matches:
-                if q.is_file() and q.suffix.lower() in SUPPORTED_EXTENSIONS:
+                if q.is_file() and q.suffix.lower() in SUPPORTED_SUFFIXES:
                     add(q)
         else:
             raise FileNotFoundError(f"input {item!r} is not a folder, file, CSV or glob that exists")
