@@ -9,6 +9,7 @@ grad_checkpointing: null       # null keeps the model config's per-stage use_che
 seed: ${seed}
 expect_init_from: false
 val_max_voxels: 4000000        # voxel budget of the unguided (inference) decode in validation
+sample_posterior: true         # false: decode the posterior mean in training (short tiny CPU fits)
 loss:
   vertex: 1.0e-2               # MSE of the dual vertices
   flag: 0.1                    # BCE of the 3 edge flags (fp32)

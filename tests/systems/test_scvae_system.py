@@ -86,6 +86,21 @@ def test_material_fit_of_the_posterior_mean_decodes_the_mean_in_training():
         assert not torch.allclose(sampled.compute_losses(batch, train=True)["l1"], eval_loss)
 
 
+def test_shape_fit_of_the_posterior_mean_decodes_the_mean_in_training():
+    """The same switch on the shape SC-VAE (the slat flow overfit test's recipe): training on the mean gives
+    the evaluation losses; by default training decodes a posterior sample."""
+    batch = shape_batch()
+    torch.manual_seed(0)
+    sampled = ShapeVAE(model_cfg("scvae_shape_decoder"))
+    torch.manual_seed(0)
+    mean = ShapeVAE(model_cfg("scvae_shape_decoder"), sample_posterior=False)
+    with torch.no_grad():
+        eval_terms = sampled.compute_losses(batch, train=False)
+        for term in ("vertex", "flag", "subdiv0"):
+            torch.testing.assert_close(mean.compute_losses(batch, train=True)[term], eval_terms[term])
+        assert not torch.allclose(sampled.compute_losses(batch, train=True)["vertex"], eval_terms["vertex"])
+
+
 def test_validation_metrics_are_in_range():
     system = ShapeVAE(model_cfg("scvae_shape_decoder")).eval()
     with torch.no_grad():

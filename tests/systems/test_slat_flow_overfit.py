@@ -1,7 +1,12 @@
 """Overfitting the tiny shape and material flows on 4 synthetic assets (``pytest -s`` prints the figures).
 
 Four procedural assets are prepared at 64³ with 2 rendered views each; tiny shape and material SC-VAEs are
-fitted to them (8 channels on the 4³ latent grid), and their latents are the flows' data. The condition is a
+fitted to them (8 channels on the 4³ latent grid), and their latents are the flows' data. Both SC-VAEs decode
+the posterior mean in training (``sample_posterior=False``): the latent the flows learn. A shape SC-VAE fitted
+on posterior samples decoded the mean next to flipping a subdivision decision (smallest coarse |logit| 0.28),
+so a small latent error of a generated sample changed the mesh a lot; fitted on the mean its margins are ≈ 4
+and its meshes stay within 2 % of the reconstruction MD under latent noise of 0.2 latent standard deviations
+(docs/training.md). The condition is a
 tiny random DINOv3's tokens of the official crop of each view. The flows train on all 8 (latent, view) pairs
 (the shape flow with a cosine-decayed learning rate, on times shifted like the sampler's grid and two copies
 of each pair per step; the material flow at a constant learning rate).
@@ -46,7 +51,7 @@ from trellis2.systems.slat_flow import MaterialFlowSystem, ShapeFlowSystem, attr
 pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_torch_thread")]
 
 NUM_ASSETS, NUM_VIEWS, RES, VIEW_PX = 4, 2, 64, 64
-SHAPE_VAE_STEPS, MATERIAL_VAE_STEPS, FLOW_STEPS, MD_POINTS = 60, 250, 2500, 10000
+SHAPE_VAE_STEPS, MATERIAL_VAE_STEPS, FLOW_STEPS, MD_POINTS = 150, 250, 2500, 10000
 MATERIAL_PSNR_DB = 25.0
 RESCALE_T = 3.0  # the sampling grid's time shift; the shape flow also trains on times with this shift
 SHAPE_FLOW_SEED = 11  # the shape flow's draws: initial weights, training, sampling (+ 1000)
@@ -56,14 +61,18 @@ DINO = {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2, "num
 ENCODER = {"name": "scvae_encoder", **preset_kwargs("scvae_encoder", "tiny")}
 
 
-def _fit(system, batch, steps: int, lr: float) -> float:
+def _fit(system, batch, steps: int, lr: float, cosine: bool = False) -> float:
+    """``steps`` full-batch AdamW steps at ``lr``, constant or with a cosine decay to 0."""
     opt = torch.optim.AdamW(system.parameters(), lr=lr, weight_decay=0.0)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps) if cosine else None
     for _ in range(steps):
         loss = system.compute_losses(batch, train=True)["loss"]
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(system.parameters(), 1.0)
         opt.step()
+        if sched is not None:
+            sched.step()
     return float(loss.detach())
 
 
@@ -103,8 +112,9 @@ def shape_world(data):
     tmp, batch = data["tmp"], data["batch"]
     torch.manual_seed(0)
     shape_vae = ShapeVAE({"encoder": ENCODER, "decoder": {"name": "scvae_shape_decoder", "resolution": RES,
-                                                          **preset_kwargs("scvae_shape_decoder", "tiny")}})
-    loss = _fit(shape_vae, batch, SHAPE_VAE_STEPS, 5e-3)
+                                                          **preset_kwargs("scvae_shape_decoder", "tiny")}},
+                         sample_posterior=False)  # fit the mean: the latent the flow learns (see the module docstring)
+    loss = _fit(shape_vae, batch, SHAPE_VAE_STEPS, 5e-3, cosine=True)
     shape_vae.eval()
     with torch.no_grad():
         x = batch["shape"]
@@ -179,11 +189,9 @@ def _repeat(inputs: FlowInputs, k: int) -> FlowInputs:
     return FlowInputs(inputs.x0.select([i for _ in range(k) for i in range(n)]), inputs.cond.repeat(k, 1, 1))
 
 
-@pytest.mark.skip(reason="open: asset 0 is not robust (docs/training.md). With this 60-step SC-VAE the test's draw "
-                         "(seed 11) decodes asset 0 at 62.97 against 3x reconstruction 33.6 (its coarse subdivision "
-                         "logit margin is 0.28); a 300-step cosine-decayed SC-VAE reconstructs asset 0 at 5.0 "
-                         "(margin 0.71) and passed seeds 11-15 in a parametrised copy (worst ratio 1.12), but the "
-                         "test itself then decoded asset 0 at 20.30 against 15.0")
+# the module's fixtures (data and the shape SC-VAE fit: ~130 s of one idle core) are set up inside the first
+# test's time limit; under a loaded CI machine that passes the 600 s default
+@pytest.mark.timeout(1800)
 def test_tiny_shape_flow_overfits_four_assets_and_uses_the_condition(data, shape_world):
     start = time.perf_counter()
     tmp, z = data["tmp"], shape_world["shape_z"]
@@ -221,7 +229,8 @@ def test_tiny_shape_flow_overfits_four_assets_and_uses_the_condition(data, shape
         assert all(table[i, i] < table[i, j] for j in range(NUM_ASSETS) if j != i), table
 
 
-# the module's fixtures (data, both SC-VAE fits: ~330 s of one idle core) are set up inside this test's time limit
+# the material SC-VAE fit (~250 s of one idle core; with `-k material` the whole module's set-up) runs inside
+# this test's time limit
 @pytest.mark.timeout(1800)
 def test_tiny_material_flow_reaches_25_db_base_colour_given_the_shape(data, shape_world, material_world):
     start = time.perf_counter()

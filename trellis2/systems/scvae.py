@@ -286,6 +286,7 @@ class ShapeVAE(SCVAESystem):
     Args:
         loss: weights ``{vertex, flag, subdivision, kl}``.
         render: ``None`` (stage 1) or the stage-2 render-loss settings (keys of ``render`` in conf/system/shape_vae_stage2.yaml).
+        sample_posterior: see :class:`SCVAESystem` (conf/system/shape_vae.yaml).
     """
 
     decoder_names = ("scvae_shape_decoder",)
@@ -301,8 +302,10 @@ class ShapeVAE(SCVAESystem):
         val_max_voxels: int = 4_000_000,
         loss: Optional[Mapping[str, float]] = None,
         render: Optional[Mapping[str, Any]] = None,
+        sample_posterior: bool = True,
     ):
-        super().__init__(model, optimizer, scheduler, grad_checkpointing, seed, expect_init_from, val_max_voxels)
+        super().__init__(model, optimizer, scheduler, grad_checkpointing, seed, expect_init_from, val_max_voxels,
+                         sample_posterior)
         self.loss_weights = _merge(config_defaults("shape_vae", "loss"), loss, "shape_vae.loss")
         self.render_cfg = None if render is None else _merge(config_defaults("shape_vae_stage2", "render"), render, "shape_vae.render")
 
