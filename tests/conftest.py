@@ -65,3 +65,22 @@ def _data_dir_outside_the_checkout(tmp_path_factory):
         yield
     finally:
         os.environ.pop("TRELLIS2_DATA_DIR", None)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Test files that raise their time limit (``@pytest.mark.timeout``: the long overfit runs) first, the
+    largest limit first, each file's tests in their own order. Under ``-n 2 --dist loadfile`` the long files
+    then start at once on both workers and the short ones fill in around them, instead of one long file
+    running alone at the end (measured: suite 23:09 with collection order)."""
+
+    def limit(item) -> float:
+        marker = item.get_closest_marker("timeout")
+        if marker is None:
+            return 0.0
+        return float(marker.kwargs.get("timeout", marker.args[0] if marker.args else 0.0))
+
+    file_limit: dict = {}
+    for item in items:
+        file_limit[item.path] = max(file_limit.get(item.path, 0.0), limit(item))
+    first_seen = {path: i for i, path in reversed(list(enumerate(item.path for item in items)))}
+    items.sort(key=lambda item: (-file_limit[item.path], first_seen[item.path]))
