@@ -10,10 +10,11 @@ import pytest
 import torch
 
 from trellis2.data import format as fmt
+from trellis2.data import stages
 from trellis2.data.latents import LatentDataModule
 from trellis2.data.encode import LatentStats
-from trellis2.data.latents import join_latents, stats_path
-from trellis2.data.shards import ShardWriter, write_manifest
+from trellis2.data.latents import join_latents, make_synthetic_latents, stats_path
+from trellis2.data.shards import ShardWriter, read_manifest, write_manifest
 from trellis2.sparse import SparseTensor
 
 C = 4
@@ -130,3 +131,26 @@ def test_stats_file_holds_the_training_split_statistics(tmp_path):
     np.testing.assert_allclose(stats["mean"], feats.mean(0), rtol=1e-5)
     np.testing.assert_allclose(stats["std"], feats.std(0), rtol=1e-4)
     assert stats["count"] == len(feats)
+
+
+def test_ctrl_c_while_making_synthetic_latents_is_continued_by_the_next_call(tmp_path, monkeypatch):
+    """Ctrl-C during the O-Voxel preparation of a synthetic latent set reaches the caller; the next call
+    continues that preparation (not taking the partial O-Voxel folder for a finished one) and encodes all."""
+    calls = []
+    real_call = stages.OVoxelSampleBuilder.__call__
+
+    def interrupting(self, task):
+        calls.append(task.path)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real_call(self, task)
+
+    options = dict(num=3, seed=2, resolution=32, num_views=1, view_size=32, val_fraction=0.0)
+    monkeypatch.setattr(stages.OVoxelSampleBuilder, "__call__", interrupting)
+    with pytest.raises(KeyboardInterrupt):
+        make_synthetic_latents(tmp_path / "latents", **options)
+    assert not (tmp_path / "latents" / "manifest.json").exists()
+    monkeypatch.setattr(stages.OVoxelSampleBuilder, "__call__", real_call)
+    make_synthetic_latents(tmp_path / "latents", **options)
+    assert len(read_manifest(tmp_path / "latents_ovoxel")) == 3
+    assert len(read_manifest(tmp_path / "latents")) == 3

@@ -18,7 +18,7 @@ import pytest
 import torch
 
 from trellis2.data import shards as shards_module
-from trellis2.data.prepare import PrepareConfig, prepare
+from trellis2.data.prepare import PrepareConfig, finished, prepare
 from trellis2.data.shards import list_shards, read_manifest, scan_shards
 from trellis2.data.synthetic import generate
 
@@ -77,9 +77,11 @@ def test_ctrl_c_in_process_commits_what_finished(tmp_path, monkeypatch):
     summary = prepare(PrepareConfig(inputs=[str(tmp_path / "in")], output=str(out), workers=1, **TINY))
     assert summary["interrupted"] and summary["processed"] == 2 and summary["total_samples"] == 2
     assert not _failures(out)                      # the interrupted asset is not a failure
+    assert not finished(out)                       # a manifest, but not a finished dataset
     monkeypatch.setattr(stages.OVoxelSampleBuilder, "__call__", real_call)
     again = prepare(PrepareConfig(inputs=[str(tmp_path / "in")], output=str(out), workers=1, **TINY))
     assert again["skipped_done"] == 2 and again["processed"] == 2 and again["total_samples"] == 4
+    assert finished(out)
 
 
 def _run_prepare_cli(args):

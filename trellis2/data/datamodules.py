@@ -27,7 +27,7 @@ from .filters import SampleFilter, voxel_count_key
 from .shards import list_shards, read_manifest
 from .stream import EpochLoader, ShardSource, ShardStream
 from .views import ViewSampler
-from .prepare import PrepareConfig, prepare
+from .prepare import PrepareConfig, finished, prepare
 from .synthetic import generate
 
 __all__ = [
@@ -377,14 +377,16 @@ class ShardDataModule(LightningDataModule):
     # -- setup -------------------------------------------------------------------------------------
     def prepare_data(self) -> None:
         """With ``synthetic`` set (``{num, seed, resolutions, num_views, view_size, workers, ...}``), make the
-        dataset when its folder has no manifest yet: procedural assets, then ``prepare``. Lightning calls
-        this on one process per node; the others wait."""
+        dataset unless its folder holds a finished one: procedural assets, then ``prepare`` (which continues
+        an interrupted preparation). Ctrl-C during the preparation is raised again as ``KeyboardInterrupt``
+        once the finished samples are committed. Lightning calls this on one process per node; the others
+        wait."""
         if not self.synthetic:
             return
         if len(self.specs) != 1:
             raise ValueError("synthetic data generation needs exactly one dataset path")
         out = Path(self.specs[0].path)
-        if (out / "manifest.parquet").is_file() or (out / "manifest.json").is_file():
+        if finished(out):
             return
         opts = dict(self.synthetic)
         assets = out.parent / (out.name + "_assets")
@@ -393,6 +395,8 @@ class ShardDataModule(LightningDataModule):
         opts.setdefault("num_views", 0)
         opts.setdefault("val_fraction", 0.125)
         summary = prepare(PrepareConfig(inputs=[str(assets)], output=str(out), **opts))
+        if summary["interrupted"]:
+            raise KeyboardInterrupt(f"synthetic data preparation in {out} interrupted; the next run continues it")
         if summary["total_samples"] == 0:
             raise RuntimeError(f"synthetic data preparation produced no samples; see {out / 'failures.jsonl'}")
 

@@ -43,7 +43,7 @@ from .shards import (FailureLog, ShardWriter, asset_key, atomic_write_text, scan
                      write_manifest)
 from .stages import OVoxelSampleBuilder
 
-__all__ = ["PrepareConfig", "AssetTask", "discover_inputs", "prepare", "load_config", "main"]
+__all__ = ["PrepareConfig", "AssetTask", "discover_inputs", "prepare", "finished", "load_config", "main"]
 
 log = logging.getLogger(__name__)
 
@@ -417,6 +417,20 @@ def prepare(cfg: PrepareConfig) -> dict:
     }
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
     return summary
+
+
+def finished(output: str | Path) -> bool:
+    """Whether ``output`` holds a dataset whose last :func:`prepare` ran to the end: a manifest, and a
+    ``summary.json`` that does not say ``interrupted`` (an interrupted or killed run is continued by the
+    next :func:`prepare` into the same folder)."""
+    out = Path(output)
+    if not ((out / "manifest.parquet").is_file() or (out / "manifest.json").is_file()):
+        return False
+    try:
+        summary = json.loads((out / "summary.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return summary.get("interrupted") is False
 
 
 def _validation_candidates(cfg: PrepareConfig, tasks: list[AssetTask], hashed_split: set[int],
