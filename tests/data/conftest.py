@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from trellis2.data import stages
 from trellis2.data.prepare import PrepareConfig, prepare
 from trellis2.data.synthetic import generate
 
@@ -22,3 +23,28 @@ def synthetic_shards(tmp_path_factory):
                                     view_size=32, shard_max_samples=3, progress=False))
     assert summary["failed"] == 0, summary
     return out
+
+
+@pytest.fixture
+def ctrl_c_at_sample(monkeypatch):
+    """``ctrl_c_at_sample(n)``: from now on the n-th O-Voxel sample built in this process raises
+    ``KeyboardInterrupt`` (Ctrl-C in the middle of an in-process ``prepare``); returns the list of the asset
+    paths the builder was called with. ``ctrl_c_at_sample(None)`` puts the real builder back."""
+    real_call = stages.OVoxelSampleBuilder.__call__
+
+    def arm(n):
+        calls = []
+        if n is None:
+            monkeypatch.setattr(stages.OVoxelSampleBuilder, "__call__", real_call)
+            return calls
+
+        def interrupting(self, task):
+            calls.append(task.path)
+            if len(calls) == n:
+                raise KeyboardInterrupt
+            return real_call(self, task)
+
+        monkeypatch.setattr(stages.OVoxelSampleBuilder, "__call__", interrupting)
+        return calls
+
+    return arm

@@ -10,7 +10,6 @@ import pytest
 import torch
 
 from trellis2.data import format as fmt
-from trellis2.data import stages
 from trellis2.data.latents import LatentDataModule
 from trellis2.data.encode import LatentStats
 from trellis2.data.latents import join_latents, make_synthetic_latents, stats_path
@@ -133,24 +132,15 @@ def test_stats_file_holds_the_training_split_statistics(tmp_path):
     assert stats["count"] == len(feats)
 
 
-def test_ctrl_c_while_making_synthetic_latents_is_continued_by_the_next_call(tmp_path, monkeypatch):
+def test_ctrl_c_while_making_synthetic_latents_is_continued_by_the_next_call(tmp_path, ctrl_c_at_sample):
     """Ctrl-C during the O-Voxel preparation of a synthetic latent set reaches the caller; the next call
     continues that preparation (not taking the partial O-Voxel folder for a finished one) and encodes all."""
-    calls = []
-    real_call = stages.OVoxelSampleBuilder.__call__
-
-    def interrupting(self, task):
-        calls.append(task.path)
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-        return real_call(self, task)
-
     options = dict(num=3, seed=2, resolution=32, num_views=1, view_size=32, val_fraction=0.0)
-    monkeypatch.setattr(stages.OVoxelSampleBuilder, "__call__", interrupting)
+    ctrl_c_at_sample(2)
     with pytest.raises(KeyboardInterrupt):
         make_synthetic_latents(tmp_path / "latents", **options)
     assert not (tmp_path / "latents" / "manifest.json").exists()
-    monkeypatch.setattr(stages.OVoxelSampleBuilder, "__call__", real_call)
+    ctrl_c_at_sample(None)
     make_synthetic_latents(tmp_path / "latents", **options)
     assert len(read_manifest(tmp_path / "latents_ovoxel")) == 3
     assert len(read_manifest(tmp_path / "latents")) == 3

@@ -5,7 +5,6 @@ import tarfile
 import pytest
 import torch
 
-from trellis2.data import stages
 from trellis2.data.datamodules import OVoxelDataModule, materialize
 from trellis2.data.shards import list_shards, read_manifest
 from trellis2.ovoxel import mesh_to_ovoxel
@@ -195,27 +194,18 @@ def test_synthetic_option_prepares_data_on_first_use(tmp_path):
     assert batches and all(isinstance(b["shape"], SparseTensor) for b in batches)
 
 
-def test_ctrl_c_during_synthetic_preparation_stops_the_run_and_the_next_run_completes_it(tmp_path, monkeypatch):
+def test_ctrl_c_during_synthetic_preparation_stops_the_run_and_the_next_run_completes_it(tmp_path, ctrl_c_at_sample):
     """Ctrl-C while the synthetic dataset is prepared reaches the caller as a KeyboardInterrupt (not an error
     about an empty dataset), and the next ``prepare_data`` continues the interrupted preparation instead of
     taking the partial folder for a finished dataset."""
     out = tmp_path / "synthetic_shards"
     options = dict(path=str(out), resolution=32, num_workers=0, max_voxels=20000, with_mesh=False,
                    synthetic={"num": 4, "seed": 3, "resolutions": [32], "val_fraction": 0.0, "progress": False})
-    calls = []
-    real_call = stages.OVoxelSampleBuilder.__call__
-
-    def interrupting(self, task):
-        calls.append(task.path)
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-        return real_call(self, task)
-
-    monkeypatch.setattr(stages.OVoxelSampleBuilder, "__call__", interrupting)
+    ctrl_c_at_sample(2)
     with pytest.raises(KeyboardInterrupt):
         OVoxelDataModule(**options).prepare_data()
     assert len(read_manifest(out)) == 1  # the sample finished before Ctrl-C is committed
-    monkeypatch.setattr(stages.OVoxelSampleBuilder, "__call__", real_call)
+    ctrl_c_at_sample(None)
     dm = OVoxelDataModule(**options)
     dm.prepare_data()
     assert len(read_manifest(out)) == 4

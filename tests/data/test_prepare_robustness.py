@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import base64
 import json
 import os
 import signal
-import struct
 import subprocess
 import sys
 import tarfile
@@ -58,27 +56,16 @@ def test_in_process_run_leaves_signals_threads_and_env_alone(tmp_path, monkeypat
         signal.signal(signal.SIGINT, previous_handler)
 
 
-def test_ctrl_c_in_process_commits_what_finished(tmp_path, monkeypatch):
+def test_ctrl_c_in_process_commits_what_finished(tmp_path, ctrl_c_at_sample):
     """A KeyboardInterrupt in the middle of the (in-process) run stops it; finished samples are committed."""
-    from trellis2.data import stages
-
     generate(tmp_path / "in", num=4, seed=4, progress=False)
-    calls = []
-    real_call = stages.OVoxelSampleBuilder.__call__
-
-    def interrupting(self, task):
-        calls.append(task.path)
-        if len(calls) == 3:
-            raise KeyboardInterrupt
-        return real_call(self, task)
-
-    monkeypatch.setattr(stages.OVoxelSampleBuilder, "__call__", interrupting)
+    ctrl_c_at_sample(3)
     out = tmp_path / "out"
     summary = prepare(PrepareConfig(inputs=[str(tmp_path / "in")], output=str(out), workers=1, **TINY))
     assert summary["interrupted"] and summary["processed"] == 2 and summary["total_samples"] == 2
     assert not _failures(out)                      # the interrupted asset is not a failure
     assert not finished(out)                       # a manifest, but not a finished dataset
-    monkeypatch.setattr(stages.OVoxelSampleBuilder, "__call__", real_call)
+    ctrl_c_at_sample(None)
     again = prepare(PrepareConfig(inputs=[str(tmp_path / "in")], output=str(out), workers=1, **TINY))
     assert again["skipped_done"] == 2 and again["processed"] == 2 and again["total_samples"] == 4
     assert finished(out)
