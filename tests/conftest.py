@@ -80,7 +80,8 @@ def pytest_collection_modifyitems(config, items):
         return float(marker.kwargs.get("timeout", marker.args[0] if marker.args else 0.0))
 
     file_limit: dict = {}
-    for item in items:
+    first_seen: dict = {}
+    for i, item in enumerate(items):
         file_limit[item.path] = max(file_limit.get(item.path, 0.0), limit(item))
-    first_seen = {path: i for i, path in reversed(list(enumerate(item.path for item in items)))}
+        first_seen.setdefault(item.path, i)
     items.sort(key=lambda item: (-file_limit[item.path], first_seen[item.path]))

@@ -27,7 +27,7 @@ from .filters import SampleFilter, voxel_count_key
 from .shards import list_shards, read_manifest
 from .stream import EpochLoader, ShardSource, ShardStream
 from .views import ViewSampler
-from .prepare import PrepareConfig, finished, prepare
+from .prepare import PrepareConfig, finished, prepare_whole
 from .synthetic import generate
 
 __all__ = [
@@ -394,11 +394,7 @@ class ShardDataModule(LightningDataModule):
         opts.setdefault("resolutions", [getattr(self, "resolution", 64)])
         opts.setdefault("num_views", 0)
         opts.setdefault("val_fraction", 0.125)
-        summary = prepare(PrepareConfig(inputs=[str(assets)], output=str(out), **opts))
-        if summary["interrupted"]:
-            raise KeyboardInterrupt(f"synthetic data preparation in {out} interrupted; the next run continues it")
-        if summary["total_samples"] == 0:
-            raise RuntimeError(f"synthetic data preparation produced no samples; see {out / 'failures.jsonl'}")
+        prepare_whole(PrepareConfig(inputs=[str(assets)], output=str(out), **opts))
 
     def _distributed(self) -> tuple[int, int]:
         trainer = getattr(self, "trainer", None)

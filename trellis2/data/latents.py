@@ -30,7 +30,7 @@ from . import format as fmt
 from .datamodules import LatentDecoder, ShardDataModule, _num_tokens, collate_latent
 from .encode import encode_dataset
 from .filters import SampleFilter
-from .prepare import PrepareConfig, finished, prepare
+from .prepare import PrepareConfig, finished, prepare_whole
 from .synthetic import generate
 from .shards import ShardWriter, list_shards, read_manifest, write_manifest
 from .stream import SkipStats, iter_shard_samples
@@ -132,13 +132,9 @@ def make_synthetic_latents(output: str | Path, *, num: int = 4, seed: int = 0, r
     ovoxels = output.parent / (output.name + "_ovoxel")
     if not finished(ovoxels):  # absent, or an interrupted preparation (continued here)
         generate(assets, int(num), int(seed), asset_kinds)
-        summary = prepare(PrepareConfig(inputs=[str(assets)], output=str(ovoxels), resolutions=[int(resolution)],
-                                        num_views=int(num_views), view_size=int(view_size),
-                                        val_fraction=float(val_fraction), workers=int(workers), progress=progress))
-        if summary["interrupted"]:
-            raise KeyboardInterrupt(f"synthetic data preparation in {ovoxels} interrupted; the next run continues it")
-        if summary["total_samples"] == 0:
-            raise RuntimeError(f"synthetic data preparation produced no samples; see {ovoxels / 'failures.jsonl'}")
+        prepare_whole(PrepareConfig(inputs=[str(assets)], output=str(ovoxels), resolutions=[int(resolution)],
+                                    num_views=int(num_views), view_size=int(view_size),
+                                    val_fraction=float(val_fraction), workers=int(workers), progress=progress))
     folders = []
     for i, kind in enumerate(kinds):
         folder = output if len(kinds) == 1 else output.parent / f"{output.name}_{kind}"

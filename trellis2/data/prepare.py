@@ -43,7 +43,7 @@ from .shards import (FailureLog, ShardWriter, asset_key, atomic_write_text, scan
                      write_manifest)
 from .stages import OVoxelSampleBuilder
 
-__all__ = ["PrepareConfig", "AssetTask", "discover_inputs", "prepare", "finished", "load_config", "main"]
+__all__ = ["PrepareConfig", "AssetTask", "discover_inputs", "prepare", "prepare_whole", "finished", "load_config", "main"]
 
 log = logging.getLogger(__name__)
 
@@ -416,6 +416,18 @@ def prepare(cfg: PrepareConfig) -> dict:
         "failures_by_stage": _count_by(all_failures.values(), "stage"),
     }
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
+    return summary
+
+
+def prepare_whole(cfg: PrepareConfig) -> dict:
+    """:func:`prepare` for a caller that goes on to use the dataset (synthetic data made on first use): Ctrl-C
+    during the run is raised again as ``KeyboardInterrupt`` once the finished samples are committed (the next
+    call continues), and a run that produced no sample raises ``RuntimeError``."""
+    summary = prepare(cfg)
+    if summary["interrupted"]:
+        raise KeyboardInterrupt(f"data preparation in {cfg.output} interrupted; the next run continues it")
+    if summary["total_samples"] == 0:
+        raise RuntimeError(f"data preparation produced no samples; see {Path(cfg.output) / 'failures.jsonl'}")
     return summary
 
 
