@@ -6,9 +6,12 @@ Columns: neighbour-map build (ms, kept separate), min-of-N forward and forward+b
 effective GFLOP/s (2·pairs·Ci·Co / t, active pairs only), the ratio to spconv fp32 forward at 1
 thread, saved-for-backward memory. spconv (``pip install spconv``, CPU build) runs at 1 thread, since
 its 2-thread CPU path races; the run also reports that race. The header names the CPU and its measured
-``torch.mm`` rate per dtype (:mod:`trellis2.utils.cpu`); every row shows the rate of its own dtype and
-thread count ("mm GFLOP/s"), so a bf16 row on a CPU without bf16 hardware reads as such. Half types
-whose matmul is more than 8× slower than fp32 here are skipped unless ``--dtypes`` names them.
+matmul rate per dtype and engine (``torch.mm``; oneDNN for fp32, :mod:`trellis2.utils.cpu`); every row
+shows the rate of the GEMM it runs on ("mm GFLOP/s": its dtype, thread count and engine), so a bf16 row
+on a CPU without bf16 hardware reads as such. The torch backend's fp32 GEMM engine is oneDNN by default
+(``TorchBackend(gemm="auto")``); the ``torch-masked (torch.mm)`` row is the same algorithm on ``torch.mm``,
+side by side. Half types whose matmul is more than 8× slower than fp32 here are skipped unless
+``--dtypes`` names them.
 
 Examples::
 
@@ -40,8 +43,8 @@ if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
 from trellis2.sparse import build_neighbor_map  # noqa: E402
-from trellis2.sparse.backends.torch_backend import TorchBackend, masked_plan, min_block_rows_for  # noqa: E402
-from trellis2.utils.cpu import cpu_model, matmul_gflops  # noqa: E402
+from trellis2.sparse.backends.torch_backend import Gemm, TorchBackend, masked_plan, min_block_rows_for  # noqa: E402
+from trellis2.utils.cpu import cpu_model, matmul_gflops, onednn_available  # noqa: E402
 
 try:
     from tqdm import tqdm
@@ -254,7 +257,8 @@ def run_workload(wl: Workload, args, spconv: Optional[SpconvRunner], rows: list,
         base: dict = {}
         reference = None
 
-        def record(impl, dtype, nthreads, fwd, fwdbwd, mem, err, fwd_cpu=math.nan):
+        def record(impl, dtype, nthreads, fwd, fwdbwd, mem, err, fwd_cpu=math.nan, engine="mm"):
+            peak = peaks.get((dtype, nthreads, engine), float("nan"))
             rows.append(
                 dict(
                     workload=wl.name,
@@ -271,8 +275,8 @@ def run_workload(wl: Workload, args, spconv: Optional[SpconvRunner], rows: list,
                     fwd_cpu_ms=fwd_cpu * 1e3,
                     fwdbwd_ms=None if fwdbwd is None else fwdbwd * 1e3,
                     gflops=flops / fwd / 1e9,
-                    mm_gflops=peaks.get((dtype, nthreads), float("nan")),
-                    pct_peak=100 * flops / fwd / 1e9 / peaks.get((dtype, nthreads), float("nan")),
+                    mm_gflops=peak,
+                    pct_peak=100 * flops / fwd / 1e9 / peak,
                     saved_mib=None if mem is None else mem / 2**20,
                     err=err,
                 )
@@ -307,15 +311,10 @@ def run_workload(wl: Workload, args, spconv: Optional[SpconvRunner], rows: list,
                 rows[-1]["race_vs_1thread"] = max(float((a - out_sp).abs().max().detach()), float((b - out_sp).abs().max().detach()))
         progress()
 
-        impls = [("torch-masked", TorchBackend("masked")), ("torch-offset", TorchBackend("offset"))]
-        if args.auto:
-            impls.append(("torch-auto", TorchBackend("auto")))
         for dtype in args.dtypes:
             x = x32.to(dtype)
             w = w32.to(dtype)
-            for label, be in impls:
-                if dtype != torch.float32 and label == "torch-offset" and not args.all:
-                    continue
+            for label, be in backends_to_time(args, dtype):
                 for nthreads in args.thread_list:
                     with threads(nthreads):
                         out = be.submanifold_conv3d(x, w, None, nmap)  # builds the plan
@@ -338,7 +337,7 @@ def run_workload(wl: Workload, args, spconv: Optional[SpconvRunner], rows: list,
                     if reference is None:
                         reference = out.float()
                     err = float((out.float() - reference).norm() / reference.norm().clamp(min=1e-30))
-                    record(label, dtype, nthreads, fwd, fwdbwd, mem, err, fwd_cpu)
+                    record(label, dtype, nthreads, fwd, fwdbwd, mem, err, fwd_cpu, Gemm(be.gemm, dtype, x.device).engine)
                     progress()
 
         # dense conv3d (oneDNN) roofline for small grids
@@ -358,6 +357,19 @@ def run_workload(wl: Workload, args, spconv: Optional[SpconvRunner], rows: list,
                 r["vs_spconv"] = base["spconv"] / r["fwd_ms"] * 1e3
                 if r["threads"] == 1 and base.get("spconv_cpu"):
                     r["cpu_vs_spconv"] = base["spconv_cpu"] / r["fwd_cpu_ms"] * 1e3
+
+
+def backends_to_time(args, dtype: torch.dtype) -> list[tuple[str, TorchBackend]]:
+    """The (label, backend) rows of one dtype: masked, masked on ``torch.mm`` where its default engine
+    is another (fp32 with oneDNN), offset (fp32 unless ``--all``), auto (with ``--auto``)."""
+    impls = [("torch-masked", TorchBackend("masked"))]
+    if Gemm("auto", dtype, torch.device("cpu")).engine != "mm":
+        impls.append(("torch-masked (torch.mm)", TorchBackend("masked", gemm="mm")))
+    if dtype == torch.float32 or args.all:
+        impls.append(("torch-offset", TorchBackend("offset")))
+    if args.auto:
+        impls.append(("torch-auto", TorchBackend("auto")))
+    return impls
 
 
 def print_table(rows: list) -> None:
@@ -398,8 +410,8 @@ def print_table(rows: list) -> None:
     for line in table[1:]:
         print("| " + " | ".join(line) + " |")
     for r in rows:
-        if r["impl"] == "torch-masked" and r["threads"] == 1 and r["dtype"] == "float32" and "vs_spconv" in r:
-            print(f"# {r['workload']} C={r['ci']}→{r['co']}, fp32, 1 thread: torch-masked {r['fwd_ms']:.0f} ms, "
+        if r["impl"].startswith("torch-masked") and r["threads"] == 1 and r["dtype"] == "float32" and "vs_spconv" in r:
+            print(f"# {r['workload']} C={r['ci']}→{r['co']}, fp32, 1 thread: {r['impl']} {r['fwd_ms']:.0f} ms, "
                   f"spconv {r['fwd_ms'] * r['vs_spconv']:.0f} ms: {r['vs_spconv']:.2f}× "
                   f"(CPU time {r.get('cpu_vs_spconv', float('nan')):.2f}×)")
     races = [r for r in rows if "race" in r]
@@ -465,23 +477,26 @@ def main(argv=None) -> None:
         except ImportError:
             print("# spconv not importable: baseline column skipped (pip install spconv)")
     peaks = {}
+    engines = ["mm"] + (["onednn"] if onednn_available() else [])
     for dtype in sorted({torch.float32, torch.bfloat16, *args.dtypes}, key=str):
         for t in sorted(set(args.thread_list) | {1}):
-            peaks[(dtype, t)] = matmul_gflops(dtype, threads=t, min_seconds=0.05)
-    print(f"# {cpu_model()}: torch.mm GFLOP/s (square, up to 1024³): " + ", ".join(
-        f"{str(d).replace('torch.', '')}@{t}t {v:.1f}" for (d, t), v in sorted(peaks.items(), key=lambda kv: (str(kv[0][0]), kv[0][1]))))
+            for engine in engines if dtype == torch.float32 else ["mm"]:
+                peaks[(dtype, t, engine)] = matmul_gflops(dtype, engine=engine, threads=t, min_seconds=0.05)
+    print(f"# {cpu_model()}: matmul GFLOP/s (square, up to 1024³): " + ", ".join(
+        f"{str(d).replace('torch.', '')}@{t}t {'torch.mm' if e == 'mm' else 'oneDNN'} {v:.1f}"
+        for (d, t, e), v in sorted(peaks.items(), key=lambda kv: (str(kv[0][0]), kv[0][1], kv[0][2]))))
     if not explicit_dtypes:
-        slow = [d for d in args.dtypes if d != torch.float32 and peaks[(d, 1)] * 8 < peaks[(torch.float32, 1)]]
+        fp32 = peaks[(torch.float32, 1, "mm")]
+        slow = [d for d in args.dtypes if d != torch.float32 and peaks[(d, 1, "mm")] * 8 < fp32]
         for d in slow:
-            print(f"# {str(d).replace('torch.', '')} skipped: its matmul runs at {peaks[(d, 1)]:.1f} GFLOP/s against "
-                  f"{peaks[(torch.float32, 1)]:.1f} for fp32 on this CPU (pass --dtypes to time it anyway)")
+            print(f"# {str(d).replace('torch.', '')} skipped: its matmul runs at {peaks[(d, 1, 'mm')]:.1f} GFLOP/s against "
+                  f"{fp32:.1f} for fp32 on this CPU (pass --dtypes to time it anyway)")
         args.dtypes = [d for d in args.dtypes if d not in slow]
     shared = REPO_ROOT.parent / "shared"
     workloads = suite(args.suite, shared if shared.is_dir() else None)
     if args.only:
         workloads = [w for w in workloads if args.only in w.name]
-    n_impls = 2 + int(args.auto)
-    per_case = 1 + len(args.thread_list) * (n_impls + (len(args.dtypes) - 1) * (n_impls - 1 + int(args.all)))
+    per_case = 1 + len(args.thread_list) * sum(len(backends_to_time(args, d)) for d in args.dtypes)
     steps = sum(len(w.channels) * per_case for w in workloads)
     bar = tqdm(total=steps, desc="bench", file=sys.stderr) if tqdm is not None else None
     rows: list = []

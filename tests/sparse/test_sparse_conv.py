@@ -20,7 +20,8 @@ from trellis2.sparse import (
     submanifold_conv3d,
     use_backend,
 )
-from trellis2.sparse.backends.torch_backend import KernelMatrices, TorchBackend, build_masked_plan, neighbor_masks
+from trellis2.sparse.backends.torch_backend import Gemm, KernelMatrices, TorchBackend, build_masked_plan, neighbor_masks
+from trellis2.utils.cpu import onednn_available
 
 ALGORITHMS = ["masked", "offset"]
 
@@ -253,6 +254,42 @@ def test_algorithms_agree_bitwise_across_runs_and_closely_with_each_other():
     torch.testing.assert_close(a, o, rtol=1e-5, atol=1e-4)
 
 
+def test_gemm_engine_rule_and_errors():
+    cpu, meta = torch.device("cpu"), torch.device("meta")
+    fp32_engine = "onednn" if onednn_available() else "mm"
+    assert Gemm("auto", torch.float32, cpu).engine == fp32_engine
+    for dtype in (torch.float64, torch.bfloat16, torch.float16):  # half types reach oneDNN through torch.mm
+        assert Gemm("auto", dtype, cpu).engine == "mm"
+    assert Gemm("auto", torch.float32, meta).engine == "mm"  # other devices: torch.mm (cuBLAS on GPUs)
+    assert Gemm("mm", torch.float32, cpu).engine == "mm"
+    with pytest.raises(ValueError, match="CPU tensors"):
+        Gemm("onednn", torch.float32, meta)
+    with pytest.raises(ValueError, match="GEMM engine"):
+        TorchBackend(gemm="blas")
+
+
+@pytest.mark.skipif(not onednn_available(), reason="this PyTorch build has no oneDNN")
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_gemm_engines_agree_forward_and_backward(algorithm, dtype):
+    """oneDNN (the fp32 CPU default) and torch.mm give the same convolution and gradients, with bias,
+    for a single-union block (strided weight views) and for many unions (stacked weights)."""
+    tol = dict(rtol=1e-5, atol=1e-5) if dtype == torch.float32 else dict(rtol=2e-2, atol=2e-2)
+    for c in (random_coords((20,), (4, 4, 4), seed=3), shell_coords(16)):  # < 32 rows: one block
+        nmap = build_neighbor_map(c)
+        x0 = rand((c.shape[0], 12), 50, torch.float32).to(dtype)
+        w0 = rand((10, 3, 3, 3, 12), 51, torch.float32) * 0.1
+        b0 = rand((10,), 52, torch.float32)
+        grads = []
+        for engine in ("onednn", "mm"):
+            x, w, b = (t.clone().requires_grad_() for t in (x0, w0, b0))
+            out = TorchBackend(algorithm, gemm=engine).submanifold_conv3d(x, w, b, nmap)
+            (out.float() * torch.linspace(-1, 1, out.numel()).view_as(out)).sum().backward()
+            grads.append((out.detach().float(), x.grad.float(), w.grad, b.grad))
+        for got, expect in zip(*grads):
+            torch.testing.assert_close(got, expect, **tol)
+
+
 DETERMINISM_SCRIPT = r"""
 import sys, torch
 sys.path.insert(0, sys.argv[1]); sys.path.insert(0, sys.argv[2])
@@ -265,15 +302,16 @@ g = torch.Generator().manual_seed(0)
 x = torch.randn(c.shape[0], 64, generator=g).requires_grad_()
 w = (torch.randn(64, 3, 3, 3, 64, generator=g) * 0.05).requires_grad_()
 digests = []
-for alg in ("masked", "offset"):
+cases = [("masked", "auto"), ("offset", "auto"), ("masked", "mm")]
+for alg, gemm in cases:
     for _ in range(3):
         x.grad = None; w.grad = None
         nmap = build_neighbor_map(c)
-        out = TorchBackend(alg).submanifold_conv3d(x, w, None, nmap)
+        out = TorchBackend(alg, gemm=gemm).submanifold_conv3d(x, w, None, nmap)
         (out * out).sum().backward()
-        digests.append((alg, out.detach().numpy().tobytes().hex()[:0] + str(hash(out.detach().numpy().tobytes())),
+        digests.append(((alg, gemm), hash(out.detach().numpy().tobytes()),
                         hash(x.grad.numpy().tobytes()), hash(w.grad.numpy().tobytes())))
-print(len(set(d for d in digests if d[0] == "masked")), len(set(d for d in digests if d[0] == "offset")))
+print(*(len(set(d for d in digests if d[0] == case)) for case in cases))
 """
 
 
@@ -285,7 +323,7 @@ def test_bitwise_deterministic_at_two_threads(repo_root):
         [sys.executable, "-c", DETERMINISM_SCRIPT, str(repo_root), here], capture_output=True, text=True, env=env, timeout=300
     )
     assert res.returncode == 0, res.stderr
-    assert res.stdout.split() == ["1", "1"]
+    assert res.stdout.split() == ["1", "1", "1"]  # each (algorithm, GEMM engine): one result
 
 
 def test_module_parameters_and_state_dict():

@@ -42,7 +42,7 @@ def test_scatter_writes_only_the_given_rows(dtype):
     values = torch.arange(40, dtype=torch.float32).view(10, 4).to(dtype)
     out = torch.full((30, 4), -1.0, dtype=dtype)
     index = torch.tensor([3, 29, 0, 7, 12, 5, 6, 20, 21, 22, 1, 2])
-    RowScatter(values, index, out).scatter(2, 5)  # out[index[2:7]] = values[:5]
+    RowScatter(index, out).scatter(values, 2, 5)  # out[index[2:7]] = values[:5]
     expect = torch.full((30, 4), -1.0, dtype=dtype)
     expect[index[2:7]] = values[:5]
     assert torch.equal(out, expect)
@@ -52,7 +52,7 @@ def test_row_copies_reject_mismatched_tensors():
     with pytest.raises(ValueError, match="width and dtype"):
         RowGather(torch.zeros(4, 3), torch.zeros(2, dtype=torch.long), torch.zeros(2, 4))
     with pytest.raises(ValueError, match="width and dtype"):
-        RowScatter(torch.zeros(2, 3), torch.zeros(2, dtype=torch.long), torch.zeros(4, 3, dtype=torch.float64))
+        RowScatter(torch.zeros(2, dtype=torch.long), torch.zeros(4, 3, dtype=torch.float64)).scatter(torch.zeros(2, 3), 0, 2)
     with pytest.raises(ValueError, match="contiguous"):
         RowGather(torch.zeros(3, 4).t(), torch.zeros(2, dtype=torch.long), torch.zeros(2, 3))
 

@@ -9,7 +9,7 @@ import time
 import pytest
 import torch
 
-from trellis2.utils.cpu import cpu_model, matmul_gflops
+from trellis2.utils.cpu import cpu_model, matmul_gflops, onednn_available, onednn_mm
 
 
 def test_cpu_model_reads_the_first_model_name_line(tmp_path):
@@ -55,3 +55,36 @@ def test_matmul_gflops_rejects_bad_arguments():
         matmul_gflops(torch.int32)
     with pytest.raises(ValueError, match="threads"):
         matmul_gflops(torch.float32, threads=0)
+    with pytest.raises(ValueError, match="engine"):
+        matmul_gflops(torch.float32, engine="blas")
+
+
+needs_onednn = pytest.mark.skipif(not onednn_available(), reason="this PyTorch build has no oneDNN")
+
+
+@needs_onednn
+def test_onednn_mm_equals_torch_mm_for_every_operand_layout():
+    g = torch.Generator().manual_seed(0)
+    w = torch.randn(16, 27, 24, generator=g)
+    x = torch.randn(300, 24, generator=g)
+    bias = torch.randn(16, generator=g)
+    cases = {
+        "row-major": (x, w[:, 5, :].t().contiguous()),
+        "transposed b": (x, w[:, 5, :].contiguous().t()),
+        "row-strided slice b (copied)": (x, w[:, 5, :].t()),  # strides (1, 27·24)
+        "transposed a": (x.t().contiguous().t(), w[:, 0, :].t().contiguous()),
+        "row-strided slice a": (torch.randn(300, 48, generator=g)[:, :24], w[:, 1, :].t()),
+    }
+    for name, (a, b) in cases.items():
+        expect = (a.double() @ b.double()).float()
+        torch.testing.assert_close(onednn_mm(a, b), expect, rtol=1e-5, atol=1e-4, msg=name)
+        torch.testing.assert_close(onednn_mm(a, b, bias), expect + bias, rtol=1e-5, atol=1e-4, msg=name)
+    # empty operands (oneDNN rejects them) follow torch.mm
+    assert onednn_mm(torch.zeros(0, 24), w[:, 0, :].t()).shape == (0, 16)
+    assert torch.equal(onednn_mm(torch.zeros(5, 0), torch.zeros(0, 16)), torch.zeros(5, 16))
+
+
+@needs_onednn
+def test_matmul_gflops_measures_the_onednn_engine():
+    rate = matmul_gflops(torch.float32, engine="onednn", threads=1, max_size=256)
+    assert math.isfinite(rate) and 0.1 < rate < 1e4

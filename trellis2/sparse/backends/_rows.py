@@ -179,20 +179,26 @@ class RowGather:
 
 
 class RowScatter:
-    """``out[index[s : s + m]] = values[:m]`` for ``scatter(s, m)``; ``index`` int64, distinct rows."""
+    """``out[index[s : s + m]] = values[:m]`` for ``scatter(values, s, m)``; ``index`` int64, distinct rows.
 
-    def __init__(self, values: torch.Tensor, index: torch.Tensor, out: torch.Tensor):
-        _check_rows(values, out)
+    ``values`` is passed per call (a GEMM may return a new tile each time); contiguous, ``out``'s width
+    and dtype.
+    """
+
+    def __init__(self, index: torch.Tensor, out: torch.Tensor):
+        if out.dim() != 2 or not out.is_contiguous():
+            raise ValueError(f"row copies need a contiguous 2-D output, got {tuple(out.shape)}")
         self.cpu = out.device.type == "cpu" and out.element_size() in _BITS
-        self.values, self.index, self.out = values, index, out
+        self.index, self.out = index, out
         if self.cpu:
-            self._values, self._index, self._out = _as_numpy(values), index.numpy(), _as_numpy(out)
+            self._index, self._out = index.numpy(), _as_numpy(out)
 
-    def scatter(self, s: int, m: int) -> None:
+    def scatter(self, values: torch.Tensor, s: int, m: int) -> None:
+        _check_rows(values, self.out)
         if self.cpu:
-            _scatter(self._values[:m], self._index[s : s + m], self._out)
+            _scatter(_as_numpy(values)[:m], self._index[s : s + m], self._out)
         else:
-            self.out.index_copy_(0, self.index[s : s + m], self.values[:m])
+            self.out.index_copy_(0, self.index[s : s + m], values[:m])
 
 
 def _check_rows(a: torch.Tensor, b: torch.Tensor) -> None:

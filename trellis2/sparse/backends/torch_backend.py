@@ -24,6 +24,10 @@ with ``A`` re-gathered (nothing but the input and the weight is saved).
 fp32 for half types. Better when the weight is large compared with the number of voxels (the masked
 algorithm copies ``W[u]`` for each distinct block union).
 
+GEMMs (``TorchBackend(gemm=...)``, see :class:`Gemm`): fp32 on CPU runs on oneDNN's matmul primitive
+by default, ``torch.mm`` (MKL) otherwise; MKL's fp32 kernels stay at AVX2 width on AMD CPUs, so on an
+AVX-512 EPYC this alone makes the masked forward ~1.8× faster (``docs/benchmarks.md``).
+
 All outputs are written by GEMMs into disjoint rows or accumulated in a fixed order, so results are
 bitwise reproducible at a fixed thread count.
 
@@ -40,6 +44,7 @@ import numpy as np
 import torch
 
 from ...registry import SPARSE_CONV_BACKENDS
+from ...utils.cpu import onednn_available, onednn_mm
 from ..neighbor import NeighborMap, numba_threads, radix_argsort
 from ._rows import RowGather, RowScatter, new_rows
 from .base import SparseConvBackend
@@ -57,6 +62,8 @@ __all__ = [
     "chunking_for",
     "KernelMatrices",
     "neighbor_masks",
+    "Gemm",
+    "GEMM_ENGINES",
 ]
 
 import numba
@@ -65,6 +72,53 @@ DEFAULT_PAD_TOLERANCE = 0.1
 DEFAULT_CHUNK_BYTES = 2 << 20
 _HALF_TYPES = (torch.float16, torch.bfloat16)
 _STACK_MAX_ELEMS = 1 << 24  # offset-major weight copies up to 64 MB (fp32) per call
+GEMM_ENGINES = ("auto", "mm", "onednn")
+
+
+class Gemm:
+    """The matrix multiply of the CPU convolution: ``torch.mm`` or oneDNN's matmul primitive.
+
+    ``torch.mm`` in fp32 on CPU is the BLAS PyTorch was built with (MKL on x86), whose single-precision
+    kernels run at AVX2 width on AMD CPUs even where AVX-512 is present; oneDNN dispatches on the ISA,
+    so on an AVX-512 EPYC its fp32 matmul is ~2× faster (``tools/bench_sparse_conv.py`` prints both).
+    Half types already reach oneDNN through ``torch.mm``.
+
+    ``engine``: ``"auto"`` — oneDNN for fp32 CPU tensors where PyTorch has it, ``torch.mm`` otherwise;
+    ``"mm"`` — always ``torch.mm``; ``"onednn"`` — oneDNN for every CPU dtype (an error elsewhere).
+    The choice is a rule, not a timing, so a run's results are bitwise reproducible.
+    """
+
+    def __init__(self, engine: str, dtype: torch.dtype, device: torch.device):
+        if engine not in GEMM_ENGINES:
+            raise ValueError(f"unknown GEMM engine {engine!r}; use one of {', '.join(GEMM_ENGINES)}")
+        if engine == "onednn" and not (device.type == "cpu" and onednn_available()):
+            raise ValueError(f"the oneDNN GEMM needs CPU tensors and a PyTorch build with mkldnn (got {device})")
+        if engine == "auto":
+            engine = "onednn" if device.type == "cpu" and dtype == torch.float32 and onednn_available() else "mm"
+        self.engine = engine
+        self._onednn = engine == "onednn"
+
+    def mm(self, a: torch.Tensor, b: torch.Tensor, bias: Optional[torch.Tensor] = None,
+           out: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """``a @ b (+ bias)``; written into ``out`` by ``torch.mm``, a new tensor from oneDNN."""
+        if self._onednn:
+            return onednn_mm(a, b, bias)
+        if bias is None:
+            return torch.mm(a, b) if out is None else torch.mm(a, b, out=out)
+        return torch.addmm(bias, a, b) if out is None else torch.addmm(bias, a, b, out=out)
+
+    def mm_accumulate(self, a: torch.Tensor, b: torch.Tensor, acc: torch.Tensor, fresh: bool) -> None:
+        """``acc = a @ b`` when ``fresh`` else ``acc += a @ b`` (``acc``'s dtype is the inputs')."""
+        if self._onednn:
+            prod = self.mm(a, b)
+            if fresh:
+                acc.copy_(prod)
+            else:
+                acc += prod
+        elif fresh:
+            torch.mm(a, b, out=acc)
+        else:
+            acc.addmm_(a, b)
 
 
 # --- plan --------------------------------------------------------------------------------------------
@@ -390,7 +444,9 @@ class KernelMatrices:
         return m.view(co, k * ci).t()
 
 
-def conv_masked(x: torch.Tensor, w: KernelMatrices, bias: Optional[torch.Tensor], plan: MaskedPlan) -> torch.Tensor:
+def conv_masked(
+    x: torch.Tensor, w: KernelMatrices, bias: Optional[torch.Tensor], plan: MaskedPlan, gemm: Gemm
+) -> torch.Tensor:
     """Masked grouped GEMM: ``x`` (N, IN) → (N, OUT).
 
     Per chunk: gather the rows' union neighbours into ``A`` (rows, k·IN), one GEMM into a small
@@ -408,7 +464,7 @@ def conv_masked(x: torch.Tensor, w: KernelMatrices, bias: Optional[torch.Tensor]
     if plan.num_switches > 1 and w.w3.numel() <= _STACK_MAX_ELEMS and x.dtype not in _HALF_TYPES:
         w.stack()  # half types keep the transposed operand: CPU half GEMMs are far faster with it
     gather = RowGather(x, plan.gather, a_buf)
-    scatter = RowScatter(tile, plan.order, out)
+    scatter = RowScatter(plan.order, out)
     prev_uid = -1
     wg = None
     sizes = plan.union_sizes
@@ -418,16 +474,17 @@ def conv_masked(x: torch.Tensor, w: KernelMatrices, bias: Optional[torch.Tensor]
             wg = w.union(plan.unions[uid], plan.union_ranges[uid], w_buf)
             prev_uid = uid
         a = gather.gather(gstart, rows * k).view(rows, k * ci)
-        if bias is None:
-            torch.mm(a, wg, out=tile[:rows])
-        else:
-            torch.addmm(bias, a, wg, out=tile[:rows])
-        scatter.scatter(start, valid)
+        scatter.scatter(gemm.mm(a, wg, bias, out=tile[:rows]), start, valid)
     return out
 
 
-def weight_grad_masked(x: torch.Tensor, grad_out: torch.Tensor, plan: MaskedPlan) -> torch.Tensor:
-    """(V, Ci, Co) ``grad_W[v] = Σ_rows x[nbr(row, v)]ᵀ grad_out[row]``, fp32 for half inputs."""
+def weight_grad_masked(x: torch.Tensor, grad_out: torch.Tensor, plan: MaskedPlan, gemm: Gemm) -> torch.Tensor:
+    """(V, Ci, Co) ``grad_W[v] = Σ_rows x[nbr(row, v)]ᵀ grad_out[row]``, fp32 for half inputs.
+
+    Per chunk the block's transposed gradient ``(Co, k·Ci) += grad_out[rows]ᵀ · A`` (both engines are
+    faster with this orientation than with ``Aᵀ · grad_out``), flushed into ``grad_W`` when the union
+    changes.
+    """
     n, ci = x.shape
     co = grad_out.shape[1]
     v_total = plan.volume
@@ -447,7 +504,8 @@ def weight_grad_masked(x: torch.Tensor, grad_out: torch.Tensor, plan: MaskedPlan
 
     def flush(uid: int, acc: torch.Tensor) -> None:
         rng = plan.union_ranges[uid]
-        part = acc.view(sizes[uid], ci * co)
+        k = sizes[uid]
+        part = acc.view(co, k, ci).permute(1, 2, 0).reshape(k, ci * co)
         if rng is not None:
             gw[rng[0] : rng[1]] += part
         else:
@@ -459,18 +517,14 @@ def weight_grad_masked(x: torch.Tensor, grad_out: torch.Tensor, plan: MaskedPlan
         if fresh:
             if acc is not None:
                 flush(prev_uid, acc)
-            acc = acc_buf[: k * ci * co].view(k * ci, co)
+            acc = acc_buf[: k * ci * co].view(co, k * ci)
             prev_uid = uid
-        at = gather.gather(gstart, rows * k).view(rows, k * ci).t()
-        g_rows = gs[start : start + rows]
+        a = gather.gather(gstart, rows * k).view(rows, k * ci)
+        g_rows_t = gs[start : start + rows].t()
         if acc_dtype == x.dtype:
-            if fresh:
-                torch.mm(at, g_rows, out=acc)
-            else:
-                acc.addmm_(at, g_rows)
+            gemm.mm_accumulate(g_rows_t, a, acc, fresh)
         else:
-            part = part_buf[: k * ci * co].view(k * ci, co)
-            torch.mm(at, g_rows, out=part)
+            part = gemm.mm(g_rows_t, a, out=part_buf[: k * ci * co].view(co, k * ci))
             if fresh:
                 acc.copy_(part)
             else:
@@ -479,12 +533,14 @@ def weight_grad_masked(x: torch.Tensor, grad_out: torch.Tensor, plan: MaskedPlan
     return gw.view(v_total, ci, co)
 
 
-def conv_offset(x: torch.Tensor, w: KernelMatrices, bias: Optional[torch.Tensor], nmap: NeighborMap) -> torch.Tensor:
+def conv_offset(
+    x: torch.Tensor, w: KernelMatrices, bias: Optional[torch.Tensor], nmap: NeighborMap, gemm: Gemm
+) -> torch.Tensor:
     """Per-offset gather-GEMM-scatter: ``x`` (N, IN) → (N, OUT)."""
     n = x.shape[0]
     centre = w.volume // 2
     half = x.dtype in _HALF_TYPES
-    out = torch.mm(x, w.offset(centre))
+    out = gemm.mm(x, w.offset(centre))
     if half:
         out = out.float()
     if bias is not None:
@@ -498,18 +554,18 @@ def conv_offset(x: torch.Tensor, w: KernelMatrices, bias: Optional[torch.Tensor]
         i_rows, o_rows = pairs.offset(v)
         if i_rows.numel() == 0:
             continue
-        prod = torch.mm(x.index_select(0, i_rows), w.offset(v))
+        prod = gemm.mm(x.index_select(0, i_rows), w.offset(v))
         out.index_add_(0, o_rows, prod.float() if half else prod)
     return out.to(x.dtype)
 
 
-def weight_grad_offset(x: torch.Tensor, grad_out: torch.Tensor, nmap: NeighborMap) -> torch.Tensor:
+def weight_grad_offset(x: torch.Tensor, grad_out: torch.Tensor, nmap: NeighborMap, gemm: Gemm) -> torch.Tensor:
     ci, co = x.shape[1], grad_out.shape[1]
     acc_dtype = torch.float32 if x.dtype in _HALF_TYPES else x.dtype
     v_total = nmap.volume
     gw = torch.zeros(v_total, ci, co, dtype=acc_dtype, device=x.device)
     centre = v_total // 2
-    gw[centre] = torch.mm(x.t(), grad_out).to(acc_dtype)
+    gw[centre] = gemm.mm(x.t(), grad_out).to(acc_dtype)
     if x.shape[0] == 0:
         return gw
     pairs = nmap.pair_lists()
@@ -519,7 +575,7 @@ def weight_grad_offset(x: torch.Tensor, grad_out: torch.Tensor, nmap: NeighborMa
         i_rows, o_rows = pairs.offset(v)
         if i_rows.numel() == 0:
             continue
-        gw[v] = torch.mm(x.index_select(0, i_rows).t(), grad_out.index_select(0, o_rows)).to(acc_dtype)
+        gw[v] = gemm.mm(x.index_select(0, i_rows).t(), grad_out.index_select(0, o_rows)).to(acc_dtype)
     return gw
 
 
@@ -570,7 +626,8 @@ def _to_vio(weight: torch.Tensor) -> torch.Tensor:
 
 class _SubMConv3dFunction(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, feats, weight, bias, nmap, algorithm, pad_tolerance, chunk_bytes):
+    def forward(ctx, feats, weight, bias, nmap, algorithm, pad_tolerance, chunk_bytes, gemm_engine):
+        gemm = Gemm(gemm_engine, feats.dtype, feats.device)
         w = KernelMatrices(weight.to(feats.dtype))
         b = None if bias is None else bias.to(feats.dtype)
         ci, co = w.in_ch, w.out_ch
@@ -583,16 +640,17 @@ class _SubMConv3dFunction(torch.autograd.Function):
         elif algorithm == "masked" and nmap.volume > 63:
             raise ValueError(f"the masked algorithm supports at most 63 kernel offsets, got {nmap.volume}")
         if algorithm == "masked" and plan is not None:
-            out = conv_masked(feats, w, b, plan)
+            out = conv_masked(feats, w, b, plan, gemm)
         else:
             algorithm = "offset"
-            out = conv_offset(feats, w, b, nmap)
+            out = conv_offset(feats, w, b, nmap, gemm)
         ctx.save_for_backward(feats, weight)
         ctx.has_bias = bias is not None
         ctx.bias_dtype = None if bias is None else bias.dtype
         ctx.nmap = nmap
         ctx.plan = plan
         ctx.algorithm = algorithm
+        ctx.gemm = gemm
         return out
 
     @staticmethod
@@ -604,19 +662,19 @@ class _SubMConv3dFunction(torch.autograd.Function):
         if need_x:
             w_back = KernelMatrices(weight.to(feats.dtype), grad_in=True)  # W'_v = W_{V-1-v}ᵀ
             if ctx.algorithm == "masked":
-                gx = conv_masked(grad_out, w_back, None, ctx.plan)
+                gx = conv_masked(grad_out, w_back, None, ctx.plan, ctx.gemm)
             else:
-                gx = conv_offset(grad_out, w_back, None, ctx.nmap)
+                gx = conv_offset(grad_out, w_back, None, ctx.nmap, ctx.gemm)
         if need_w:
             if ctx.algorithm == "masked":
-                g = weight_grad_masked(feats, grad_out, ctx.plan)
+                g = weight_grad_masked(feats, grad_out, ctx.plan, ctx.gemm)
             else:
-                g = weight_grad_offset(feats, grad_out, ctx.nmap)
+                g = weight_grad_offset(feats, grad_out, ctx.nmap, ctx.gemm)
             gw = g.permute(2, 0, 1).reshape(weight.shape).to(weight.dtype)
         if need_b and ctx.has_bias:
             acc = torch.float32 if grad_out.dtype in _HALF_TYPES else grad_out.dtype
             gb = grad_out.sum(dim=0, dtype=acc).to(ctx.bias_dtype)
-        return gx, gw, gb, None, None, None, None
+        return gx, gw, gb, None, None, None, None, None
 
 
 @SPARSE_CONV_BACKENDS.register("torch")
@@ -630,19 +688,24 @@ class TorchBackend(SparseConvBackend):
         algorithm: str = "auto",
         pad_tolerance: float = DEFAULT_PAD_TOLERANCE,
         chunk_bytes: int = DEFAULT_CHUNK_BYTES,
+        gemm: str = "auto",
     ):
         if algorithm not in ("auto", "masked", "offset"):
             raise ValueError(f"unknown algorithm {algorithm!r}; use 'auto', 'masked' or 'offset'")
+        if gemm not in GEMM_ENGINES:
+            raise ValueError(f"unknown GEMM engine {gemm!r}; use one of {', '.join(GEMM_ENGINES)}")
         if not (0.0 <= pad_tolerance < math.inf):
             raise ValueError(f"pad_tolerance must be >= 0, got {pad_tolerance}")
         self.algorithm = algorithm
         self.pad_tolerance = pad_tolerance
         self.chunk_bytes = int(chunk_bytes)
+        self.gemm = gemm
 
     def submanifold_conv3d(self, feats, weight, bias, neighbor_map):
         _check_args(feats, weight, bias, neighbor_map)
         return _SubMConv3dFunction.apply(
-            feats.contiguous(), weight, bias, neighbor_map, self.algorithm, self.pad_tolerance, self.chunk_bytes
+            feats.contiguous(), weight, bias, neighbor_map, self.algorithm, self.pad_tolerance, self.chunk_bytes,
+            self.gemm,
         )
 
 
