@@ -2,6 +2,10 @@
 
     python tools/bench_scvae.py --preset tiny --resolution 64 --threads 1 2 --precision fp32 bf16
     python tools/bench_scvae.py --preset paper --resolution 256 --device cuda --precision fp32 bf16 --backends torch triton
+    python tools/bench_scvae.py --preset small --resolution 256 --threads 1 --backends torch torch-mm
+
+Backends are registry names; ``torch-mm`` (defined here, for side-by-side timing) is the torch backend with
+its GEMMs on ``torch.mm`` instead of its default fp32 CPU engine, oneDNN.
 
 Workload: O-Voxels of the shared meshes (``../shared/assets/meshes``, or ``--meshes``) at
 ``--resolution``, in batches of ``--batch`` samples, or spherical shells when no mesh is available.
@@ -25,10 +29,22 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from trellis2 import sparse as sp  # noqa: E402
 from trellis2.models.build import preset_kwargs  # noqa: E402
+from trellis2.registry import SPARSE_CONV_BACKENDS  # noqa: E402
+from trellis2.sparse.backends.torch_backend import TorchBackend  # noqa: E402
 from trellis2.systems.scvae import ShapeVAE  # noqa: E402
 
 
 DEFAULT_MESHES = ("bunny.ply", "fandisk.obj", "quadknot.obj", "teapot.stl")
+
+
+@SPARSE_CONV_BACKENDS.register("torch-mm")
+class TorchMMBackend(TorchBackend):
+    """The torch backend with every GEMM on ``torch.mm`` (MKL on x86 CPUs)."""
+
+    name = "torch-mm"
+
+    def __init__(self):
+        super().__init__(gemm="mm")
 
 
 def shell_ovoxel_feats(res: int, seed: int):

@@ -17,8 +17,10 @@ of each pair per step; the material flow at a constant learning rate).
 * material: given the asset's true (normalised) shape latents as ``concat_cond``, the generated material
   latent decoded along the asset's true structure reaches a base-colour PSNR of at least 25 dB on the asset's
   voxels (issue 12), on every asset, and within 2 dB of the SC-VAE's own reconstruction. The material SC-VAE
-  is fitted with the tiny generator's recipe (``trellis2.pipelines.train_tiny``: lr 1e-3, posterior mean
-  decoded in training) for 250 steps; see docs/training.md for the measured recipes.
+  is fitted with the tiny generator's learning rate and posterior-mean switch (``trellis2.pipelines.train_tiny``:
+  lr 1e-3, posterior mean decoded in training) for 400 steps with a cosine decay to 0. The generator's own 250
+  constant-lr steps end mid-oscillation: asset 0 landed at 24.3 or 26.9 dB depending on float summation order
+  alone. See docs/training.md for the measured recipes.
 """
 
 from __future__ import annotations
@@ -51,7 +53,7 @@ from trellis2.systems.slat_flow import MaterialFlowSystem, ShapeFlowSystem, attr
 pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_torch_thread")]
 
 NUM_ASSETS, NUM_VIEWS, RES, VIEW_PX = 4, 2, 64, 64
-SHAPE_VAE_STEPS, MATERIAL_VAE_STEPS, FLOW_STEPS, MD_POINTS = 150, 250, 2500, 10000
+SHAPE_VAE_STEPS, MATERIAL_VAE_STEPS, FLOW_STEPS, MD_POINTS = 150, 400, 2500, 10000
 MATERIAL_PSNR_DB = 25.0
 RESCALE_T = 3.0  # the sampling grid's time shift; the shape flow also trains on times with this shift
 SHAPE_FLOW_SEED = 11  # the shape flow's draws: initial weights, training, sampling (+ 1000)
@@ -139,8 +141,8 @@ def material_world(data, shape_world):
     torch.manual_seed(1)
     material_vae = MaterialVAE({"encoder": ENCODER, "decoder": {"name": "scvae_material_decoder", "out_channels": 6,
                                                                 **preset_kwargs("scvae_material_decoder", "tiny")}},
-                               **SYSTEM_OVERRIDES["scvae_material_stage1"])  # the tiny generator's recipe
-    loss = _fit(material_vae, batch, MATERIAL_VAE_STEPS, DEFAULT_LR["scvae_material_stage1"])
+                               **SYSTEM_OVERRIDES["scvae_material_stage1"])  # the tiny generator's switch
+    loss = _fit(material_vae, batch, MATERIAL_VAE_STEPS, DEFAULT_LR["scvae_material_stage1"], cosine=True)
     material_vae.eval()
     with torch.no_grad():
         enc = material_vae.encoder(batch["material"], sample_posterior=False)
@@ -229,7 +231,7 @@ def test_tiny_shape_flow_overfits_four_assets_and_uses_the_condition(data, shape
         assert all(table[i, i] < table[i, j] for j in range(NUM_ASSETS) if j != i), table
 
 
-# the material SC-VAE fit (~250 s of one idle core; with `-k material` the whole module's set-up) runs inside
+# the material SC-VAE fit (~300 s of one idle core; with `-k material` the whole module's set-up) runs inside
 # this test's time limit
 @pytest.mark.timeout(1800)
 def test_tiny_material_flow_reaches_25_db_base_colour_given_the_shape(data, shape_world, material_world):
