@@ -75,6 +75,11 @@ _STACK_MAX_ELEMS = 1 << 24  # offset-major weight copies up to 64 MB (fp32) per 
 GEMM_ENGINES = ("auto", "mm", "onednn")
 
 
+def _check_gemm_engine(engine: str) -> None:
+    if engine not in GEMM_ENGINES:
+        raise ValueError(f"unknown GEMM engine {engine!r}; use one of {', '.join(GEMM_ENGINES)}")
+
+
 class Gemm:
     """The matrix multiply of the CPU convolution: ``torch.mm`` or oneDNN's matmul primitive.
 
@@ -89,8 +94,7 @@ class Gemm:
     """
 
     def __init__(self, engine: str, dtype: torch.dtype, device: torch.device):
-        if engine not in GEMM_ENGINES:
-            raise ValueError(f"unknown GEMM engine {engine!r}; use one of {', '.join(GEMM_ENGINES)}")
+        _check_gemm_engine(engine)
         if engine == "onednn" and not (device.type == "cpu" and onednn_available()):
             raise ValueError(f"the oneDNN GEMM needs CPU tensors and a PyTorch build with mkldnn (got {device})")
         if engine == "auto":
@@ -692,8 +696,7 @@ class TorchBackend(SparseConvBackend):
     ):
         if algorithm not in ("auto", "masked", "offset"):
             raise ValueError(f"unknown algorithm {algorithm!r}; use 'auto', 'masked' or 'offset'")
-        if gemm not in GEMM_ENGINES:
-            raise ValueError(f"unknown GEMM engine {gemm!r}; use one of {', '.join(GEMM_ENGINES)}")
+        _check_gemm_engine(gemm)  # at construction: a wrong name fails before any work
         if not (0.0 <= pad_tolerance < math.inf):
             raise ValueError(f"pad_tolerance must be >= 0, got {pad_tolerance}")
         self.algorithm = algorithm
