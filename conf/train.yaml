@@ -46,6 +46,8 @@ hydra:
   sweep:
     dir: ${paths.log_dir}/${task_name}/multiruns/${trellis2.run_id:}
     subdir: ${hydra.job.num}
+  job:
+    name: train          # the run's log file is train.log (Hydra would name it after the entry module, __main__)
   # only rank 0 writes files: the other ranks get no .hydra/ copy and log to the null device
   output_subdir: ${trellis2.rank_zero:.hydra}
   job_logging:

@@ -19,14 +19,17 @@ LAYERS = {
     "ovoxel": 1, "sparse": 1, "render": 1, "metrics": 1,
     "models": 2, "flow": 2,
     "data": 3, "systems": 3, "callbacks": 3,
-    "config": 4, "train": 4, "pipelines": 4, "generate": 4, "app": 4,
+    "train": 4, "pipelines": 4, "generate": 4, "app": 4,
+    "recipes": 5,
 }
 # Edges inside a layer, all one way (documented there): metrics → render → ovoxel, metrics → ovoxel;
-# utils → registry; callbacks → data; train → config; generate → pipelines; app → pipelines; pipelines → train,
-# config (the end-to-end tiny generator of trellis2.pipelines.train_tiny runs the training entry in-process).
+# utils → registry; callbacks → data; generate → pipelines; app → pipelines.
 SAME_LAYER_EDGES = {("metrics", "render"), ("metrics", "ovoxel"), ("render", "ovoxel"), ("utils", "registry"),
-                    ("callbacks", "data"), ("train", "config"),
-                    ("generate", "pipelines"), ("app", "pipelines"), ("pipelines", "train"), ("pipelines", "config")}
+                    ("callbacks", "data"), ("generate", "pipelines"), ("app", "pipelines")}
+# The inference side (the pipelines, their CLI and web demo) runs without the training stack.
+INFERENCE_PACKAGES = ("pipelines", "generate", "app")
+TRAINING_PACKAGES = ("train", "systems", "data", "callbacks", "recipes")
+TRAINING_LIBRARIES = ("lightning", "pytorch_lightning")
 
 
 def _module_name(path: Path) -> str:
@@ -34,11 +37,20 @@ def _module_name(path: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def _imports(path: Path) -> list[tuple[str, int, bool]]:
-    """``(imported trellis2 module, line, top_level)`` for every import in ``path``."""
+def _all_modules():
+    return sorted(p for p in PACKAGE_ROOT.rglob("*.py") if "conf" not in p.relative_to(PACKAGE_ROOT).parts)
+
+
+MODULES = frozenset(_module_name(p) for p in _all_modules())
+
+
+def _all_imports(path: Path, modules: frozenset[str] = MODULES, source: str | None = None) -> list[tuple[str, int, bool]]:
+    """``(imported module, line, top_level)`` for every import in ``path`` (or in ``source``, read as that file),
+    of any package. Relative imports are made absolute, and ``from package import name`` (``from . import
+    name`` too) names the submodule ``package.name`` when that is one of ``modules``, else ``package``."""
     module = _module_name(path)
     package = module if path.name == "__init__.py" else module.rsplit(".", 1)[0]
-    tree = ast.parse(path.read_text(), filename=str(path))
+    tree = ast.parse(path.read_text() if source is None else source, filename=str(path))
     local = {id(n) for f in ast.walk(tree) if isinstance(f, (ast.FunctionDef, ast.AsyncFunctionDef))
              for n in ast.walk(f)}
     found = []
@@ -49,24 +61,25 @@ def _imports(path: Path) -> list[tuple[str, int, bool]]:
                 target = ".".join(base + ([node.module] if node.module else []))
             else:
                 target = node.module or ""
-            targets = [target]
+            targets = [f"{target}.{alias.name}" if f"{target}.{alias.name}" in modules else target
+                       for alias in node.names]
         elif isinstance(node, ast.Import):
             targets = [alias.name for alias in node.names]
         else:
             continue
-        for target in targets:
-            if target == "trellis2" or target.startswith("trellis2."):
-                found.append((target, node.lineno, id(node) not in local))
+        for target in dict.fromkeys(targets):
+            found.append((target, node.lineno, id(node) not in local))
     return found
+
+
+def _imports(path: Path) -> list[tuple[str, int, bool]]:
+    """``(imported trellis2 module, line, top_level)`` for every import of the package in ``path``."""
+    return [(t, line, top) for t, line, top in _all_imports(path) if t == "trellis2" or t.startswith("trellis2.")]
 
 
 def _top_package(module: str) -> str:
     parts = module.split(".")
     return parts[1] if len(parts) > 1 else ""
-
-
-def _all_modules():
-    return sorted(p for p in PACKAGE_ROOT.rglob("*.py") if "conf" not in p.relative_to(PACKAGE_ROOT).parts)
 
 
 def test_every_subpackage_has_a_layer():
@@ -143,6 +156,44 @@ def test_no_import_cycles_between_modules():
     assert not cycles, "import cycles:\n" + "\n".join(" ⇄ ".join(c) for c in cycles)
 
 
+def _reached_from(roots: list[str], graph: dict[str, set[str]]) -> dict[str, str]:
+    """Every module that importing ``roots`` loads (importing ``a.b.c`` runs ``a`` and ``a.b`` too), each with
+    the module that imports it first (breadth first)."""
+    parent: dict[str, str] = {root: "" for root in roots}
+    todo = list(roots)
+    while todo:
+        module = todo.pop(0)
+        parts = module.split(".")
+        packages = {".".join(parts[:i]) for i in range(1, len(parts))} & set(graph)
+        for dst in sorted(graph[module] | packages):
+            if dst not in parent:
+                parent[dst] = module
+                todo.append(dst)
+    return parent
+
+
+def _chain(module: str, parent: dict[str, str]) -> str:
+    chain = [module]
+    while parent[chain[-1]]:
+        chain.append(parent[chain[-1]])
+    return " ← ".join(chain)
+
+
+def test_the_inference_side_loads_no_training_module_and_no_lightning():
+    """pipelines, generate and app import (directly or through any module they import) no module of the
+    training stack and not Lightning: generating needs none of it."""
+    paths = {_module_name(p): p for p in _all_modules()}
+    graph = {m: {_resolve(t, MODULES) for t, _, _ in _imports(path)} - {m} for m, path in paths.items()}
+    roots = sorted(m for m in paths if _top_package(m) in INFERENCE_PACKAGES)
+    assert roots
+    parent = _reached_from(roots, graph)
+    training = sorted(m for m in parent if _top_package(m) in TRAINING_PACKAGES)
+    assert not training, "the inference side imports training modules:\n" + "\n".join(_chain(m, parent) for m in training)
+    lightning = sorted(f"{t} ← {_chain(m, parent)}" for m in parent for t, _, _ in _all_imports(paths[m])
+                       if t.split(".")[0] in TRAINING_LIBRARIES)
+    assert not lightning, "the inference side imports Lightning:\n" + "\n".join(lightning)
+
+
 def test_the_cycle_finder_finds_cycles():
     assert _find_cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
     assert _find_cycles({"a": {"b"}, "b": set()}) == []
@@ -156,6 +207,15 @@ def test_the_checker_sees_function_local_and_relative_imports():
     probe = PACKAGE_ROOT / "metrics" / "modules.py"
     names = {t for t, _, _ in _imports(probe)}
     assert "trellis2.metrics.base" in names and "trellis2.registry" in names
+
+
+def test_the_checker_resolves_imported_submodules():
+    # `from package import name` is an edge to the submodule package.name when that is a module
+    source = ("from . import format as fmt\nfrom .. import sparse\nfrom trellis2 import ovoxel, registry\n"
+              "from trellis2.data import synthetic_nope, stream\nfrom .shards import ShardWriter\nimport lightning.pytorch\n")
+    found = [t for t, _, _ in _all_imports(PACKAGE_ROOT / "data" / "probe.py", source=source)]
+    assert found == ["trellis2.data.format", "trellis2.sparse", "trellis2.ovoxel", "trellis2.registry",
+                     "trellis2.data", "trellis2.data.stream", "trellis2.data.shards", "lightning.pytorch"]
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -30,7 +30,8 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from trellis2.train import CONFIG_DIR, compose_config, train
+    from trellis2.train.config import CONFIG_DIR, compose_config
+    from trellis2.train.run import train
 
     torch.set_num_threads(args.threads)
     names = args.experiments or sorted(p.stem for p in (CONFIG_DIR / "experiment").glob("*.yaml"))

@@ -39,8 +39,8 @@ def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
     from trellis2.callbacks import EMA, AdaptiveGradClip, SkipNonFinite, Throughput
-    from trellis2.data.synthetic_vectors import SyntheticVectorsDataModule
-    from trellis2.systems.toy_regression import ToyRegressionSystem
+    from trellis2.recipes.synthetic_vectors import SyntheticVectorsDataModule
+    from trellis2.recipes.toy_regression import ToyRegressionSystem
 
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)  # repeated EMA/clip updates of the same tensors must not drift into denormals

@@ -9,7 +9,7 @@ already holds a run (an interrupted one too: delete it or choose another).
 Writes OUT/shards (8 synthetic assets with rendered views), OUT/runs/<experiment> (the six trainings),
 OUT/latents, OUT/pipeline (``pipeline.yaml`` + exported modules: load with
 ``ImageTo3DPipeline.from_pretrained``), OUT/generated.glb, OUT/prompt_to_result.png and OUT/summary.json
-(per-stage wall and CPU seconds, MD / PSNR figures, verdicts). See :mod:`trellis2.pipelines.train_tiny`.
+(per-stage wall and CPU seconds, MD / PSNR figures, verdicts). See :mod:`trellis2.recipes.train_tiny`.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from trellis2.pipelines.train_tiny import DEFAULT_STEPS, TinyGeneratorConfig, train_tiny_generator  # noqa: E402
+from trellis2.recipes.train_tiny import DEFAULT_STEPS, TinyGeneratorConfig, train_tiny_generator  # noqa: E402
 
 
 def _pairs(values, what: str, cast) -> dict:

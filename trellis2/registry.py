@@ -177,9 +177,9 @@ def all_registries() -> dict[str, Registry]:
 # --- The registries. Built-in modules listed here are imported lazily on first lookup. ---------------
 SPARSE_CONV_BACKENDS: Registry = Registry("sparse_conv_backend", ("trellis2.sparse.backends",))
 RASTERIZERS: Registry = Registry("rasterizer", ("trellis2.render.rasterize",))
-MODELS: Registry = Registry("model", ("trellis2.models",))
-DATAMODULES: Registry = Registry("datamodule", ("trellis2.data",))
-SYSTEMS: Registry = Registry("system", ("trellis2.systems",))
+MODELS: Registry = Registry("model", ("trellis2.models", "trellis2.recipes.toy_mlp"))
+DATAMODULES: Registry = Registry("datamodule", ("trellis2.data", "trellis2.recipes.synthetic_vectors"))
+SYSTEMS: Registry = Registry("system", ("trellis2.systems", "trellis2.recipes.toy_regression"))
 CALLBACKS: Registry = Registry("callback", ("trellis2.callbacks",))
 METRICS: Registry = Registry("metric", ("trellis2.metrics",))
 OPTIMIZERS: Registry = Registry("optimizer", ("trellis2.systems.optim",))

@@ -1,4 +1,4 @@
-# Spine test fixture: deterministic synthetic regression pairs (trellis2/data/synthetic_vectors.py).
+# Spine test fixture: deterministic synthetic regression pairs (trellis2/recipes/synthetic_vectors.py).
 name: synthetic_vectors
 in_dim: 8
 out_dim: 4

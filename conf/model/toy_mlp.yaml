@@ -1,4 +1,4 @@
-# Spine test fixture: a residual MLP (trellis2/models/toy_mlp.py). The experiment sets in_dim/out_dim
+# Spine test fixture: a residual MLP (trellis2/recipes/toy_mlp.py). The experiment sets in_dim/out_dim
 # from its data (`model.in_dim: ${data.in_dim}`).
 name: toy_mlp
 in_dim: 8

@@ -1,4 +1,4 @@
-# Spine test fixture: MSE regression with toy_mlp (trellis2/systems/toy_regression.py).
+# Spine test fixture: MSE regression with toy_mlp (trellis2/recipes/toy_regression.py).
 name: toy_regression
 optimizer:
   name: AdamW

@@ -18,7 +18,8 @@ strategy:
   # sharded: every rank writes its shard into a .ckpt directory (faster for the 1.3 B models;
   # tools/export_weights.py consolidates it)
   state_dict_type: full
-  # which modules become FSDP units / are activation-checkpointed: `dit_block` (the DiT block class of
-  # trellis2.models.dit) or null (one unit for the whole model / no activation checkpointing)
-  auto_wrap_policy: dit_block
-  activation_checkpointing_policy: dit_block
+  # which modules become FSDP units / are activation-checkpointed: `blocks` (the block classes each model
+  # declares in its `fsdp_units`, e.g. the DiT blocks of trellis2.models.dit) or null (one unit for the whole
+  # model / no activation checkpointing)
+  auto_wrap_policy: blocks
+  activation_checkpointing_policy: blocks

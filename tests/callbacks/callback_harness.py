@@ -8,8 +8,8 @@ import lightning.pytorch as pl
 import torch
 from lightning.pytorch.callbacks import Callback
 
-from trellis2.data.synthetic_vectors import SyntheticVectorsDataModule
-from trellis2.systems.toy_regression import ToyRegressionSystem
+from trellis2.recipes.synthetic_vectors import SyntheticVectorsDataModule
+from trellis2.recipes.toy_regression import ToyRegressionSystem
 
 MODEL = {"name": "toy_mlp", "in_dim": 8, "out_dim": 4, "width": 16, "depth": 1}
 

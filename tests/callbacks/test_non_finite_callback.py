@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from trellis2.callbacks import EMA, NonFiniteTrainingError, SkipNonFinite
-from trellis2.systems.toy_regression import ToyRegressionSystem
+from trellis2.recipes.toy_regression import ToyRegressionSystem
 from callback_harness import MODEL, ParamRecorder, fit, toy_system
 
 

@@ -8,7 +8,7 @@ import torch
 from scipy import ndimage
 
 from trellis2.render import LPIPSWeightsMissing, load_lpips, lpips_loss, ssim
-from trellis2.render.losses import VGG16_FILENAME, _candidate_paths, _map_vgg_state, gaussian_window
+from trellis2.render.losses import VGG16_FILENAME, _map_vgg_state, gaussian_window, lpips_weight_paths
 
 
 def _ssim_reference(x: np.ndarray, y: np.ndarray) -> float:
@@ -128,6 +128,6 @@ def test_lpips_loads_torchvision_state_dict_from_local_path(no_network, random_l
     assert torch.equal(sd["net.slice3.14.weight"], state["features.14.weight"])
     # the environment variable is searched before torch hub's cache
     monkeypatch.setenv("TRELLIS2_LPIPS_VGG", str(path))
-    assert _candidate_paths(None)[0] == path
+    assert lpips_weight_paths(None)[0] == path
     with pytest.raises(ValueError, match="lacks"):
         _map_vgg_state({"features.0.weight": state["features.0.weight"]}, random_lpips)

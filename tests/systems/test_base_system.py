@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from trellis2.systems.base import TrainingSystem, build_optimizer, build_scheduler
-from trellis2.systems.toy_regression import ToyRegressionSystem
+from trellis2.recipes.toy_regression import ToyRegressionSystem
 
 MODEL = {"name": "toy_mlp", "in_dim": 4, "out_dim": 2, "width": 8, "depth": 1}
 

@@ -7,7 +7,8 @@ import json
 import pytest
 import torch
 
-from trellis2.train import compose_config, train
+from trellis2.train.config import compose_config
+from trellis2.train.run import train
 from trellis2.utils.weights import read_checkpoint
 
 
@@ -55,7 +56,7 @@ def test_loaded_tensors_are_the_source_ema_and_the_rest_keeps_its_init(deeper_ch
 
 
 def test_per_module_sources_and_key_conversion_hook(deeper_checkpoint, tmp_path):
-    from trellis2.systems.toy_regression import ToyRegressionSystem
+    from trellis2.recipes.toy_regression import ToyRegressionSystem
 
     source = read_checkpoint(deeper_checkpoint)
     official_style = {"net." + k.removeprefix("model."): v for k, v in source["state_dict"].items()}
@@ -86,7 +87,7 @@ def test_resuming_ignores_init_from(deeper_checkpoint, tmp_path):
 
 
 def test_init_report_names_the_weights_and_warns_about_a_young_ema(deeper_checkpoint, tmp_path, capsys):
-    from trellis2.train import run
+    from trellis2.train.run import run
 
     cfg = compose_config(["+experiment=toy", "debug=fast", "model.depth=3", "callbacks.ema.decay=0.9999",
                           f"init_from={deeper_checkpoint}"], output_dir=tmp_path)

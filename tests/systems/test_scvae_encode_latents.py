@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from trellis2.train import compose_config, train
+from trellis2.train.config import compose_config
+from trellis2.train.run import train
 
 
 def _tool(repo_root):

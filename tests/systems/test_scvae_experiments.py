@@ -7,7 +7,7 @@ import torch
 from omegaconf import OmegaConf
 
 from trellis2.models.build import preset_kwargs
-from trellis2.train import compose_config
+from trellis2.train.config import compose_config
 
 PAPER = {"encoder": 354_385_392, "shape_decoder": 474_231_463, "material_decoder": 474_216_006}
 
@@ -74,7 +74,7 @@ def test_fast_run_writes_reconstructions(experiment, tmp_path):
 
     import trimesh
 
-    from trellis2.train import train
+    from trellis2.train.run import train
 
     previous = torch.get_num_threads()
     torch.set_num_threads(1)

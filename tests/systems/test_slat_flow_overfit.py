@@ -17,7 +17,7 @@ of each pair per step; the material flow at a constant learning rate).
 * material: given the asset's true (normalised) shape latents as ``concat_cond``, the generated material
   latent decoded along the asset's true structure reaches a base-colour PSNR of at least 25 dB on the asset's
   voxels (issue 12), on every asset, and within 2 dB of the SC-VAE's own reconstruction. The material SC-VAE
-  is fitted with the tiny generator's learning rate and posterior-mean switch (``trellis2.pipelines.train_tiny``:
+  is fitted with the tiny generator's learning rate and posterior-mean switch (``trellis2.recipes.train_tiny``:
   lr 1e-3, posterior mean decoded in training) for 400 steps with a cosine decay to 0. The generator's own 250
   constant-lr steps end mid-oscillation: asset 0 landed at 24.3 or 26.9 dB depending on float summation order
   alone. See docs/training.md for the measured recipes.
@@ -45,7 +45,7 @@ from trellis2.models import preset_kwargs
 from trellis2.models.scvae import SubdivisionGuide, encode_shape_features
 from trellis2.ovoxel import from_bytes, ovoxel_to_mesh
 from trellis2.data import format as fmt
-from trellis2.pipelines.train_tiny import DEFAULT_LR, SYSTEM_OVERRIDES
+from trellis2.recipes.train_tiny import DEFAULT_LR, SYSTEM_OVERRIDES
 from trellis2.systems.flow import FlowInputs
 from trellis2.systems.scvae import MaterialVAE, ShapeVAE
 from trellis2.systems.slat_flow import MaterialFlowSystem, ShapeFlowSystem, attribute_psnr

@@ -10,7 +10,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from trellis2.train import compose_config, train
+from trellis2.train.config import compose_config
+from trellis2.train.run import train
 from trellis2.utils.weights import load_exported_model, read_checkpoint
 
 TOOL = Path(__file__).resolve().parents[2] / "tools" / "export_weights.py"

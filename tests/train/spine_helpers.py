@@ -29,7 +29,7 @@ def start_with_hooks(args: list[str], *, cwd: Path, env: dict[str, str] | None =
     """Start ``trellis2.train`` in a subprocess that also registers the test hooks (spine_hooks.py)."""
     env = dict(env or subprocess_env())
     env["PYTHONPATH"] = os.pathsep.join([str(HOOKS_DIR), env["PYTHONPATH"]])
-    code = "import spine_hooks; from trellis2.train import main; main()"
+    code = "import spine_hooks; from trellis2.train.__main__ import main; main()"
     return subprocess.Popen(
         [sys.executable, "-c", code, *args], cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
     )

@@ -7,7 +7,8 @@ import json
 import pytest
 import torch
 
-from trellis2.train import compose_config, run
+from trellis2.train.config import compose_config
+from trellis2.train.run import run
 
 
 class _CountingKernel:

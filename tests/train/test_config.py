@@ -7,7 +7,9 @@ import time
 import pytest
 from omegaconf import OmegaConf
 
-from trellis2.train import CONFIG_DIR, ConfigError, build, compose_config, finalize_config, run, train
+from trellis2.train.config import CONFIG_DIR, ConfigError, compose_config, finalize_config
+from trellis2.train.build import build
+from trellis2.train.run import run, train
 from spine_helpers import REPO_ROOT
 
 
@@ -127,7 +129,7 @@ def test_missing_lpips_weights_name_the_config_key(tmp_path, monkeypatch):
 
 def test_sparse_backend_is_recorded_and_reaches_the_layers(tmp_path, monkeypatch):
     from trellis2.sparse.nn import SubMConv3d
-    from trellis2.train import resolve_backends
+    from trellis2.train.build import resolve_backends
 
     monkeypatch.delenv("TRELLIS2_SPARSE_BACKEND", raising=False)
     cfg = compose_config(["+experiment=scvae_stage1", "debug=fast"], output_dir=tmp_path)
@@ -234,7 +236,7 @@ def test_model_configs_compose_on_their_own(model, tmp_path):
 
 
 def test_a_preset_that_replaces_the_data_says_so_on_the_console(tmp_path, capsys):
-    from trellis2.train import _announce_debug_data
+    from trellis2.train.run import _announce_debug_data
 
     _announce_debug_data(compose_config(["+experiment=scvae_stage1", "debug=fast"], output_dir=tmp_path))
     err = capsys.readouterr().err

@@ -9,7 +9,9 @@ import json
 import pytest
 import torch
 
-from trellis2.train import CONFIG_DIR, build, compose_config, train
+from trellis2.train.config import CONFIG_DIR, compose_config
+from trellis2.train.build import build
+from trellis2.train.run import train
 
 EXPERIMENTS = sorted(p.stem for p in (CONFIG_DIR / "experiment").glob("*.yaml"))
 

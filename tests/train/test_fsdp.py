@@ -26,9 +26,10 @@ import torch
 from omegaconf import OmegaConf
 
 from spine_helpers import subprocess_env
-from trellis2.train import CONFIG_DIR, ConfigError, _fsdp_block_set
-from trellis2.models.dit import DiTBlock
-from trellis2.utils.fsdp import clean_name
+from trellis2.callbacks.fsdp import clean_name
+from trellis2.models.dit import DiTBlock, SSFlowDiT
+from trellis2.train.build import fsdp_block_set
+from trellis2.train.config import CONFIG_DIR, ConfigError
 from trellis2.utils.weights import EMA_STATE_KEY, export_checkpoint, load_exported_model, read_checkpoint
 
 RUN_TIMEOUT_S = 400
@@ -172,17 +173,15 @@ def test_fsdp_checkpoint_exports_and_loads_into_a_single_process_model(runs, whi
             torch.testing.assert_close(state[key[len("model."):]], value, rtol=0, atol=0, msg=key)
 
 
-def test_fsdp_block_names():
-    assert _fsdp_block_set("auto_wrap_policy", "dit_block") == {DiTBlock}
-    assert _fsdp_block_set("auto_wrap_policy", None) is None
-    with pytest.raises(ConfigError, match="activation_checkpointing_policy.*unknown block"):
-        _fsdp_block_set("activation_checkpointing_policy", "dit_blok")
-
-
-def test_wrapper_segments_are_dropped_from_names():
-    assert clean_name("model._fsdp_wrapped_module.blocks.0._checkpoint_wrapped_module.mlp.mlp.0.weight") == \
-        "model.blocks.0.mlp.mlp.0.weight"
-    assert clean_name("model.blocks.0.mlp.mlp.0.weight") == "model.blocks.0.mlp.mlp.0.weight"
+def test_fsdp_blocks_are_the_ones_the_models_declare():
+    dit = SSFlowDiT(resolution=4, in_channels=2, out_channels=2, model_channels=16, cond_channels=8, num_blocks=1,
+                    num_heads=2, mlp_ratio=2.0)
+    system = torch.nn.ModuleDict({"model": dit, "head": torch.nn.Linear(2, 2)})
+    assert fsdp_block_set("auto_wrap_policy", "blocks", system) == {DiTBlock}
+    assert fsdp_block_set("auto_wrap_policy", None, system) is None
+    assert fsdp_block_set("auto_wrap_policy", "blocks", torch.nn.Linear(2, 2)) is None  # no blocks: one unit
+    with pytest.raises(ConfigError, match="activation_checkpointing_policy.*unknown policy"):
+        fsdp_block_set("activation_checkpointing_policy", "dit_blok", system)
 
 
 def test_a_directory_that_is_not_a_sharded_checkpoint_is_named(tmp_path):

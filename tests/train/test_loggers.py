@@ -6,7 +6,8 @@ import csv
 
 import pytest
 
-from trellis2.train import compose_config, train
+from trellis2.train.config import compose_config
+from trellis2.train.run import train
 
 
 def test_csv_is_the_default_logger(tmp_path):

@@ -14,7 +14,9 @@ import pytest
 import torch
 
 from spine_helpers import start_with_hooks
-from trellis2.train import build, compose_config, run
+from trellis2.train.build import build
+from trellis2.train.config import compose_config
+from trellis2.train.run import run
 
 N = 20
 COMMON = [

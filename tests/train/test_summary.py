@@ -8,9 +8,10 @@ import json
 import pytest
 import torch
 
-import trellis2.train as train_module
+import trellis2.train.run as train_run
 from trellis2.callbacks.progress import StepProgressBar
-from trellis2.train import compose_config, run, summary_line
+from trellis2.train.config import compose_config
+from trellis2.train.run import run, summary_line
 
 
 def test_a_run_ends_with_one_summary_line(tmp_path, capsys):
@@ -31,8 +32,8 @@ def test_summary_line_of_a_preempted_run():
 
 def test_bf16_on_a_cpu_without_fast_bf16_warns_with_the_measured_figures(tmp_path, monkeypatch, capsys):
     speeds = {torch.float32: 20.0, torch.bfloat16: 1.5}
-    monkeypatch.setattr(train_module, "matmul_gflops", lambda dtype: speeds[dtype])
-    monkeypatch.setattr(train_module, "cpu_model", lambda: "Some CPU 9000")
+    monkeypatch.setattr(train_run, "matmul_gflops", lambda dtype: speeds[dtype])
+    monkeypatch.setattr(train_run, "cpu_model", lambda: "Some CPU 9000")
     cfg = compose_config(["+experiment=toy", "debug=fast", "trainer/precision=bf16_mixed"], output_dir=tmp_path)
     with pytest.warns(RuntimeWarning, match="bf16"):
         assert run(cfg) == 0
@@ -40,10 +41,10 @@ def test_bf16_on_a_cpu_without_fast_bf16_warns_with_the_measured_figures(tmp_pat
     assert "Some CPU 9000" in err and "1.50 GFLOP/s" in err and "20.00 GFLOP/s" in err and "13.3×" in err
     assert json.loads((tmp_path / "summary.json").read_text())["warnings"]
     speeds[torch.bfloat16] = 18.0  # fast bf16: no warning
-    assert train_module._warn_slow_bf16(cfg) is None
+    assert train_run._warn_slow_bf16(cfg) is None
     fp32 = compose_config(["+experiment=toy", "debug=fast"], output_dir=tmp_path)
     speeds[torch.bfloat16] = 1.0
-    assert train_module._warn_slow_bf16(fp32) is None  # fp32 runs are not measured
+    assert train_run._warn_slow_bf16(fp32) is None  # fp32 runs are not measured
 
 
 class _Trainer:

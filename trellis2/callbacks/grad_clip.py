@@ -22,7 +22,7 @@ import torch
 from lightning.pytorch.callbacks import Callback
 
 from trellis2.registry import CALLBACKS
-from trellis2.utils.fsdp import clip_grad_norm, fsdp_root
+from trellis2.callbacks.fsdp import clip_grad_norm, fsdp_root
 
 __all__ = ["AdaptiveGradClip"]
 

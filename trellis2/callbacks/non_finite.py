@@ -19,7 +19,7 @@ import torch
 from lightning.pytorch.callbacks import Callback
 
 from trellis2.registry import CALLBACKS
-from trellis2.utils.fsdp import fsdp_root
+from trellis2.callbacks.fsdp import fsdp_root
 
 log = logging.getLogger(__name__)
 

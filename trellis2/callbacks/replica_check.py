@@ -17,7 +17,7 @@ from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.utilities import rank_zero_info
 
 from trellis2.registry import CALLBACKS
-from trellis2.utils.fsdp import fsdp_root
+from trellis2.callbacks.fsdp import fsdp_root
 
 __all__ = ["ReplicaCheck", "ReplicaDivergenceError", "replica_max_abs_diff"]
 

@@ -17,7 +17,6 @@ from .occupancy import OccupancyDataModule  # noqa: F401  (registers the `occupa
 from .occupancy_views import OccupancyViewDataModule  # noqa: F401  (registers `occupancy_views`)
 from .shards import ShardWriter, list_shards, read_manifest, scan_shards
 from .stream import ShardSource, ShardStream
-from trellis2.data import synthetic_vectors  # noqa: F401  (spine test fixture)
 
 __all__ = [
     "MATERIAL_ATTRS",

@@ -27,7 +27,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["ssim", "gaussian_window", "load_lpips", "lpips_loss", "LPIPSWeightsMissing", "VGG16_FILENAME"]
+__all__ = ["ssim", "gaussian_window", "load_lpips", "lpips_loss", "lpips_weight_paths", "LPIPSWeightsMissing",
+           "VGG16_FILENAME"]
 
 VGG16_FILENAME = "vgg16-397923af.pth"
 LPIPS_VGG_ENV = "TRELLIS2_LPIPS_VGG"
@@ -74,7 +75,9 @@ class LPIPSWeightsMissing(FileNotFoundError):
     """The VGG16 trunk weights for LPIPS are not on disk."""
 
 
-def _candidate_paths(backbone_path: str | os.PathLike | None) -> list[Path]:
+def lpips_weight_paths(backbone_path: str | os.PathLike | None = None) -> list[Path]:
+    """Where :func:`load_lpips` looks for the VGG16 trunk weights, in order: ``backbone_path`` (a file, or a
+    folder holding it), the folder or file of ``$TRELLIS2_LPIPS_VGG``, torch hub's checkpoint folder."""
     paths = []
     for p in (backbone_path, os.environ.get(LPIPS_VGG_ENV)):
         if p:
@@ -117,7 +120,7 @@ def load_lpips(
         raise ImportError("LPIPS needs the 'lpips' package: pip install lpips") from exc
     state = None
     if pretrained:
-        tried = _candidate_paths(backbone_path)
+        tried = lpips_weight_paths(backbone_path)
         found = next((p for p in tried if p.is_file()), None)
         if found is None:
             raise LPIPSWeightsMissing(

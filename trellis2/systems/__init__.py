@@ -1,7 +1,6 @@
 """trellis2.systems"""
 
 from trellis2.systems import scvae  # noqa: F401  (shape_vae, material_vae)
-from trellis2.systems import toy_regression  # noqa: F401  (spine test fixture)
 from trellis2.systems import flow  # noqa: F401  (flow_matching)
 from trellis2.systems import ss_vae  # noqa: F401  (ss_vae)
 from trellis2.systems import ss_flow  # noqa: F401  (ss_flow)

@@ -39,6 +39,8 @@ INITIALIZATIONS = ("scaled", "vanilla")
 class FlowDiT(nn.Module):
     """Flow-matching DiT trunk on packed tokens (subclasses add the input layout)."""
 
+    fsdp_units = (DiTBlock,)  # the FSDP units / activation-checkpointed blocks under trainer=fsdp
+
     def __init__(self, *, in_channels: int, out_channels: int, model_channels: int, cond_channels: int,
                  num_blocks: int, num_heads: int, mlp_ratio: float, qk_rms_norm: bool = True,
                  qk_rms_norm_cross: bool = True, attn_backend: str = "sdpa", initialization: str = "scaled",

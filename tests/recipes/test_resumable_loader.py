@@ -2,8 +2,8 @@ from __future__ import annotations
 
 import pytest
 
-from trellis2.data.synthetic_vectors import SyntheticVectors
-from trellis2.utils.resumable import EpochShardSampler, ResumableDataLoader
+from trellis2.recipes.synthetic_vectors import SyntheticVectors
+from trellis2.recipes.resumable import EpochShardSampler, ResumableDataLoader
 
 
 def _indices(batches):

@@ -1,4 +1,4 @@
-"""The tiny generator trained end to end (trellis2.pipelines.train_tiny) with minimal step counts: every
+"""The tiny generator trained end to end (trellis2.recipes.train_tiny) with minimal step counts: every
 stage runs through the training entry, the pipeline folder it writes loads, and generating from a training
 view gives a GLB with faces and the figures of the summary (the full-length run and its bounds are by hand:
 ``python tools/train_tiny_generator.py OUT``, docs/benchmarks.md)."""
@@ -14,7 +14,7 @@ from omegaconf import OmegaConf
 
 from trellis2.pipelines import ImageTo3DPipeline, read_pipeline_spec
 from trellis2.pipelines.release import OFFICIAL_SAMPLER_PARAMS, STAGES
-from trellis2.pipelines.train_tiny import (COSINE_DECAY, SAMPLER_OVERRIDES, SYSTEM_OVERRIDES, TRAINING_STAGES,
+from trellis2.recipes.train_tiny import (COSINE_DECAY, SAMPLER_OVERRIDES, SYSTEM_OVERRIDES, TRAINING_STAGES,
                                           TinyGeneratorConfig, train_tiny_generator)
 from trellis2.utils.weights import EXPORT_FORMAT
 

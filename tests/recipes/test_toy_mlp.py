@@ -3,7 +3,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from trellis2.models.toy_mlp import ToyMLP
+from trellis2.recipes.toy_mlp import ToyMLP
 from trellis2.registry import MODELS
 
 

@@ -8,7 +8,7 @@
 2. **conditioner** — a tiny random DINOv3 ViT saved with ``save_pretrained`` (no download): the one image
    encoder of the three flows and of the pipeline;
 3. **scvae_stage1**, **scvae_material_stage1**, **ss_vae** — the experiments of the same names with their
-   ``debug=fast`` tiny setups, on those shards (``trellis2.train.train``), with the learning rates of
+   ``debug=fast`` tiny setups, on those shards (``trellis2.train.run.train``), with the learning rates of
    :data:`DEFAULT_LR`, decayed to 0 over the run for the experiments of :data:`COSINE_DECAY`, and the system
    settings of :data:`SYSTEM_OVERRIDES` (the material SC-VAE decodes the posterior mean in training);
 4. **encode** — shape and material latents of every asset with the trained encoders and their statistics
@@ -47,7 +47,7 @@ import yaml
 from PIL import Image
 from tqdm.auto import tqdm
 
-from trellis2.config import compose_config
+from trellis2.train.config import compose_config
 from trellis2.data import format as fmt
 from trellis2.data.datamodules import OVoxelDecoder, collate_ovoxel, materialize
 from trellis2.data.encode import encode_dataset, load_encoder
@@ -67,7 +67,7 @@ from trellis2.pipelines.image_to_3d import ImageTo3DPipeline
 from trellis2.pipelines.preview import render_preview
 from trellis2.pipelines.release import OFFICIAL_SAMPLER_PARAMS, STAGES
 from trellis2.render import load_textured_mesh, textured_mesh_from_asset
-from trellis2.train import train
+from trellis2.train.run import train
 from trellis2.utils.weights import export_checkpoint, load_exported_model
 
 __all__ = ["TinyGeneratorConfig", "DEFAULT_STEPS", "DEFAULT_LR", "SYSTEM_OVERRIDES", "SAMPLER_OVERRIDES", "COSINE_DECAY",

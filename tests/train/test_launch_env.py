@@ -4,7 +4,7 @@ from datetime import datetime
 
 import pytest
 
-from trellis2.utils.launch_env import (
+from trellis2.train.launch_env import (
     MultiProcessRunIdError,
     env_devices_per_node,
     env_global_rank,

@@ -1,8 +1,10 @@
-"""Helpers for modules wrapped by torch's FullyShardedDataParallel (FSDP1, ``use_orig_params=True``).
+"""Parameter helpers for modules wrapped by torch's FullyShardedDataParallel (FSDP1, ``use_orig_params=True``),
+for the callbacks that work on parameters (EMA, gradient clipping, the finiteness and replica checks).
 
 Under FSDP every rank holds a flat shard of each parameter (the original parameters are 1-D views of
 that shard, possibly empty), and module names gain wrapper segments (``_fsdp_wrapped_module``,
-``_checkpoint_wrapped_module``). These functions give the plain names and the full tensors back.
+``_checkpoint_wrapped_module``). These functions give the plain names and the full tensors back. The
+strategy side (the CPU strategy, the optimizer state of a full checkpoint) is in :mod:`trellis2.train.fsdp`.
 """
 
 from __future__ import annotations
@@ -10,13 +12,7 @@ from __future__ import annotations
 from typing import Iterator, Optional
 
 import torch
-from torch.distributed.fsdp import (
-    FullOptimStateDictConfig,
-    FullStateDictConfig,
-    FullyShardedDataParallel,
-    OptimStateKeyType,
-    StateDictType,
-)
+from torch.distributed.fsdp import FullyShardedDataParallel
 
 __all__ = [
     "WRAPPER_SEGMENTS",
@@ -25,7 +21,6 @@ __all__ = [
     "full_parameters",
     "named_clean_parameters",
     "clip_grad_norm",
-    "full_optimizer_state",
 ]
 
 WRAPPER_SEGMENTS = ("_fsdp_wrapped_module", "_checkpoint_wrapped_module")
@@ -58,26 +53,3 @@ def named_clean_parameters(module: torch.nn.Module) -> Iterator[tuple[str, torch
 def clip_grad_norm(root: FullyShardedDataParallel, max_norm: float) -> float:
     """Clip the sharded gradients at ``max_norm`` by their joint norm over all ranks; returns that norm."""
     return float(root.clip_grad_norm_(max_norm))
-
-
-def full_optimizer_state(root: FullyShardedDataParallel, optimizer: torch.optim.Optimizer, rank: int) -> dict:
-    """The full (unsharded) state of ``optimizer`` over ``root``'s parameters on rank 0, keyed by parameter
-    id in ``root.parameters()`` order like a plain optimizer's ``state_dict()`` (what Lightning's FSDP
-    strategy writes into a full checkpoint and reads back); ``{}`` on the other ranks. Collective.
-
-    For a CPU compute device. FSDP all-gathers every state (``exp_avg``, ``exp_avg_sq``, ...) of a flat
-    parameter into one reused buffer and, with ``offload_to_cpu``, "offloads" each original parameter's
-    view of it with ``.cpu()``: from a GPU that is a copy, on the CPU the view itself, so the next state
-    gathered overwrites the previous one (Adam's ``exp_avg`` came out equal to its ``exp_avg_sq``).
-    Gathering without ``offload_to_cpu`` clones each view (the result is on the CPU either way).
-    """
-    with FullyShardedDataParallel.state_dict_type(
-        root,
-        StateDictType.FULL_STATE_DICT,
-        state_dict_config=FullStateDictConfig(offload_to_cpu=False, rank0_only=True),
-        optim_state_dict_config=FullOptimStateDictConfig(offload_to_cpu=False, rank0_only=True),
-    ):
-        state = FullyShardedDataParallel.optim_state_dict(root, optimizer)
-        if rank == 0:
-            state = FullyShardedDataParallel.rekey_optim_state_dict(state, OptimStateKeyType.PARAM_ID, root)
-    return state

@@ -1,25 +1,23 @@
-"""The training configuration: composing ``conf/`` (shipped as ``trellis2/conf``) and the checks that need
-nothing but the configuration itself.
+"""The training configuration: composing ``conf/`` (shipped as ``trellis2/conf``) and the OmegaConf
+resolvers it uses.
 
 Light on purpose (Hydra and OmegaConf only, no torch, no Lightning, no plugins): ``python -m
-trellis2.train`` runs :func:`precheck` before the training stack loads, so a misspelled or unknown key
-stops with status 2 in about two seconds. The checks that need the plugins (names, signatures, data
-paths, weights files) are in :mod:`trellis2.train`.
+trellis2.train`` composes the command line once before the training stack loads
+(:mod:`trellis2.train.checks`), so a misspelled or unknown key stops with status 2 in about a second.
 """
 
 from __future__ import annotations
 
-import difflib
 import hashlib
 import logging
 import os
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from trellis2.utils.launch_env import env_devices_per_node, env_is_rank_zero, env_num_nodes, env_run_id
+from trellis2.train.launch_env import env_devices_per_node, env_is_rank_zero, env_num_nodes, env_run_id
 from trellis2.utils.presets import preset_kwargs
 
 __all__ = [
@@ -29,17 +27,15 @@ __all__ = [
     "ConfigError",
     "compose_config",
     "finalize_config",
+    "amp_device",
     "normalize_overrides",
-    "known_top_level_keys",
-    "check_top_level_keys",
     "open_struct",
-    "precheck",
-    "HYDRA_FLAGS_WITHOUT_RUN",
+    "to_plain",
 ]
 
 log = logging.getLogger("trellis2.train")
 
-CONFIG_DIR = Path(__file__).resolve().parent / "conf"
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "conf"
 CONFIG_NAME = "train"
 EXIT_CONFIG_ERROR = 2
 
@@ -162,6 +158,13 @@ def finalize_config(cfg: DictConfig) -> DictConfig:
     return cfg
 
 
+def to_plain(node: Any) -> Any:
+    """A config node as plain Python containers (interpolations resolved); other values as they are."""
+    if isinstance(node, (DictConfig, ListConfig)):
+        return OmegaConf.to_container(node, resolve=True)
+    return node
+
+
 class open_struct:
     def __init__(self, cfg: DictConfig):
         self.cfg, self.was_struct = cfg, OmegaConf.is_struct(cfg)
@@ -171,69 +174,3 @@ class open_struct:
 
     def __exit__(self, *exc):
         OmegaConf.set_struct(self.cfg, self.was_struct)
-
-
-_GLOBAL_GROUPS = ("experiment", "debug", "debug_setup")  # `# @package _global_` groups: no key of their own
-
-
-def known_top_level_keys(config_dir: Optional[Path] = None) -> list[str]:
-    """Top-level keys a run may have: those of ``train.yaml`` and its config groups (an experiment or
-    preset adds values under these; a new top-level key must be declared in ``train.yaml``)."""
-    raw = OmegaConf.load(Path(config_dir or CONFIG_DIR) / f"{CONFIG_NAME}.yaml")
-    keys = {str(k) for k in raw.keys() if k not in ("defaults", "hydra")}
-    for entry in raw.get("defaults") or []:
-        if not isinstance(entry, (dict, DictConfig)):
-            continue
-        for item in entry:
-            words = str(item).split()
-            group = words[-1].split("@")[0].split("/")[0]
-            if group not in _GLOBAL_GROUPS and "@_global_" not in str(item):
-                keys.add(group)
-    return sorted(keys)
-
-
-def check_top_level_keys(cfg: DictConfig) -> None:
-    known = set(known_top_level_keys())
-    for key in cfg.keys():
-        if key == "hydra" or key in known:
-            continue
-        close = difflib.get_close_matches(str(key).replace("_", "."), known, n=1, cutoff=0.5)
-        close = close or difflib.get_close_matches(str(key).split("_")[0], known, n=1, cutoff=0.6)
-        hint = f"; did you mean `{close[0]}`?" if close else ""
-        raise ConfigError(
-            f"unknown top-level key `{key}`{hint} Known keys: {', '.join(sorted(known))} "
-            "(a new key must be declared in conf/train.yaml)"
-        )
-
-
-HYDRA_FLAGS_WITHOUT_RUN = ("--help", "-h", "--hydra-help", "--info", "-i", "--shell-completion", "-sc", "-m", "--multirun",
-                            "--config-path", "-cp", "--config-name", "-cn", "--config-dir", "-cd", "--experimental-rerun")
-_HYDRA_FLAGS_WITH_VALUE = ("--cfg", "-c", "--package", "-p")
-
-
-def precheck(overrides: Sequence[str]) -> Optional[str]:
-    """Compose the command line's overrides once before Hydra starts the job, so that a key Hydra
-    cannot apply (a typo, a missing `+`) is a configuration error (exit 2) rather than Hydra's exit 1.
-    Returns the error message or ``None``."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-
-    values, skip = [], False
-    for arg in overrides:
-        if skip:
-            skip = False
-        elif arg in _HYDRA_FLAGS_WITH_VALUE:
-            skip = True
-        elif not arg.startswith("-"):
-            values.append(arg)
-    try:
-        parsed = OverridesParser.create().parse_overrides(values)
-    except Exception as exc:  # noqa: BLE001 - a malformed override
-        return str(exc)
-    if any(o.is_sweep_override() for o in parsed):
-        return None  # a sweep: Hydra checks each job itself
-    try:
-        cfg = compose_config([v for v in values if not v.startswith("hydra.")], output_dir=os.devnull)
-        check_top_level_keys(cfg)
-    except ConfigError as exc:
-        return str(exc)
-    return None

@@ -1,4 +1,4 @@
-"""``trellis2.utils.fsdp.full_optimizer_state`` on two CPU processes over gloo: the full AdamW state it
+"""``trellis2.train.fsdp.full_optimizer_state`` on two CPU processes over gloo: the full AdamW state it
 gathers equals the ranks' own shards put together, moment by moment (on a CPU, FSDP's gather with
 ``offload_to_cpu`` returned ``exp_avg`` overwritten by ``exp_avg_sq``)."""
 
@@ -12,7 +12,8 @@ from torch import nn
 from torch.distributed.fsdp import FullyShardedDataParallel
 from torch.distributed.fsdp.wrap import ModuleWrapPolicy
 
-from trellis2.utils.fsdp import clean_name, full_optimizer_state
+from trellis2.callbacks.fsdp import clean_name
+from trellis2.train.fsdp import full_optimizer_state
 
 
 def _worker(rank: int, world: int, init_file: str, out_dir: str) -> None:

@@ -3,7 +3,7 @@
 Sample ``i`` is a pure function of ``(seed, i)``: ``x ~ N(0, I)`` from a generator seeded with the
 index, ``y = sin(x A) B`` for fixed matrices ``A, B`` drawn from ``seed``. Nothing depends on worker
 or process state, so the stream is identical for any ``num_workers`` and resumes exactly through
-:class:`trellis2.utils.resumable.ResumableDataLoader`.
+:class:`trellis2.recipes.resumable.ResumableDataLoader`.
 
 DataModule contract used by the spine (``trellis2.train``):
 
@@ -24,7 +24,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from trellis2.registry import DATAMODULES
-from trellis2.utils.resumable import EpochShardSampler, ResumableDataLoader
+from trellis2.recipes.resumable import EpochShardSampler, ResumableDataLoader
 
 __all__ = ["SyntheticVectors", "SyntheticVectorsDataModule"]
 

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import torch
 
-from trellis2.data.synthetic_vectors import SyntheticVectors, SyntheticVectorsDataModule
+from trellis2.recipes.synthetic_vectors import SyntheticVectors, SyntheticVectorsDataModule
 
 
 def test_samples_are_a_pure_function_of_seed_and_index():
