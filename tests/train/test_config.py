@@ -107,6 +107,24 @@ def test_a_typo_stops_before_torch_and_lightning_load(override, tmp_path):
     print(f"\n{override}: status 2 in {elapsed:.2f} s, {len(loaded)} modules loaded")
 
 
+def test_ctrl_c_during_start_up_exits_130_without_a_traceback(tmp_path):
+    """SIGINT about a second after the start (Hydra composing, torch loading): status 130, one line, no
+    traceback (a KeyboardInterrupt inside a half-done import would leave broken modules behind)."""
+    import signal
+    import subprocess
+    import sys
+
+    from spine_helpers import subprocess_env
+
+    proc = subprocess.Popen([sys.executable, "-m", "trellis2.train", "+experiment=toy", "debug=fast"], cwd=tmp_path,
+                            env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, (proc.returncode, err[-2000:])
+    assert "Traceback" not in err and "trellis2.train: interrupted" in err, err[-2000:]
+
+
 def test_missing_data_path_is_a_config_error_naming_the_key(tmp_path):
     cfg = compose_config(["+experiment=scvae_stage1", f"data.path={tmp_path}/nowhere"], output_dir=tmp_path)
     with pytest.raises(ConfigError, match=r"data.path=.*nowhere: no such directory.*trellis2.data.prepare"):

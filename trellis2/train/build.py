@@ -32,7 +32,7 @@ from trellis2.train.checks import check_top_level_keys
 from trellis2.train.config import ConfigError, open_struct, to_plain
 from trellis2.train.fsdp import CPUFSDPStrategy, block_classes
 
-__all__ = ["MANIFEST_NAMES", "FSDP_BLOCKS", "validate", "resolve_backends", "fsdp_block_set", "build"]
+__all__ = ["MANIFEST_NAMES", "BLOCKS_POLICY", "validate", "resolve_backends", "fsdp_block_set", "build"]
 
 log = logging.getLogger(__name__)
 
@@ -186,6 +186,7 @@ def resolve_backends(cfg: DictConfig) -> DictConfig:
 
 
 def validate(cfg: DictConfig) -> None:
+    """Check the whole of ``cfg`` before anything is built; a :class:`ConfigError` names the key."""
     check_top_level_keys(cfg)
     try:
         OmegaConf.to_container(cfg.paths, resolve=True)
@@ -272,7 +273,7 @@ def _build_loggers(cfg: DictConfig) -> list:
 
 # FSDP: `trainer.strategy.auto_wrap_policy` / `activation_checkpointing_policy` name which module classes become
 # FSDP units / are activation-checkpointed: `blocks`, the block classes each model declares (`fsdp_units`)
-FSDP_BLOCKS = "blocks"
+BLOCKS_POLICY = "blocks"
 _FSDP_TARGET = "lightning.pytorch.strategies.FSDPStrategy"
 _FSDP_POLICY_KEYS = ("auto_wrap_policy", "activation_checkpointing_policy")
 
@@ -283,8 +284,8 @@ def fsdp_block_set(key: str, value: Any, system) -> Optional[set]:
     activation-checkpointed)."""
     if value is None:
         return None
-    if value != FSDP_BLOCKS:
-        raise ConfigError(f"trainer.strategy.{key}={value!r}: unknown policy; `{FSDP_BLOCKS}` (each block class "
+    if value != BLOCKS_POLICY:
+        raise ConfigError(f"trainer.strategy.{key}={value!r}: unknown policy; `{BLOCKS_POLICY}` (each block class "
                           "the models declare in `fsdp_units`, e.g. the DiT blocks) or null")
     classes = block_classes(system)
     if not classes:
