@@ -107,6 +107,17 @@ def test_a_typo_stops_before_torch_and_lightning_load(override, tmp_path):
     print(f"\n{override}: status 2 in {elapsed:.2f} s, {len(loaded)} modules loaded")
 
 
+@pytest.mark.parametrize("flags", [["--help"], ["+experiment=toy", "--cfg", "job"]])
+def test_help_and_the_shown_config_need_no_torch(flags, tmp_path):
+    proc, elapsed = _cli(["-X", "importtime", "-m", "trellis2.train", *flags], tmp_path, python_only=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "trainer" in proc.stdout  # Hydra's help lists the config groups; --cfg job shows the config
+    loaded = {line.split("|")[-1].strip() for line in proc.stderr.splitlines() if line.startswith("import time:")}
+    heavy = sorted(m for m in loaded if m.split(".")[0] in ("torch", "lightning", "numpy"))
+    assert not heavy, heavy[:10]
+    print(f"\n{' '.join(flags)}: {elapsed:.2f} s, {len(loaded)} modules loaded")
+
+
 def test_ctrl_c_during_start_up_exits_130_without_a_traceback(tmp_path):
     """SIGINT about a second after the start (Hydra composing, torch loading): status 130, one line, no
     traceback (a KeyboardInterrupt inside a half-done import would leave broken modules behind)."""
