@@ -7,7 +7,9 @@ import time
 import pytest
 from omegaconf import OmegaConf
 
-from trellis2.train import CONFIG_DIR, ConfigError, build, compose_config, finalize_config, run, train
+from trellis2.train.config import CONFIG_DIR, ConfigError, compose_config, finalize_config
+from trellis2.train.build import build
+from trellis2.train.run import run, train
 from spine_helpers import REPO_ROOT
 
 
@@ -105,6 +107,35 @@ def test_a_typo_stops_before_torch_and_lightning_load(override, tmp_path):
     print(f"\n{override}: status 2 in {elapsed:.2f} s, {len(loaded)} modules loaded")
 
 
+@pytest.mark.parametrize("flags", [["--help"], ["+experiment=toy", "--cfg", "job"]])
+def test_help_and_the_shown_config_need_no_torch(flags, tmp_path):
+    proc, elapsed = _cli(["-X", "importtime", "-m", "trellis2.train", *flags], tmp_path, python_only=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "trainer" in proc.stdout  # Hydra's help lists the config groups; --cfg job shows the config
+    loaded = {line.split("|")[-1].strip() for line in proc.stderr.splitlines() if line.startswith("import time:")}
+    heavy = sorted(m for m in loaded if m.split(".")[0] in ("torch", "lightning", "numpy"))
+    assert not heavy, heavy[:10]
+    print(f"\n{' '.join(flags)}: {elapsed:.2f} s, {len(loaded)} modules loaded")
+
+
+def test_ctrl_c_during_start_up_exits_130_without_a_traceback(tmp_path):
+    """SIGINT about a second after the start (Hydra composing, torch loading): status 130, one line, no
+    traceback (a KeyboardInterrupt inside a half-done import would leave broken modules behind)."""
+    import signal
+    import subprocess
+    import sys
+
+    from spine_helpers import subprocess_env
+
+    proc = subprocess.Popen([sys.executable, "-m", "trellis2.train", "+experiment=toy", "debug=fast"], cwd=tmp_path,
+                            env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, (proc.returncode, err[-2000:])
+    assert "Traceback" not in err and "trellis2.train: interrupted" in err, err[-2000:]
+
+
 def test_missing_data_path_is_a_config_error_naming_the_key(tmp_path):
     cfg = compose_config(["+experiment=scvae_stage1", f"data.path={tmp_path}/nowhere"], output_dir=tmp_path)
     with pytest.raises(ConfigError, match=r"data.path=.*nowhere: no such directory.*trellis2.data.prepare"):
@@ -127,7 +158,7 @@ def test_missing_lpips_weights_name_the_config_key(tmp_path, monkeypatch):
 
 def test_sparse_backend_is_recorded_and_reaches_the_layers(tmp_path, monkeypatch):
     from trellis2.sparse.nn import SubMConv3d
-    from trellis2.train import resolve_backends
+    from trellis2.train.build import resolve_backends
 
     monkeypatch.delenv("TRELLIS2_SPARSE_BACKEND", raising=False)
     cfg = compose_config(["+experiment=scvae_stage1", "debug=fast"], output_dir=tmp_path)
@@ -234,7 +265,7 @@ def test_model_configs_compose_on_their_own(model, tmp_path):
 
 
 def test_a_preset_that_replaces_the_data_says_so_on_the_console(tmp_path, capsys):
-    from trellis2.train import _announce_debug_data
+    from trellis2.train.run import _announce_debug_data
 
     _announce_debug_data(compose_config(["+experiment=scvae_stage1", "debug=fast"], output_dir=tmp_path))
     err = capsys.readouterr().err
