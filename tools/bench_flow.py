@@ -34,8 +34,9 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
 
-from trellis2.models import build, preset_kwargs  # noqa: E402
+from trellis2.models import build  # noqa: E402
 from trellis2.models.dit import SavedTensorMeter  # noqa: E402
+from trellis2.models.presets import preset_kwargs  # noqa: E402
 from trellis2.sparse import SparseTensor  # noqa: E402
 from trellis2.utils.cpu import cpu_model, matmul_gflops  # noqa: E402
 

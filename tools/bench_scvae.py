@@ -28,7 +28,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from trellis2 import sparse as sp  # noqa: E402
-from trellis2.models.build import preset_kwargs  # noqa: E402
+from trellis2.models.presets import preset_kwargs  # noqa: E402
 from trellis2.registry import SPARSE_CONV_BACKENDS  # noqa: E402
 from trellis2.sparse.backends.torch_backend import TorchBackend  # noqa: E402
 from trellis2.systems.scvae import ShapeVAE  # noqa: E402

@@ -30,9 +30,12 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from trellis2.data.encode import LatentStats, encode_dataset, load_encoder, load_ss_encoder  # noqa: E402
+from trellis2.data.encode import encode_dataset  # noqa: E402
+from trellis2.models.loading import load_model  # noqa: E402
+from trellis2.models.scvae import SCVAEEncoder  # noqa: E402
+from trellis2.models.ss_vae import SSVAEEncoder  # noqa: E402
 
-__all__ = ["load_encoder", "load_ss_encoder", "encode_dataset", "LatentStats", "main"]
+__all__ = ["main"]
 
 
 def main(argv: Optional[list[str]] = None) -> int:
@@ -59,8 +62,14 @@ def main(argv: Optional[list[str]] = None) -> int:
         p.error("give --encoder and/or --ss-encoder")
     if args.encoder is not None and args.name is None:
         p.error("--encoder needs --name")
-    encoder = load_encoder(args.encoder, args.preset, use_ema=not args.raw) if args.encoder else None
-    ss_encoder = load_ss_encoder(args.ss_encoder, use_ema=not args.raw) if args.ss_encoder else None
+    encoder = ss_encoder = None
+    if args.encoder and args.preset:  # official weights: no config beside them
+        encoder = load_model({"name": "scvae_encoder", "preset": args.preset}, weights=args.encoder, what="--encoder")
+    elif args.encoder:
+        encoder = load_model(args.encoder, export="encoder", use_ema=not args.raw, expect=SCVAEEncoder, what="--encoder")
+    if args.ss_encoder:
+        ss_encoder = load_model(args.ss_encoder, export="encoder", use_ema=not args.raw, expect=SSVAEEncoder,
+                                what="--ss-encoder")
     summary = encode_dataset(
         encoder, args.data, args.output, args.name, args.resolution, ss_encoder=ss_encoder, ss_name=args.ss_name,
         ss_grid=args.ss_grid, kind=args.kind, splits=tuple(args.splits), stats_split=args.stats_split,

@@ -4,7 +4,7 @@ weights by default) and ``NAME.json`` (the model config, rebuildable through the
     python tools/export_weights.py outputs/toy/runs/<id>/checkpoints/last.ckpt exported/
     python tools/export_weights.py last.ckpt exported/ --raw --dtype bf16 --module model
 
-Load with ``trellis2.utils.weights.load_exported_model("exported/model.safetensors")`` or fine-tune
+Load with ``trellis2.models.load_model("exported/model.safetensors")`` or fine-tune
 from it with ``init_from='{model: exported/model.safetensors}'``.
 """
 
@@ -30,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from trellis2.utils.weights import export_checkpoint
+    from trellis2.models.weights import export_checkpoint
 
     dtype = getattr(torch, DTYPES[args.dtype]) if args.dtype else None
     try:

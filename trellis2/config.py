@@ -20,7 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from trellis2.utils.launch_env import env_devices_per_node, env_is_rank_zero, env_num_nodes, env_run_id
-from trellis2.utils.presets import preset_kwargs
+from trellis2.models.presets import preset_kwargs
 
 __all__ = [
     "CONFIG_DIR",

@@ -177,7 +177,8 @@ def all_registries() -> dict[str, Registry]:
 # --- The registries. Built-in modules listed here are imported lazily on first lookup. ---------------
 SPARSE_CONV_BACKENDS: Registry = Registry("sparse_conv_backend", ("trellis2.sparse.backends",))
 RASTERIZERS: Registry = Registry("rasterizer", ("trellis2.render.rasterize",))
-MODELS: Registry = Registry("model", ("trellis2.models",))
+MODELS: Registry = Registry("model", ("trellis2.models.scvae", "trellis2.models.ss_vae", "trellis2.models.dit",
+                                      "trellis2.models.toy_mlp"))
 DATAMODULES: Registry = Registry("datamodule", ("trellis2.data",))
 SYSTEMS: Registry = Registry("system", ("trellis2.systems",))
 CALLBACKS: Registry = Registry("callback", ("trellis2.callbacks",))
@@ -185,7 +186,8 @@ METRICS: Registry = Registry("metric", ("trellis2.metrics",))
 OPTIMIZERS: Registry = Registry("optimizer", ("trellis2.systems.optim",))
 LR_SCHEDULERS: Registry = Registry("lr_scheduler", ("trellis2.systems.optim",))
 ATTENTION_BACKENDS: Registry = Registry("attention_backend", ("trellis2.models.attention",))
-OFFICIAL_MODELS: Registry = Registry("official_model", ("trellis2.models",))
+OFFICIAL_MODELS: Registry = Registry("official_model", ("trellis2.models.scvae", "trellis2.models.ss_vae",
+                                                         "trellis2.models.dit"))
 IMAGE_CONDITIONERS: Registry = Registry("image_conditioner", ("trellis2.models.conditioners",))
 TIMESTEP_SAMPLERS: Registry = Registry("timestep_sampler", ("trellis2.flow",))
 FLOW_SAMPLERS: Registry = Registry("flow_sampler", ("trellis2.flow",))

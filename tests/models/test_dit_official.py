@@ -10,7 +10,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from trellis2.models import build, build_official
+from trellis2.models import build, load_model
 from trellis2.sparse import SparseTensor
 
 PAPER = {
@@ -59,7 +59,7 @@ def _oracle(design_dir, name):
 @pytest.mark.parametrize("name", ORACLES)
 def test_official_oracle(name, design_dir, one_torch_thread):
     meta, st = _oracle(design_dir, name)
-    model = build_official(meta["class"], meta["args"]).eval()
+    model = load_model({"name": meta["class"], "args": meta["args"]}).eval()
     state = {k[len("state_dict."):]: v for k, v in st.items() if k.startswith("state_dict.")}
     assert list(model.state_dict()) == meta["state_dict_keys"]
     assert sum(p.numel() for p in model.parameters()) == meta["num_params"]
@@ -94,6 +94,6 @@ def test_official_oracle(name, design_dir, one_torch_thread):
 def test_official_builder_refuses_unsupported_args(design_dir):
     meta, _ = _oracle(design_dir, "shape_flow")
     with pytest.raises(ValueError, match="pe_mode"):
-        build_official("ElasticSLatFlowModel", {**meta["args"], "pe_mode": "ape"})
+        load_model({"name": "ElasticSLatFlowModel", "args": {**meta["args"], "pe_mode": "ape"}})
     with pytest.raises(ValueError, match="unsupported official args"):
-        build_official("ElasticSLatFlowModel", {**meta["args"], "window_size": 8})
+        load_model({"name": "ElasticSLatFlowModel", "args": {**meta["args"], "window_size": 8}})

@@ -7,9 +7,9 @@ import json
 import pytest
 import torch
 
-from trellis2.models.build import build
+from trellis2.models import build
 from trellis2.models.scvae import MaterialDecoder, SCVAEEncoder, ShapeDecoder
-from trellis2.models.scvae.official import load_official_weights, map_official_state_dict
+from trellis2.models.scvae.official import map_official_state_dict
 from trellis2.registry import MODELS
 
 OFFICIAL_KEYS = {
@@ -75,24 +75,6 @@ def test_official_file_is_placed_under_the_right_prefix(official):
     assert all(k.startswith("decoder.") for k in map_official_state_dict(fake, targets))
     with pytest.raises(ValueError, match="match none"):
         map_official_state_dict({"not.a.key": torch.zeros(1)}, targets)
-
-
-def test_load_official_weights_casts_fp16_and_rejects_wrong_shapes(tmp_path):
-    from safetensors.torch import save_file
-
-    dec = build("scvae_shape_decoder", "tiny")
-    ref = build("scvae_shape_decoder", "tiny")
-    half = {k: (v.normal_() if v.is_floating_point() else v).half() for k, v in ref.state_dict().items()}
-    path = tmp_path / "shape_dec.safetensors"
-    save_file(half, str(path))
-    load_official_weights(dec, path)
-    for k, v in dec.state_dict().items():
-        assert v.dtype == torch.float32
-        torch.testing.assert_close(v, half[k].float())
-    bad = dict(half)
-    bad["from_latent.weight"] = torch.zeros(3, 3, dtype=torch.half)
-    with pytest.raises(ValueError, match="other shapes"):
-        load_official_weights(dec, bad)
 
 
 def test_models_are_registered():

@@ -8,7 +8,8 @@ import json
 import pytest
 import torch
 
-from trellis2.models import build, build_official, preset_names
+from trellis2.models import build, load_model
+from trellis2.models.presets import preset_names
 from trellis2.models.ss_vae import ResBlock3d, SSVAEDecoder, SSVAEEncoder, pixel_shuffle_3d
 
 OFFICIAL_KEYS = {
@@ -55,7 +56,7 @@ def official(design_dir):
 def test_official_builder_has_the_official_state_dict(official, cls_name, ours):
     entry = official[OFFICIAL_KEYS[ours]]
     with torch.device("meta"):
-        model = build_official(cls_name, OFFICIAL_ARGS[cls_name])
+        model = load_model({"name": cls_name, "args": OFFICIAL_ARGS[cls_name]})
         preset = build(ours, "paper")
     mine = {k: list(v.shape) for k, v in model.state_dict().items()}
     theirs = {k: list(v) for k, v in entry["state_dict"].items()}
@@ -74,7 +75,7 @@ def _oracle(design_dir, name):
     meta = json.loads((folder / f"{name}.json").read_text())
     tensors = load_file(str(folder / f"{name}.safetensors"))
     state = {k[len("state_dict."):]: v for k, v in tensors.items() if k.startswith("state_dict.")}
-    model = build_official(meta["class"], meta["args"]).eval()
+    model = load_model({"name": meta["class"], "args": meta["args"]}).eval()
     model.load_state_dict(state, strict=True)
     return model, tensors
 
@@ -103,11 +104,11 @@ def test_decoder_reproduces_the_official_oracle(design_dir):
 
 def test_official_builder_refuses_what_it_cannot_build():
     with pytest.raises(ValueError, match="norm_type"):
-        build_official("SparseStructureEncoder", {**OFFICIAL_ARGS["SparseStructureEncoder"], "norm_type": "group"})
+        load_model({"name": "SparseStructureEncoder", "args": {**OFFICIAL_ARGS["SparseStructureEncoder"], "norm_type": "group"}})
     with pytest.raises(ValueError, match="unsupported official args"):
-        build_official("SparseStructureDecoder", {**OFFICIAL_ARGS["SparseStructureDecoder"], "attn": True})
+        load_model({"name": "SparseStructureDecoder", "args": {**OFFICIAL_ARGS["SparseStructureDecoder"], "attn": True}})
     with pytest.raises(ValueError, match="lack"):
-        build_official("SparseStructureDecoder", {"out_channels": 1})
+        load_model({"name": "SparseStructureDecoder", "args": {"out_channels": 1}})
 
 
 def test_pixel_shuffle_places_channel_blocks_as_sub_voxels():

@@ -1,4 +1,4 @@
-"""``build_official(name, args)`` covers every released TRELLIS.2 network except the flows: the SS VAE
+"""``load_model({"name": name, "args": args})`` covers every released TRELLIS.2 network except the flows: the SS VAE
 (TRELLIS v1) and the four SC-VAE classes, each with the official state-dict names and shapes."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import json
 import pytest
 import torch
 
-from trellis2.models import build_official
+from trellis2.models import load_model
 
 _CNX = ["SparseConvNeXtBlock3d"] * 5
 _ENC = {"model_channels": [64, 128, 256, 512, 1024], "latent_channels": 32, "num_blocks": [0, 4, 8, 16, 4],
@@ -46,7 +46,7 @@ def test_every_released_non_flow_network_is_covered(official):
 def test_built_at_the_released_args_has_the_official_state_dict(official, key):
     cls_name = key.rsplit(":", 1)[1]
     with torch.device("meta"):
-        model = build_official(cls_name, RELEASED[key])
+        model = load_model({"name": cls_name, "args": RELEASED[key]})
     ours = {k: list(v.shape) for k, v in model.state_dict().items()}
     theirs = {k: list(v) for k, v in official[key]["state_dict"].items()}
     assert set(ours) == set(theirs), (sorted(set(ours) - set(theirs))[:5], sorted(set(theirs) - set(ours))[:5])
@@ -61,18 +61,18 @@ def test_scvae_builders_map_the_options():
     small = {"model_channels": [16, 32], "latent_channels": 8, "num_blocks": [1, 1],
              "block_args": [{"use_checkpoint": True}, {"use_checkpoint": False}]}
     with torch.device("meta"):
-        enc = build_official("SparseUnetVaeEncoder", {"in_channels": 6, **small})
-        shape = build_official("FlexiDualGridVaeDecoder", {"resolution": 64, "voxel_margin": 0.25, **small})
-        tex = build_official("SparseUnetVaeDecoder", {"out_channels": 6, "pred_subdiv": False, **small})
-        generic = build_official("SparseUnetVaeDecoder", {"out_channels": 3, **small})
+        enc = load_model({"name": "SparseUnetVaeEncoder", "args": {"in_channels": 6, **small}})
+        shape = load_model({"name": "FlexiDualGridVaeDecoder", "args": {"resolution": 64, "voxel_margin": 0.25, **small}})
+        tex = load_model({"name": "SparseUnetVaeDecoder", "args": {"out_channels": 6, "pred_subdiv": False, **small}})
+        generic = load_model({"name": "SparseUnetVaeDecoder", "args": {"out_channels": 3, **small}})
     assert [b.use_checkpoint for b in enc.blocks[0]] == [True, True]
     assert [b.use_checkpoint for b in enc.blocks[1]] == [False]
     assert isinstance(shape, ShapeDecoder) and shape.resolution == 64 and shape.voxel_margin == 0.25
     assert isinstance(tex, MaterialDecoder) and not tex.predict_subdivision
     assert type(generic) is SCVAEDecoder and generic.predict_subdivision and generic.out_channels == 3
     with pytest.raises(ValueError, match="block_type"):
-        build_official("SparseUnetVaeEncoder", {"in_channels": 6, **small, "block_type": "SparseResBlock3d"})
+        load_model({"name": "SparseUnetVaeEncoder", "args": {"in_channels": 6, **small, "block_type": "SparseResBlock3d"}})
     with pytest.raises(ValueError, match="resolution"):
-        build_official("FlexiDualGridVaeDecoder", small)
+        load_model({"name": "FlexiDualGridVaeDecoder", "args": small})
     with pytest.raises(ValueError, match="unsupported official args"):
-        build_official("FlexiDualGridVaeEncoder", {**small, "in_channels": 6})
+        load_model({"name": "FlexiDualGridVaeEncoder", "args": {**small, "in_channels": 6}})

@@ -14,16 +14,16 @@ from safetensors.torch import load_file, save_file
 from trellis2.models import build
 from trellis2.models.conditioners import ConditionerWeightsNotFoundError
 from trellis2.models.dit import SLatFlowDiT, SSFlowDiT
+from trellis2.models.presets import preset_kwargs
 from trellis2.models.scvae import MaterialDecoder, ShapeDecoder
 from trellis2.models.ss_vae import SSVAEDecoder
+from trellis2.models.weights import EXPORT_FORMAT
 from trellis2.pipelines import (MODEL_KEYS, PAPER_MODEL_CONFIGS, ImageTo3DPipeline, ModelFileNotFoundError,
                                 paper_pipeline_args, read_pipeline_spec)
 from trellis2.pipelines.background import BiRefNetRemover, build_background_remover
 from trellis2.pipelines.release import OFFICIAL_SAMPLER_PARAMS
 from trellis2.pipelines.spec import paper_models_on_meta, spec_from_args
 from trellis2.pipelines.tiny import TINY_MODEL_CONFIGS, pipeline_configs
-from trellis2.utils.presets import preset_kwargs
-from trellis2.utils.weights import EXPORT_FORMAT
 
 # official-state-dicts.json entry per model; the 1024 flows share the 512 architecture
 OFFICIAL_ENTRY = {

@@ -11,7 +11,7 @@ import pytest
 import torch
 import trimesh
 
-from trellis2.models.official import build_official
+from trellis2.models import load_model
 from trellis2.ovoxel import (AssetLoadError, AssetNotFoundError, EmptyMeshError, NonFiniteVerticesError, load_asset,
                              mesh_to_ovoxel, voxelize_material, y_up_to_z_up)
 from trellis2.pipelines import TexturingPipeline, load_texturing_mesh, read_texturing_spec
@@ -219,7 +219,7 @@ def test_paper_shape_encoder_has_the_official_parameters(design_dir):
     official = json.loads((design_dir / "official-state-dicts.json").read_text())
     entry = official["shape_vae_next_dc_f16c32_fp16:encoder:FlexiDualGridVaeEncoder"]
     with torch.device("meta"):
-        enc = build_official(PAPER_SHAPE_ENCODER_CONFIG["name"], PAPER_SHAPE_ENCODER_CONFIG["args"])
+        enc = load_model(PAPER_SHAPE_ENCODER_CONFIG)
     assert sum(p.numel() for p in enc.parameters()) == entry["num_params"]
     assert {k: list(v.shape) for k, v in enc.state_dict().items()} == entry["state_dict"]
 

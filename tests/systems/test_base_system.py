@@ -3,7 +3,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from trellis2.systems.base import TrainingSystem, build_optimizer, build_scheduler
+from trellis2.systems.base import build_optimizer, build_scheduler
 from trellis2.systems.toy_regression import ToyRegressionSystem
 
 MODEL = {"name": "toy_mlp", "in_dim": 4, "out_dim": 2, "width": 8, "depth": 1}
@@ -39,9 +39,9 @@ def test_hyperparameters_include_the_subclass_arguments():
 
 def test_model_config_errors_are_specific():
     with pytest.raises(ValueError, match="'name' key"):
-        TrainingSystem.build_model({"width": 3})
+        ToyRegressionSystem(model={"width": 3})
     with pytest.raises(TypeError, match="toy_mlp.*accepted"):
-        TrainingSystem.build_model({**MODEL, "colour": "red"})
+        ToyRegressionSystem(model={**MODEL, "colour": "red"})
 
 
 def test_checkpoint_lists_exports_and_grad_checkpointing_switch():

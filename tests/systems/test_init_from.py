@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from trellis2.train import compose_config, train
-from trellis2.utils.weights import read_checkpoint
+from trellis2.models.weights import read_checkpoint
 
 
 @pytest.fixture(scope="module")

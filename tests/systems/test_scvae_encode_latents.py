@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 import torch
 
+from trellis2.models import load_model
+from trellis2.models.scvae import SCVAEEncoder
 from trellis2.train import compose_config, train
 
 
@@ -43,7 +45,7 @@ def _encode_latents_end_to_end(tmp_path, repo_root):
     summary = train(cfg)
     data_dir, res = cfg.data.path, int(cfg.data.resolution)
     tool = _tool(repo_root)
-    encoder = tool.load_encoder(summary["last_checkpoint"])
+    encoder = load_model(summary["last_checkpoint"], export="encoder", expect=SCVAEEncoder)
     out = tmp_path / "latents"
     result = tool.encode_dataset(encoder, data_dir, out, "shape_32", res, progress=False)
     rows = read_manifest(out)

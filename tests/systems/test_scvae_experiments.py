@@ -6,7 +6,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from trellis2.models.build import preset_kwargs
+from trellis2.models.presets import preset_kwargs
 from trellis2.train import compose_config
 
 PAPER = {"encoder": 354_385_392, "shape_decoder": 474_231_463, "material_decoder": 474_216_006}

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from trellis2 import sparse as sp
-from trellis2.models.build import preset_kwargs
+from trellis2.models.presets import preset_kwargs
 from trellis2.systems.scvae import MaterialVAE, ShapeVAE
 
 RES = 32

@@ -11,7 +11,7 @@ import torch
 
 from trellis2 import sparse as sp
 from trellis2.flow.timesteps import UniformTimesteps
-from trellis2.models import preset_kwargs
+from trellis2.models.presets import preset_kwargs
 from trellis2.models.dit.elastic import ratio_of_checkpoint_blocks
 from trellis2.systems.slat_flow import (
     OFFICIAL_LATENT_STATS,

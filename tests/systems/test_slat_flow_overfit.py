@@ -41,7 +41,7 @@ from trellis2.data.stream import SkipStats, iter_shard_samples
 from trellis2.data.synthetic import generate
 from trellis2.data.views import ViewSampler
 from trellis2.metrics.geometry import mesh_distance
-from trellis2.models import preset_kwargs
+from trellis2.models.presets import preset_kwargs
 from trellis2.models.scvae import SubdivisionGuide, encode_shape_features
 from trellis2.ovoxel import from_bytes, ovoxel_to_mesh
 from trellis2.data import format as fmt

@@ -7,7 +7,7 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from trellis2.models.build import preset_kwargs
+from trellis2.models.presets import preset_kwargs
 from trellis2.registry import SYSTEMS
 from trellis2.systems.flow import FlowInputs
 from trellis2.systems.ss_flow import LatentNormalization, SSFlowSystem

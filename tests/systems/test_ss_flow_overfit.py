@@ -25,7 +25,8 @@ from trellis2.data.shards import list_shards
 from trellis2.data.stream import SkipStats, iter_shard_samples
 from trellis2.data.synthetic import generate
 from trellis2.data.views import ViewSampler
-from trellis2.models import build, preset_kwargs
+from trellis2.models import build
+from trellis2.models.presets import preset_kwargs
 from trellis2.ovoxel import from_bytes
 from trellis2.systems.flow import FlowInputs
 from trellis2.systems.ss_flow import SSFlowSystem

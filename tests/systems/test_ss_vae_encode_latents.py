@@ -11,8 +11,9 @@ import pytest
 import torch
 
 from trellis2.data import format as fmt
-from trellis2.data.encode import encode_dataset, load_ss_encoder
-from trellis2.models import build_official
+from trellis2.data.encode import encode_dataset
+from trellis2.models import load_model
+from trellis2.models.ss_vae import SSVAEEncoder
 
 RES, GRID = 32, 32
 TINY = {"in_channels": 1, "latent_channels": 8, "num_res_blocks": 1, "num_res_blocks_middle": 1,
@@ -37,7 +38,7 @@ def official_encoder(tmp_path_factory):
     from safetensors.torch import save_file
 
     torch.manual_seed(0)
-    enc = build_official("SparseStructureEncoder", TINY)
+    enc = load_model({"name": "SparseStructureEncoder", "args": TINY})
     for p in enc.parameters():  # non-trivial weights (conv2 starts at zero)
         torch.nn.init.normal_(p, std=0.2)
     folder = tmp_path_factory.mktemp("ckpts")
@@ -54,7 +55,7 @@ def test_ss_latents_and_their_statistics(shards, official_encoder, tmp_path):
     from trellis2.data.shards import list_shards, read_manifest
     from trellis2.data.stream import SkipStats, iter_shard_samples
 
-    enc = load_ss_encoder(official_encoder).eval()
+    enc = load_model(official_encoder, expect=SSVAEEncoder).eval()
     out = tmp_path / "latents"
     result = encode_dataset(None, shards, out, None, RES, ss_encoder=enc, ss_name="ss32", ss_grid=GRID, progress=False)
     rows = read_manifest(out)
@@ -88,7 +89,7 @@ def test_ss_latents_and_their_statistics(shards, official_encoder, tmp_path):
 
 
 def test_bad_requests_are_refused(shards, official_encoder, tmp_path):
-    enc = load_ss_encoder(official_encoder)
+    enc = load_model(official_encoder, expect=SSVAEEncoder)
     with pytest.raises(ValueError, match="and/or"):
         encode_dataset(None, shards, tmp_path / "a", None, RES)
     with pytest.raises(ValueError, match="must divide"):
@@ -97,4 +98,4 @@ def test_bad_requests_are_refused(shards, official_encoder, tmp_path):
         encode_dataset(None, shards, tmp_path / "c", None, RES, ss_encoder=enc, ss_name="bad-name", ss_grid=32)
     with pytest.raises(FileNotFoundError, match="next to it"):
         (tmp_path / "lone.safetensors").write_bytes(official_encoder.read_bytes())
-        load_ss_encoder(tmp_path / "lone.safetensors")
+        load_model(tmp_path / "lone.safetensors", expect=SSVAEEncoder)

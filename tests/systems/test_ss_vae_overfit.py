@@ -48,7 +48,7 @@ import pytest
 import torch
 
 from trellis2.data.occupancy import dense_occupancy, occupancy_cells
-from trellis2.models import preset_kwargs
+from trellis2.models.presets import preset_kwargs
 from trellis2.ovoxel import mesh_to_ovoxel
 from trellis2.ovoxel.asset import load_asset
 from trellis2.systems.ss_vae import SSVAESystem, occupancy_iou

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from trellis2.models import preset_kwargs
+from trellis2.models.presets import preset_kwargs
 from trellis2.registry import SYSTEMS
 from trellis2.systems.ss_vae import SSVAESystem, occupancy_iou, occupancy_losses, occupancy_views
 

@@ -69,7 +69,7 @@ def _tiny_shape_vae_checkpoint(path: Path, resolution: int = 32) -> None:
     import lightning
     import torch
 
-    from trellis2.models.build import preset_kwargs
+    from trellis2.models.presets import preset_kwargs
     from trellis2.systems.scvae import ShapeVAE
 
     torch.manual_seed(0)

@@ -11,7 +11,8 @@ import torch
 from safetensors.torch import load_file
 
 from trellis2.train import compose_config, train
-from trellis2.utils.weights import load_exported_model, read_checkpoint
+from trellis2.models import load_model
+from trellis2.models.weights import read_checkpoint
 
 TOOL = Path(__file__).resolve().parents[2] / "tools" / "export_weights.py"
 
@@ -46,7 +47,7 @@ def test_export_writes_ema_weights_and_a_rebuildable_config(toy_checkpoint, tmp_
         assert torch.equal(value, ema[f"model.{key}"]), key
     assert any(not torch.equal(ema[k], ckpt["state_dict"][k]) for k in ema)  # EMA really differs from raw
 
-    model = load_exported_model(tmp_path / "model.safetensors").eval()
+    model = load_model(tmp_path / "model.safetensors").eval()
     x = torch.randn(5, config["model"]["in_dim"])
     reference = type(model)(**{k: v for k, v in config["model"].items() if k != "name"})
     reference.load_state_dict({k.removeprefix("model."): v for k, v in ema.items()})

@@ -29,7 +29,8 @@ from spine_helpers import subprocess_env
 from trellis2.train import CONFIG_DIR, ConfigError, _fsdp_block_set
 from trellis2.models.dit import DiTBlock
 from trellis2.utils.fsdp import clean_name
-from trellis2.utils.weights import EMA_STATE_KEY, export_checkpoint, load_exported_model, read_checkpoint
+from trellis2.models import load_model
+from trellis2.models.weights import EMA_STATE_KEY, export_checkpoint, read_checkpoint
 
 RUN_TIMEOUT_S = 400
 
@@ -165,7 +166,7 @@ def test_fsdp_checkpoint_exports_and_loads_into_a_single_process_model(runs, whi
     assert not [k for k in checkpoint["state_dict"] if clean_name(k) != k]
     written = export_checkpoint(ckpt, tmp_path)
     assert (tmp_path / "model.safetensors") in written
-    model = load_exported_model(tmp_path / "model.safetensors")  # strict: every key of the DiT, nothing else
+    model = load_model(tmp_path / "model.safetensors")  # strict: every key of the DiT, nothing else
     state = model.state_dict()
     for key, value in checkpoint[EMA_STATE_KEY].items():
         if key.startswith("model."):

@@ -28,7 +28,7 @@ from lightning.pytorch.callbacks import Callback
 
 from trellis2.registry import CALLBACKS
 from trellis2.utils.fsdp import clean_name, fsdp_root, full_parameters, named_clean_parameters
-from trellis2.utils.weights import EMA_STATE_KEY
+from trellis2.models.weights import EMA_STATE_KEY
 
 __all__ = ["EMA"]
 

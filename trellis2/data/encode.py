@@ -16,6 +16,9 @@ plus ``manifest.parquet``/``.json`` (the source rows with ``num_tokens_{name}``,
 ``has_ss_{ss_name}``) and, beside every latent set, its per-channel statistics over the training split
 (for normalising the latents in the flows): ``latent_{name}_stats.json`` (over latent tokens) and
 ``ss_{ss_name}_stats.json`` (over all latent cells of all samples).
+
+The encoders come from :func:`trellis2.models.load_model` (a training checkpoint with ``export="encoder"``,
+an export, or official weights).
 """
 
 from __future__ import annotations
@@ -34,55 +37,10 @@ from trellis2.data.datamodules import OVoxelDecoder, collate_ovoxel, materialize
 from trellis2.data.occupancy import dense_occupancy, occupancy_cells
 from trellis2.data.shards import ShardWriter, list_shards, read_manifest, write_manifest
 from trellis2.data.stream import SkipStats, iter_shard_samples
-from trellis2.models.official import load_official
-from trellis2.models.build import build
-from trellis2.models.scvae import SCVAEEncoder, encode_shape_features, load_official_weights
+from trellis2.models.scvae import SCVAEEncoder, encode_shape_features
 from trellis2.models.ss_vae import SSVAEEncoder
-from trellis2.registry import MODELS
-from trellis2.utils.weights import (
-    CHECKPOINT_META_KEY,
-    EXPORT_FORMAT,
-    load_exported_model,
-    module_state_from_checkpoint,
-    read_checkpoint,
-)
 
-__all__ = ["load_encoder", "load_ss_encoder", "encode_dataset", "LatentStats"]
-
-
-def _encoder_from_checkpoint(path: Path, use_ema: bool, what: str) -> torch.nn.Module:
-    ckpt = read_checkpoint(path)
-    exports = (ckpt.get(CHECKPOINT_META_KEY) or {}).get("exports") or {}
-    if "encoder" not in exports:
-        raise KeyError(f"{path} exports no 'encoder' (it exports {sorted(exports)}); is it a {what} checkpoint?")
-    spec = dict(exports["encoder"]["model"])
-    enc = MODELS.get(spec.pop("name"))(**spec)
-    state, _ = module_state_from_checkpoint(ckpt, exports["encoder"]["prefix"], use_ema=use_ema)
-    enc.load_state_dict(state)
-    return enc
-
-
-# --------------------------------------------------------------------------------------------------
-def load_encoder(path: str | Path, preset: Optional[str] = None, use_ema: bool = True) -> SCVAEEncoder:
-    """The SC-VAE encoder from a training checkpoint, an export or an official weights file."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"encoder weights not found: {path}")
-    if preset is not None:
-        enc = build("scvae_encoder", preset)
-        load_official_weights(enc, path)
-        return enc
-    if path.suffix == ".safetensors":
-        if not path.with_suffix(".json").is_file():
-            raise FileNotFoundError(
-                f"{path} has no {path.with_suffix('.json').name} next to it: pass --preset for official weights"
-            )
-        enc = load_exported_model(path)
-    else:
-        enc = _encoder_from_checkpoint(path, use_ema, "an SC-VAE")
-    if not isinstance(enc, SCVAEEncoder):
-        raise TypeError(f"{path} holds a {type(enc).__name__}, not an SC-VAE encoder")
-    return enc
+__all__ = ["encode_dataset", "LatentStats"]
 
 
 class LatentStats:
@@ -105,28 +63,6 @@ class LatentStats:
         mean = self.sum / self.count
         var = np.maximum(self.sq / self.count - mean * mean, 0.0)
         return {"count": int(self.count), "mean": mean.tolist(), "std": np.sqrt(var).tolist()}
-
-
-def load_ss_encoder(path: str | Path, use_ema: bool = True) -> SSVAEEncoder:
-    """The sparse-structure VAE encoder from an ``ss_vae`` training checkpoint, an export
-    (``encoder.safetensors`` + trellis2 ``encoder.json``) or an official file
-    (``ss_enc_conv3d_16l8_fp16.safetensors`` beside its ``{"name": "SparseStructureEncoder", "args"}`` json)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"SS encoder weights not found: {path}")
-    if path.suffix == ".safetensors":
-        config = path.with_suffix(".json")
-        if not config.is_file():
-            raise FileNotFoundError(f"{path} has no {config.name} next to it (an export's or the official config)")
-        if json.loads(config.read_text()).get("format") == EXPORT_FORMAT:
-            enc = load_exported_model(path)
-        else:
-            enc = load_official(config, weights=path)
-    else:
-        enc = _encoder_from_checkpoint(path, use_ema, "an ss_vae")
-    if not isinstance(enc, SSVAEEncoder):
-        raise TypeError(f"{path} holds a {type(enc).__name__}, not a sparse-structure VAE encoder")
-    return enc
 
 
 def _occupancy(coords: torch.Tensor, resolution: int, grid: int) -> np.ndarray:

@@ -24,7 +24,7 @@ from typing import Any, Iterator, Mapping, Optional, Sequence
 
 import torch
 
-from ..models.build import build
+from ..models.loading import build
 from ..registry import DATAMODULES
 from . import format as fmt
 from .datamodules import LatentDecoder, ShardDataModule, _num_tokens, collate_latent

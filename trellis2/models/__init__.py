@@ -1,9 +1,22 @@
-"""trellis2.models — ``torch.nn`` modules. Importing this package registers the built-in models in
-:data:`trellis2.registry.MODELS`."""
+"""trellis2.models — ``torch.nn`` modules, and :func:`load_model` / :func:`build` to get one by config,
+export, official checkpoint or training checkpoint (:mod:`trellis2.models.loading`).
 
-from trellis2.models import scvae  # noqa: F401  (registers the SC-VAE modules)
-from trellis2.models import ss_vae  # noqa: F401  (registers the sparse-structure VAE)
-from trellis2.models import toy_mlp  # noqa: F401  (spine test fixture)
-from trellis2.models import dit  # noqa: F401  (registers the flow DiTs and their official builders)
-from trellis2.models.build import build, preset_kwargs, preset_names  # noqa: E402,F401
-from trellis2.models.official import build_official, load_official  # noqa: E402,F401
+The built-in models register in :data:`trellis2.registry.MODELS` / ``OFFICIAL_MODELS`` when the registry
+imports their modules (listed there) on its first lookup, so importing this package loads no model and no
+torch: the configuration reads the presets (:mod:`trellis2.models.presets`) before torch is imported.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = ["build", "load_model"]
+
+
+def __getattr__(name: str) -> Any:
+    # PEP 562: load_model/build import torch, which the torch-free config check must not pay for
+    if name in __all__:
+        from trellis2.models import loading
+
+        return getattr(loading, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

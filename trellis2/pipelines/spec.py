@@ -36,18 +36,16 @@ from torch import nn
 
 from trellis2.flow import build_flow_sampler
 from trellis2.flow.samplers import FlowSampler
-from trellis2.models import build_official
 from trellis2.models.conditioners import ImageConditioner, build_conditioner
-from trellis2.models.official import read_official_config
+from trellis2.models.loading import load_model
 from trellis2.pipelines.background import BackgroundRemover, ModelFileNotFoundError, build_background_remover
 from trellis2.pipelines.release import (DEFAULT_PIPELINE_TYPE, MODEL_KEYS, OFFICIAL_SAMPLER_NAMES,
                                         OFFICIAL_SAMPLER_PARAMS, OFFICIAL_SIGMA_MIN, PIPELINE_TYPES, STAGES,
                                         TEXTURING_MODEL_KEYS, TEXTURING_STAGES)
-from trellis2.registry import FLOW_SAMPLERS, MODELS
-from trellis2.utils.weights import EXPORT_FORMAT, read_state_dict
+from trellis2.registry import FLOW_SAMPLERS
 
 __all__ = ["PipelineConfigError", "SamplerSpec", "PipelineSpec", "read_pipeline_spec", "read_texturing_spec",
-           "model_files", "load_pipeline_model", "build_pipeline_model", "PIPELINE_FILES", "TEXTURING_FILES"]
+           "model_files", "load_pipeline_models", "paper_models_on_meta", "PIPELINE_FILES", "TEXTURING_FILES"]
 
 PIPELINE_FILES = ("pipeline.yaml", "pipeline.json")
 TEXTURING_FILES = ("texturing_pipeline.yaml", "texturing_pipeline.json")
@@ -247,11 +245,6 @@ def read_texturing_spec(path: Union[str, Path]) -> PipelineSpec:
                           stages=TEXTURING_STAGES)
 
 
-def build_pipeline_model(name: str, args: Mapping[str, Any]) -> nn.Module:
-    """The module of an official checkpoint config (no weights; e.g. under ``torch.device("meta")``)."""
-    return build_official(name, args)
-
-
 def model_files(spec: PipelineSpec, key: str) -> tuple[Path, Path]:
     """The ``.json`` config and ``.safetensors`` weights of model ``key``; ``ModelFileNotFoundError`` names
     the missing one and where it goes."""
@@ -266,38 +259,21 @@ def model_files(spec: PipelineSpec, key: str) -> tuple[Path, Path]:
     return config, weights
 
 
-def load_pipeline_model(spec: PipelineSpec, key: str) -> nn.Module:
-    """Build and load model ``key`` of a pipeline folder (official checkpoint or trellis2 export)."""
-    config, weights = model_files(spec, key)
-    meta = json.loads(config.read_text())
-    if isinstance(meta, dict) and meta.get("format") == EXPORT_FORMAT:
-        model_spec = dict(meta["model"])
-        model = MODELS.get(model_spec.pop("name"))(**model_spec)
-    else:
-        name, args = read_official_config(config)
-        model = build_pipeline_model(name, args)
-    state = read_state_dict(weights)
-    own = model.state_dict()
-    params = {n for n, _ in model.named_parameters()}
-    missing = sorted(params - set(state))
-    if missing:
-        raise ModelFileNotFoundError(f"model {key!r}: {weights} lacks {len(missing)} parameters, e.g. {missing[:3]}; "
-                                     f"is it the checkpoint of {config.name}?")
-    bad = [k for k in state if k in own and tuple(state[k].shape) != tuple(own[k].shape)]
-    if bad:
-        raise PipelineConfigError(f"model {key!r}: {weights} has wrong shapes for {bad[:3]} "
-                                  f"(e.g. {tuple(state[bad[0]].shape)} vs {tuple(own[bad[0]].shape)})")
-    # non-strict as the official loader (derived buffers such as the SS flow's RoPE phases may be absent);
-    # every parameter was checked above
-    model.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items() if k in own}, strict=False)
-    return model.eval().requires_grad_(False)
-
-
 def load_pipeline_models(spec: PipelineSpec, keys=MODEL_KEYS) -> dict[str, nn.Module]:
-    return {k: load_pipeline_model(spec, k) for k in keys}
+    """Models ``keys`` of a pipeline folder (official checkpoints or trellis2 exports), frozen, in eval mode.
+
+    Loaded non-strictly, as the official loader: derived buffers such as the SS flow's RoPE phases may be
+    absent from the file, but every parameter must be there with its shape.
+    """
+    models = {}
+    for key in keys:
+        config, weights = model_files(spec, key)
+        model = load_model(config, weights=weights, strict=False, what=f"model {key!r}")
+        models[key] = model.eval().requires_grad_(False)
+    return models
 
 
 def paper_models_on_meta(configs: Mapping[str, Mapping[str, Any]]) -> dict[str, nn.Module]:
     """Every model of ``{key: {name, args}}`` built on the meta device (no memory, no weights)."""
     with torch.device("meta"):
-        return {k: build_pipeline_model(c["name"], c["args"]) for k, c in configs.items()}
+        return {k: load_model(c) for k, c in configs.items()}

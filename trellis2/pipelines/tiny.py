@@ -31,11 +31,11 @@ import transformers
 from safetensors.torch import save_file
 from torch import nn
 
+from trellis2.models.loading import load_model
+from trellis2.models.presets import preset_kwargs
 from trellis2.pipelines.release import (MODEL_KEYS, OFFICIAL_SAMPLER_PARAMS, OFFICIAL_SIGMA_MIN, STAGES,
                                         TEXTURING_MODEL_KEYS, TEXTURING_STAGES)
-from trellis2.pipelines.spec import build_pipeline_model
 from trellis2.sparse import SparseTensor
-from trellis2.utils.presets import preset_kwargs
 
 __all__ = ["SIZES", "TINY_MODEL_CONFIGS", "TINY_SHAPE_ENCODER_CONFIG", "TINY_CONDITIONER", "pipeline_configs",
            "make_tiny_pipeline"]
@@ -171,7 +171,7 @@ def make_tiny_pipeline(out_dir: Union[str, Path], *, seed: int = 0, ss_occupancy
         torch.manual_seed(int(seed))
         for key in MODEL_KEYS:
             cfg = model_configs[key]
-            model = build_pipeline_model(cfg["name"], cfg["args"]).eval()
+            model = load_model(cfg).eval()
             if "flow" in key:
                 _randomize_flow(model, gen)
             else:
@@ -204,7 +204,7 @@ def make_tiny_pipeline(out_dir: Union[str, Path], *, seed: int = 0, ss_occupancy
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed) + 1)
         cfg = encoder_config
-        encoder = build_pipeline_model(cfg["name"], cfg["args"]).eval()
+        encoder = load_model(cfg).eval()
         _fill_zero_weights(encoder, torch.Generator().manual_seed(int(seed) + 1))
         _save(encoder, cfg, out / "ckpts" / f"shape_slat_encoder_{size}")
     models["shape_slat_encoder"] = f"ckpts/shape_slat_encoder_{size}"

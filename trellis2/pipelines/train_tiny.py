@@ -16,7 +16,7 @@
    (:func:`trellis2.data.latents.join_latents`);
 5. **ss_flow**, **shape_flow_512**, **material_flow_512** — the flow experiments (``debug=fast``) on the
    shards / latents, with the frozen VAEs of step 3 and the conditioner of step 2;
-6. **export** — each module's EMA weights (:func:`trellis2.utils.weights.export_checkpoint`) into a pipeline
+6. **export** — each module's EMA weights (:func:`trellis2.models.weights.export_checkpoint`) into a pipeline
    folder in trellis2's own layout (``pipeline.yaml`` + exported modules, :mod:`trellis2.pipelines.spec`);
 7. **generate** — :class:`~trellis2.pipelines.image_to_3d.ImageTo3DPipeline` from that folder (type
    ``512``; the official sampler parameters with :data:`SAMPLER_OVERRIDES`) on rendered view 0 of asset
@@ -50,7 +50,7 @@ from tqdm.auto import tqdm
 from trellis2.config import compose_config
 from trellis2.data import format as fmt
 from trellis2.data.datamodules import OVoxelDecoder, collate_ovoxel, materialize
-from trellis2.data.encode import encode_dataset, load_encoder
+from trellis2.data.encode import encode_dataset
 from trellis2.data.latents import join_latents
 from trellis2.data.prepare import PrepareConfig, prepare
 from trellis2.data.shards import list_shards
@@ -60,15 +60,16 @@ from trellis2.data.views import ViewSampler
 from trellis2.metrics import psnr
 from trellis2.metrics.geometry import mesh_distance
 from trellis2.metrics.render_metrics import textured_material_images
-from trellis2.models.scvae import encode_shape_features
+from trellis2.models.loading import load_model
+from trellis2.models.scvae import SCVAEEncoder, encode_shape_features
 from trellis2.models.scvae.mesh import decoded_ovoxels
+from trellis2.models.weights import export_checkpoint
 from trellis2.ovoxel import load_asset, ovoxel_to_mesh
 from trellis2.pipelines.image_to_3d import ImageTo3DPipeline
 from trellis2.pipelines.preview import render_preview
 from trellis2.pipelines.release import OFFICIAL_SAMPLER_PARAMS, STAGES
 from trellis2.render import load_textured_mesh, textured_mesh_from_asset
 from trellis2.train import train
-from trellis2.utils.weights import export_checkpoint, load_exported_model
 
 __all__ = ["TinyGeneratorConfig", "DEFAULT_STEPS", "DEFAULT_LR", "SYSTEM_OVERRIDES", "SAMPLER_OVERRIDES", "COSINE_DECAY",
            "TRAINING_STAGES", "train_tiny_generator"]
@@ -191,7 +192,8 @@ def _save_conditioner(cfg: TinyGeneratorConfig, path: Path) -> Path:
 def _encode(cfg: TinyGeneratorConfig, shards: Path, out: Path, shape_ckpt: Path, material_ckpt: Path) -> Path:
     res = cfg.resolution
     for kind, ckpt in (("shape", shape_ckpt), ("material", material_ckpt)):
-        encode_dataset(load_encoder(ckpt), shards, out / f"latents_{kind}", f"{kind}_{res}", res, kind=kind,
+        encoder = load_model(ckpt, export="encoder", expect=SCVAEEncoder)
+        encode_dataset(encoder, shards, out / f"latents_{kind}", f"{kind}_{res}", res, kind=kind,
                        splits=("train",), progress=cfg.progress)
     join_latents(out / "latents_shape", [out / "latents_material"], out / "latents", splits=("train",),
                  progress=cfg.progress)
@@ -266,8 +268,8 @@ def _prompt_image(raw: Mapping[str, Any], size: int) -> Image.Image:
 @torch.no_grad()
 def _reconstruction_mesh(raw: Mapping[str, Any], resolution: int, encoder_ckpt: Path, decoder_path: Path):
     """The shape SC-VAE's reconstruction of one shard sample: posterior mean → exported decoder → mesh."""
-    encoder = load_encoder(encoder_ckpt).eval()
-    decoder = load_exported_model(decoder_path).eval()
+    encoder = load_model(encoder_ckpt, export="encoder", expect=SCVAEEncoder).eval()
+    decoder = load_model(decoder_path).eval()
     x = materialize(collate_ovoxel([OVoxelDecoder(resolution, with_mesh=False)(raw)]))["shape"]
     z = encoder(x.replace(encode_shape_features(x.feats[:, :3], x.feats[:, 3:6] > 0.5)), sample_posterior=False).latent
     dec = decoder(z)

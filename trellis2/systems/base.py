@@ -5,7 +5,7 @@ Contract between the spine (``trellis2.train``) and a system:
 * **Construction.** The system is registered in ``SYSTEMS`` and built as
   ``System(model=<cfg.model as a dict>, **<cfg.system without "name">)``; every value is a plain
   Python container (no OmegaConf objects). ``self.model_config`` holds the model config. A system
-  builds its modules with :meth:`build_model` (``{"name": <MODELS name>, **kwargs}``); a system with
+  builds its modules with :func:`trellis2.models.load_model` (``{"name": <MODELS name>, **kwargs}``); a system with
   several models (an encoder and a decoder) receives ``model: {encoder: {...}, decoder: {...}}``.
   All constructor arguments are saved as hyper-parameters in every checkpoint.
 * **Optimiser.** ``optimizer: {name: <OPTIMIZERS name>, **kwargs}`` (default AdamW, lr 1e-4, no
@@ -31,7 +31,6 @@ Contract between the spine (``trellis2.train``) and a system:
 
 from __future__ import annotations
 
-import inspect
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Optional, Union
 
@@ -39,10 +38,7 @@ import lightning.pytorch as pl
 import torch
 from torch import nn
 
-from trellis2.registry import MODELS
-from trellis2.sparse.nn import set_conv_backend
-from trellis2.systems.optim import build_optimizer, build_scheduler
-from trellis2.utils.weights import (
+from trellis2.models.weights import (
     CHECKPOINT_META_KEY,
     EMA_STATE_KEY,
     LoadReport,
@@ -50,9 +46,10 @@ from trellis2.utils.weights import (
     few_ema_updates_warning,
     load_state_dict_tolerant,
     module_state_from_checkpoint,
-    read_state_dict,
-    state_dict_from_object,
+    read_weights_file,
 )
+from trellis2.sparse.nn import set_conv_backend
+from trellis2.systems.optim import build_optimizer, build_scheduler
 
 __all__ = ["TrainingSystem", "build_optimizer", "build_scheduler"]
 
@@ -79,19 +76,6 @@ class TrainingSystem(pl.LightningModule):
         self.last_step_skipped = False
 
     # --- models ----------------------------------------------------------------------------------
-    @staticmethod
-    def build_model(spec: Mapping[str, Any]) -> nn.Module:
-        """Instantiate ``MODELS[spec["name"]](**rest)``."""
-        if not isinstance(spec, Mapping) or "name" not in spec:
-            raise ValueError(f"a model config needs a 'name' key (a MODELS registry name), got {spec!r}")
-        kwargs = {k: v for k, v in spec.items() if k != "name"}
-        cls = MODELS.get(spec["name"])
-        try:
-            inspect.signature(cls).bind(**kwargs)
-        except TypeError as exc:
-            raise TypeError(f"model {spec['name']!r}: {exc}; accepted: {inspect.signature(cls)}") from None
-        return cls(**kwargs)
-
     def exportable_modules(self) -> dict[str, tuple[nn.Module, Mapping[str, Any]]]:
         """``{export name: (module, model config)}``; the default exports ``self.model``."""
         model = getattr(self, "model", None)
@@ -217,11 +201,6 @@ def _note_weights(report: LoadReport, source: str, checkpoint: Optional[Mapping[
 
 def _read_init_file(path: Path) -> tuple[Optional[dict[str, Any]], Optional[dict[str, torch.Tensor]]]:
     """``(checkpoint, None)`` for a Lightning checkpoint, ``(None, state dict)`` for a weights file."""
-    if not path.is_file():
+    if not path.exists():
         raise FileNotFoundError(f"init_from: file not found: {path}")
-    if path.suffix == ".safetensors":
-        return None, read_state_dict(path)
-    obj = torch.load(path, map_location="cpu", weights_only=True)
-    if isinstance(obj, dict) and isinstance(obj.get("state_dict"), dict) and "pytorch-lightning_version" in obj:
-        return obj, None
-    return None, state_dict_from_object(obj, path)
+    return read_weights_file(path)

@@ -46,15 +46,9 @@ from trellis2.flow import (
     ops_for,
     velocity_target,
 )
+from trellis2.models.loading import load_model
 from trellis2.registry import FLOW_SAMPLERS, SYSTEMS
 from trellis2.systems.base import TrainingSystem
-from trellis2.utils.weights import (
-    CHECKPOINT_META_KEY,
-    load_exported_model,
-    module_state_from_checkpoint,
-    read_checkpoint,
-    read_state_dict,
-)
 
 __all__ = ["FlowInputs", "FlowMatchingSystem", "FrozenModules", "load_frozen_module"]
 
@@ -91,35 +85,17 @@ class FrozenModules:
 
 def load_frozen_module(spec: Optional[Mapping[str, Any]], weights: Optional[str], what: str,
                        export: str = "decoder") -> Optional[nn.Module]:
-    """A frozen module from its MODELS config and a weights file (exported ``.safetensors`` + ``.json``, a
-    training checkpoint holding the ``export`` module, or a plain state dict); no weights: random init."""
+    """A frozen module of a system config: its MODELS ``spec`` with ``weights`` (a weights file, or a training
+    checkpoint holding the ``export`` module), or, without a spec, the export or training checkpoint
+    ``weights`` alone; nothing given: ``None``; no weights: random init (with a warning)."""
     if spec is None and not weights:
         return None
-    path = Path(weights) if weights else None
-    if path is not None and not path.is_file():
-        raise FileNotFoundError(f"{what} weights not found: {path}")
-    if path is not None and path.suffix == ".safetensors" and path.with_suffix(".json").is_file():
-        return load_exported_model(path)
-    if spec is None:
-        raise ValueError(f"{what}: {path} needs a model config (or an exported .json next to it)")
-    module = TrainingSystem.build_model(spec)
-    if path is None:
+    if not weights:
         log.warning("%s: no weights given; it keeps its random initialisation", what)
-        return module
-    if path.suffix in (".ckpt", ".pt", ".pth"):
-        ckpt = read_checkpoint(path)
-        exports = (ckpt.get(CHECKPOINT_META_KEY) or {}).get("exports") or {}
-        if export not in exports:
-            raise KeyError(f"{path} exports no {export!r} (it exports {sorted(exports)})")
-        state, _ = module_state_from_checkpoint(ckpt, exports[export]["prefix"], use_ema=True)
-    else:
-        state = read_state_dict(path)
-    own = module.state_dict()
-    missing = sorted(set(own) - set(state))
-    if missing:
-        raise KeyError(f"{path} lacks {len(missing)} {what} keys, e.g. {missing[:3]}")
-    module.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items() if k in own})
-    return module
+        return load_model(spec, what=what)
+    if spec is None:
+        return load_model(weights, export=export, what=what)
+    return load_model(spec, weights=weights, export=export, strict=False, what=what)
 
 
 @SYSTEMS.register("flow_matching")
@@ -158,7 +134,7 @@ class FlowMatchingSystem(TrainingSystem):
         loss_bins: int = DEFAULT_NUM_BINS,
     ):
         super().__init__(model, optimizer, scheduler, grad_checkpointing, seed)
-        self.model = self.build_model(self.model_config)
+        self.model = load_model(self.model_config, what="model")
         self.timestep_sampler = build_timestep_sampler(timestep_sampler)
         if not 0.0 <= p_uncond <= 1.0:
             raise ValueError(f"p_uncond must be in [0, 1], got {p_uncond}")

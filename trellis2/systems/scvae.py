@@ -48,7 +48,8 @@ from trellis2.systems.base import TrainingSystem
 from trellis2.models.scvae.mesh import decoded_ovoxels, ovoxel_meshes
 from trellis2.render import (VoxelAttributes, get_rasterizer, load_lpips, lpips_loss, render_mesh,
                              sample_training_cameras, ssim, textured_mesh_from_asset)
-from trellis2.utils.weights import LoadReport, load_state_dict_tolerant, read_state_dict
+from trellis2.models.loading import load_model
+from trellis2.models.weights import LoadReport, load_state_dict_tolerant, read_state_dict
 
 __all__ = [
     "SCVAESystem",
@@ -119,8 +120,8 @@ class SCVAESystem(TrainingSystem):
                 f"{type(self).__name__}: model.decoder.name must be one of {list(self.decoder_names)}, "
                 f"got {self.model_config['decoder'].get('name')!r}"
             )
-        self.encoder = self.build_model(self.model_config["encoder"])
-        self.decoder = self.build_model(self.model_config["decoder"])
+        self.encoder = load_model(self.model_config["encoder"], what="encoder")
+        self.decoder = load_model(self.model_config["decoder"], what="decoder")
         if self.encoder.latent_channels != self.decoder.latent_channels:
             raise ValueError(
                 f"encoder latent_channels ({self.encoder.latent_channels}) != decoder latent_channels "

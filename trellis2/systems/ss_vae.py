@@ -40,9 +40,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from trellis2.models.loading import load_model
+from trellis2.models.weights import LoadReport, load_state_dict_tolerant
 from trellis2.registry import SYSTEMS
 from trellis2.systems.base import TrainingSystem, _read_init_file
-from trellis2.utils.weights import LoadReport, load_state_dict_tolerant
 
 __all__ = ["SSVAESystem", "LOSS_TYPES", "occupancy_losses", "occupancy_iou", "occupancy_views"]
 
@@ -119,8 +120,8 @@ class SSVAESystem(TrainingSystem):
         if loss["type"] not in LOSS_TYPES:
             raise ValueError(f"ss_vae.loss.type: unknown {loss['type']!r}; known: {', '.join(LOSS_TYPES)}")
         self.loss_type, self.kl_weight = str(loss["type"]), float(loss["kl"])
-        self.encoder = self.build_model(self.model_config["encoder"])
-        self.decoder = self.build_model(self.model_config["decoder"])
+        self.encoder = load_model(self.model_config["encoder"], what="encoder")
+        self.decoder = load_model(self.model_config["decoder"], what="decoder")
         if self.encoder.latent_channels != self.decoder.latent_channels:
             raise ValueError(f"encoder latent_channels ({self.encoder.latent_channels}) != decoder latent_channels "
                              f"({self.decoder.latent_channels})")

@@ -12,6 +12,7 @@ from typing import Any, Mapping, Optional
 import torch
 import torch.nn.functional as F
 
+from trellis2.models.loading import load_model
 from trellis2.registry import SYSTEMS
 from trellis2.systems.base import TrainingSystem
 
@@ -33,7 +34,7 @@ class ToyRegressionSystem(TrainingSystem):
         if loss not in ("mse", "l1"):
             raise ValueError(f"toy_regression: loss must be 'mse' or 'l1', got {loss!r}")
         self.loss_name = loss
-        self.model = self.build_model(self.model_config)
+        self.model = load_model(self.model_config)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.model(x)

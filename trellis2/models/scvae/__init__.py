@@ -1,7 +1,7 @@
 """SC-VAE: the paper's Sparse Compression VAE (shape and material encoders/decoders).
 
 Registered in :data:`trellis2.registry.MODELS` as ``scvae_encoder``, ``scvae_shape_decoder`` and
-``scvae_material_decoder``; the paper-size, small and tiny configurations are conf/model_preset/scvae_*/{paper,small,tiny}.yaml (:func:`trellis2.models.build.build`).
+``scvae_material_decoder``; the paper-size, small and tiny configurations are conf/model_preset/scvae_*/{paper,small,tiny}.yaml (:func:`trellis2.models.build`).
 """
 
 from ...registry import MODELS
@@ -14,7 +14,7 @@ from .features import (
     encode_shape_features,
 )
 from .guide import SubdivisionGuide
-from .official import load_official_weights, map_official_state_dict
+from .official import map_official_state_dict
 
 MODELS.add("scvae_encoder", SCVAEEncoder)
 MODELS.add("scvae_shape_decoder", ShapeDecoder)
@@ -38,6 +38,5 @@ __all__ = [
     "encode_shape_features",
     "encode_material_features",
     "decode_material_features",
-    "load_official_weights",
     "map_official_state_dict",
 ]

@@ -1,4 +1,4 @@
-"""Loading the released TRELLIS.2 SC-VAE weights.
+"""The released TRELLIS.2 SC-VAE weights and configurations: per-network files placed, official classes built.
 
 Our modules use the official parameter names and shapes one-to-one (``input_layer``, ``blocks.i.j.*``,
 ``to_latent``, ``from_latent``, ``output_layer``; submanifold conv weights (Co, kX, kY, kZ, Ci)), so an
@@ -8,10 +8,11 @@ placement: the release ships one ``.safetensors`` file per network (e.g.
 ``shape_enc_next_dc_f16c32_fp16.safetensors``), while a training system holds both networks under
 the prefixes ``encoder.`` and ``decoder.``. :func:`map_official_state_dict` recognises which network a
 file holds by its key set and adds the prefix; weights are stored fp16 and are cast to the target
-dtype on load.
+dtype on load. One network alone loads with :func:`trellis2.models.load_model`
+(``load_model({"name": "scvae_encoder", "preset": "paper"}, weights=<file>)``).
 
 The official checkpoint configurations (``{"name": <class>, "args": {...}}``) map to our classes through
-:data:`trellis2.registry.OFFICIAL_MODELS` (``trellis2.models.build_official(name, args)``):
+:data:`trellis2.registry.OFFICIAL_MODELS` (``trellis2.models.load_model({"name": name, "args": args})``):
 ``FlexiDualGridVaeEncoder`` and ``SparseUnetVaeEncoder`` → :class:`~.encoder.SCVAEEncoder`,
 ``FlexiDualGridVaeDecoder`` → :class:`~.decoder.ShapeDecoder`, ``SparseUnetVaeDecoder`` →
 :class:`~.decoder.MaterialDecoder` (``pred_subdiv: false``, the released texture decoder) or
@@ -21,8 +22,7 @@ official ``use_fp16`` has no counterpart (parameters stay fp32, precision comes 
 
 from __future__ import annotations
 
-from pathlib import Path
-from typing import Mapping, Union
+from typing import Mapping
 
 import torch
 from torch import nn
@@ -31,24 +31,7 @@ from ...registry import OFFICIAL_MODELS
 from .decoder import MaterialDecoder, SCVAEDecoder, ShapeDecoder
 from .encoder import SCVAEEncoder
 
-__all__ = ["map_official_state_dict", "load_official_weights", "read_state_dict", "official_stage_kwargs"]
-
-
-def read_state_dict(path: Union[str, Path]) -> dict[str, torch.Tensor]:
-    """Tensors of a ``.safetensors`` file or a torch checkpoint (``state_dict`` key honoured)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"weights file not found: {path}")
-    if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
-        return load_file(str(path))
-    obj = torch.load(str(path), map_location="cpu", weights_only=True)
-    if isinstance(obj, Mapping) and "state_dict" in obj and isinstance(obj["state_dict"], Mapping):
-        obj = obj["state_dict"]
-    if not isinstance(obj, Mapping):
-        raise ValueError(f"{path} does not hold a state dict")
-    return dict(obj)
+__all__ = ["map_official_state_dict", "official_stage_kwargs"]
 
 
 def map_official_state_dict(
@@ -81,27 +64,6 @@ def map_official_state_dict(
             details.append(f"{prefix}: {len(extra)} unknown keys (e.g. {extra[:3]})")
         raise ValueError("the weights match none of the networks: " + "; ".join(details))
     return {f"{best}.{k}": v for k, v in state_dict.items()}
-
-
-def load_official_weights(module: nn.Module, path_or_state_dict, strict: bool = True) -> nn.Module:
-    """Load official weights into one network (encoder or decoder), casting to its dtype.
-
-    With ``strict`` every parameter must be present with the same shape; the error lists what differs.
-    """
-    sd = path_or_state_dict if isinstance(path_or_state_dict, Mapping) else read_state_dict(path_or_state_dict)
-    own = module.state_dict()
-    missing = sorted(set(own) - set(sd))
-    unexpected = sorted(set(sd) - set(own))
-    mismatched = sorted(k for k in set(own) & set(sd) if tuple(own[k].shape) != tuple(sd[k].shape))
-    if strict and (missing or unexpected or mismatched):
-        raise ValueError(
-            f"official weights do not fit {type(module).__name__}: {len(missing)} missing (e.g. {missing[:3]}), "
-            f"{len(unexpected)} unexpected (e.g. {unexpected[:3]}), {len(mismatched)} with other shapes "
-            f"(e.g. {mismatched[:3]})"
-        )
-    cast = {k: v.to(own[k].dtype) for k, v in sd.items() if k in own and k not in mismatched}
-    module.load_state_dict(cast, strict=False)
-    return module
 
 
 # --------------------------------------------------------------------------------------------------

@@ -1,4 +1,5 @@
-"""Weight files: reading state dicts, tolerant partial loading with a report, and the export format.
+"""Weight files: reading checkpoints and state dicts, tolerant partial loading with a report, and the
+export format.
 
 Export format (written by ``tools/export_weights.py``): per exported module ``NAME``,
 ``NAME.safetensors`` (the module's own state dict keys) and ``NAME.json``::
@@ -6,8 +7,8 @@ Export format (written by ``tools/export_weights.py``): per exported module ``NA
     {"format": "trellis2.weights/1", "model": {"name": <MODELS registry name>, ...constructor args},
      "weights": "ema" | "raw", "global_step": int, "source": <checkpoint file name>}
 
-so ``load_exported_model(path)`` can rebuild the module through the ``MODELS`` registry without the
-training code.
+so :func:`trellis2.models.load_model` can rebuild the module through the ``MODELS`` registry without
+the training code.
 """
 
 from __future__ import annotations
@@ -19,7 +20,6 @@ from pathlib import Path
 from typing import Any, Mapping, Optional
 
 import torch
-from trellis2.registry import MODELS
 
 __all__ = [
     "ema_info",
@@ -29,20 +29,21 @@ __all__ = [
     "SHARDED_META_FILE",
     "EMA_STATE_KEY",
     "LoadReport",
+    "TORCH_SUFFIXES",
     "read_state_dict",
     "state_dict_from_object",
     "read_checkpoint",
+    "read_weights_file",
     "load_state_dict_tolerant",
     "module_state_from_checkpoint",
     "export_checkpoint",
-    "load_exported_model",
 ]
 
 EXPORT_FORMAT = "trellis2.weights/1"
 CHECKPOINT_META_KEY = "trellis2"  # checkpoint["trellis2"] = {"exports": {name: {"prefix", "model"}}, ...}
 EMA_STATE_KEY = "ema_state_dict"  # checkpoint["ema_state_dict"] = {system state-dict key: averaged tensor}
 
-_TORCH_SUFFIXES = (".pt", ".pth", ".bin", ".ckpt")
+TORCH_SUFFIXES = (".pt", ".pth", ".bin", ".ckpt")
 
 
 SHARDED_META_FILE = "meta.pt"  # the non-tensor part of Lightning's sharded FSDP checkpoint directory
@@ -88,8 +89,14 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     return obj
 
 
+def _load_torch_file(path: Path) -> Any:
+    if path.suffix not in TORCH_SUFFIXES:
+        raise ValueError(f"unsupported weights file {path}: expected .safetensors or one of {TORCH_SUFFIXES}")
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
 def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
-    """A plain state dict from ``.safetensors`` or a torch file (``.pt``/``.pth``/``.bin``).
+    """A plain state dict from ``.safetensors`` or a torch file (``.pt``/``.pth``/``.bin``/``.ckpt``).
 
     A torch file holding ``{"state_dict": ...}`` (a Lightning checkpoint) yields that inner dict.
     """
@@ -100,9 +107,7 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
         from safetensors.torch import load_file
 
         return load_file(str(path), device="cpu")
-    if path.suffix not in _TORCH_SUFFIXES:
-        raise ValueError(f"unsupported weights file {path}: expected .safetensors or one of {_TORCH_SUFFIXES}")
-    return state_dict_from_object(torch.load(path, map_location="cpu", weights_only=True), path)
+    return state_dict_from_object(_load_torch_file(path), path)
 
 
 def state_dict_from_object(obj: Any, source: str | Path = "<object>") -> dict[str, torch.Tensor]:
@@ -112,6 +117,20 @@ def state_dict_from_object(obj: Any, source: str | Path = "<object>") -> dict[st
     if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
         raise ValueError(f"{source} does not hold a state dict of tensors")
     return obj
+
+
+def read_weights_file(path: str | Path) -> tuple[Optional[dict[str, Any]], Optional[dict[str, torch.Tensor]]]:
+    """``(checkpoint, None)`` for a Lightning checkpoint (a file, or a sharded FSDP checkpoint directory),
+    ``(None, state dict)`` for a weights file (``.safetensors``, or a torch file holding a state dict)."""
+    path = Path(path)
+    if path.is_dir():
+        return _read_sharded_checkpoint(path), None
+    if path.is_file() and path.suffix != ".safetensors":
+        obj = _load_torch_file(path)
+        if isinstance(obj, dict) and isinstance(obj.get("state_dict"), dict) and "pytorch-lightning_version" in obj:
+            return obj, None
+        return None, state_dict_from_object(obj, path)
+    return None, read_state_dict(path)
 
 
 @dataclass
@@ -297,19 +316,3 @@ def export_checkpoint(
         config_path.write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
         written += [weights_path, config_path]
     return written
-
-
-def load_exported_model(path: str | Path, *, strict: bool = True) -> torch.nn.Module:
-    """Rebuild a module from ``NAME.safetensors`` + ``NAME.json`` through the ``MODELS`` registry."""
-    path = Path(path)
-    weights_path = path.with_suffix(".safetensors")
-    config_path = path.with_suffix(".json")
-    if not config_path.is_file():
-        raise FileNotFoundError(f"model config not found next to the weights: {config_path}")
-    config = json.loads(config_path.read_text())
-    if config.get("format") != EXPORT_FORMAT:
-        raise ValueError(f"{config_path}: unknown format {config.get('format')!r}, expected {EXPORT_FORMAT!r}")
-    spec = dict(config["model"])
-    model = MODELS.get(spec.pop("name"))(**spec)
-    model.load_state_dict(read_state_dict(weights_path), strict=strict)
-    return model

@@ -1,7 +1,8 @@
 """Model presets: ``conf/model_preset/<name>/<preset>.yaml``, plain YAML files of constructor arguments.
 
-Read with OmegaConf alone (no torch), so the configuration can use them (the ``trellis2.model_preset``
-resolver) before the training stack loads; :func:`trellis2.models.build` builds a model from them.
+Read with OmegaConf alone (no torch; importing :mod:`trellis2.models` loads no model either), so the
+configuration can use them (the ``trellis2.model_preset`` resolver) before the training stack loads;
+:func:`trellis2.models.build` and :func:`trellis2.models.load_model` build a model from them.
 """
 
 from __future__ import annotations
