@@ -12,11 +12,11 @@ import pytest
 import trimesh
 from omegaconf import OmegaConf
 
+from trellis2.models.weights import EXPORT_FORMAT
 from trellis2.pipelines import ImageTo3DPipeline, read_pipeline_spec
 from trellis2.pipelines.release import OFFICIAL_SAMPLER_PARAMS, STAGES
 from trellis2.pipelines.train_tiny import (COSINE_DECAY, SAMPLER_OVERRIDES, SYSTEM_OVERRIDES, TRAINING_STAGES,
                                           TinyGeneratorConfig, train_tiny_generator)
-from trellis2.models.weights import EXPORT_FORMAT
 
 pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_torch_thread")]
 

@@ -6,6 +6,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
+from trellis2.models import load_model
 from trellis2.models.presets import preset_kwargs
 from trellis2.train import compose_config
 
@@ -18,11 +19,8 @@ def _model(experiment: str, *extra: str) -> dict:
 
 
 def _count(spec: dict) -> int:
-    from trellis2.registry import MODELS
-
-    spec = dict(spec)
     with torch.device("meta"):
-        m = MODELS.get(spec.pop("name"))(**spec)
+        m = load_model(spec)
     return sum(p.numel() for p in m.parameters())
 
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 import inspect
 import logging
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Mapping, Optional, Sequence, Union
 
 import torch
