@@ -7,9 +7,9 @@ import json
 import pytest
 import torch
 
+from trellis2.models.weights import read_checkpoint
 from trellis2.train.config import compose_config
 from trellis2.train.run import train
-from trellis2.utils.weights import read_checkpoint
 
 
 @pytest.fixture(scope="module")
