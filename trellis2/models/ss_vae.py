@@ -34,6 +34,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
+from trellis2.models.norms import LayerNorm32
 from trellis2.registry import MODELS, OFFICIAL_MODELS
 
 __all__ = [
@@ -67,15 +68,11 @@ def _channels_last(x: torch.Tensor) -> torch.Tensor:
     return x.contiguous(memory_format=torch.channels_last_3d)
 
 
-class ChannelLayerNorm3d(nn.LayerNorm):
+class ChannelLayerNorm3d(LayerNorm32):
     """LayerNorm over the channel axis of an NCDHW tensor, computed in fp32, returned in the input dtype."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = x.permute(0, 2, 3, 4, 1).float()
-        weight = None if self.weight is None else self.weight.float()
-        bias = None if self.bias is None else self.bias.float()
-        h = F.layer_norm(h, self.normalized_shape, weight, bias, self.eps)
-        return h.permute(0, 4, 1, 2, 3).to(x.dtype)
+        return super().forward(x.permute(0, 2, 3, 4, 1)).permute(0, 4, 1, 2, 3)
 
 
 class ResBlock3d(nn.Module):

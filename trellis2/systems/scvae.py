@@ -41,7 +41,8 @@ from trellis2.models.scvae import (
     encode_shape_features,
     map_official_state_dict,
 )
-from trellis2.models.scvae.losses import binary_accuracy, bce_fp32, kl_divergence, subdivision_losses
+from trellis2.models.losses import kl_divergence
+from trellis2.models.scvae.losses import binary_accuracy, bce_fp32, subdivision_losses
 from trellis2.ovoxel.asset import Asset, Material
 from trellis2.registry import SYSTEMS
 from trellis2.systems.base import TrainingSystem

@@ -40,6 +40,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from trellis2.models.losses import kl_divergence
 from trellis2.registry import SYSTEMS
 from trellis2.systems.base import TrainingSystem, _read_init_file
 from trellis2.utils.weights import LoadReport, load_state_dict_tolerant
@@ -63,11 +64,6 @@ def occupancy_losses(logits: torch.Tensor, target: torch.Tensor, kind: str) -> t
     if kind == "dice_bce":
         return occupancy_losses(logits, target, "dice") + occupancy_losses(logits, target, "bce")
     raise ValueError(f"ss_vae: unknown loss type {kind!r}; known: {', '.join(LOSS_TYPES)}")
-
-
-def kl_divergence(mean: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
-    mean, logvar = mean.float(), logvar.float()
-    return 0.5 * torch.mean(mean.square() + logvar.exp() - logvar - 1.0)
 
 
 def occupancy_iou(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

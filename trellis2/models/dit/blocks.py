@@ -28,8 +28,9 @@ from torch import nn
 
 from trellis2.models.attention import AttentionBackend, Segments
 from trellis2.models.dit.embed import apply_rope
+from trellis2.models.norms import LayerNorm32
 
-__all__ = ["LN_EPS", "TokenBatch", "LayerNorm32", "MultiHeadRMSNorm", "SelfAttention", "CrossAttention",
+__all__ = ["LN_EPS", "TokenBatch", "MultiHeadRMSNorm", "SelfAttention", "CrossAttention",
            "FeedForward", "DiTBlock"]
 
 #: LayerNorm epsilon inside the blocks (official: 1e-6).
@@ -64,13 +65,6 @@ class TokenBatch:
             B = self.segments.batch_size
             return (x.view(B, -1, x.shape[-1]) * g[:, None]).view(x.shape)
         return x * g[self.batch_index]
-
-
-class LayerNorm32(nn.LayerNorm):
-    """LayerNorm computed in fp32, returned in the input dtype."""
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return F.layer_norm(x.float(), self.normalized_shape, self.weight, self.bias, self.eps).to(x.dtype)
 
 
 class MultiHeadRMSNorm(nn.Module):

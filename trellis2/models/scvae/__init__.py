@@ -5,7 +5,7 @@ Registered in :data:`trellis2.registry.MODELS` as ``scvae_encoder``, ``scvae_sha
 """
 
 from ...registry import MODELS
-from .blocks import LayerNorm32, SparseConvNeXtBlock3d, SparseResBlockC2S3d, SparseResBlockS2C3d
+from .blocks import SparseConvNeXtBlock3d, SparseResBlockC2S3d, SparseResBlockS2C3d
 from .decoder import DecoderOutput, MaterialDecoder, SCVAEDecoder, ShapeDecoder, ShapeHeads, VoxelBudgetExceeded
 from .encoder import EncoderOutput, SCVAEEncoder
 from .features import (
@@ -22,7 +22,6 @@ MODELS.add("scvae_material_decoder", MaterialDecoder)
 MODELS.add("scvae_decoder", SCVAEDecoder)
 
 __all__ = [
-    "LayerNorm32",
     "SparseConvNeXtBlock3d",
     "SparseResBlockS2C3d",
     "SparseResBlockC2S3d",

@@ -21,11 +21,11 @@ from torch import nn
 from torch.utils.checkpoint import checkpoint
 
 from ... import sparse as sp
+from ..norms import LayerNorm32
 
 __all__ = [
     "fp32_linear",
     "torso_dtype",
-    "LayerNorm32",
     "SparseConvNeXtBlock3d",
     "SparseResBlockS2C3d",
     "SparseResBlockC2S3d",
@@ -35,15 +35,6 @@ __all__ = [
 #: What an up block may be told about the fine level: the exact fine structure, a child mask or a
 #: ready refinement of the coarse structure.
 UpTarget = Union[sp.SparseStructure, torch.Tensor, sp.Subdivision]
-
-
-class LayerNorm32(nn.LayerNorm):
-    """LayerNorm over the last dim computed in fp32 (the official ``LayerNorm32``), output in the input dtype."""
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
-        w = None if self.weight is None else self.weight.float()
-        b = None if self.bias is None else self.bias.float()
-        return F.layer_norm(x.float(), self.normalized_shape, w, b, self.eps).to(x.dtype)
 
 
 def fp32_linear(layer: nn.Linear, x: torch.Tensor) -> torch.Tensor:

@@ -11,13 +11,7 @@ from typing import Sequence
 import torch
 import torch.nn.functional as F
 
-__all__ = ["kl_divergence", "bce_fp32", "subdivision_losses", "binary_accuracy"]
-
-
-def kl_divergence(mean: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
-    """``0.5·mean(μ² + e^lv − lv − 1)`` — KL to the unit Gaussian, averaged over voxels and channels."""
-    mean, logvar = mean.float(), logvar.float()
-    return 0.5 * torch.mean(mean.square() + logvar.exp() - logvar - 1.0)
+__all__ = ["bce_fp32", "subdivision_losses", "binary_accuracy"]
 
 
 def bce_fp32(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
