@@ -10,7 +10,7 @@ from safetensors.torch import load_file, save_file
 from trellis2.models.build import preset_kwargs
 from trellis2.registry import SYSTEMS
 from trellis2.systems.flow import FlowInputs
-from trellis2.systems.ss_flow import LatentNormalization, SSFlowSystem
+from trellis2.systems.ss_flow import SSFlowSystem
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -92,17 +92,6 @@ def test_flow_loss_matches_the_official_objective():
     assert torch.equal(calls["cond"], torch.zeros_like(cond))
     assert torch.allclose(loss, ref, atol=1e-6)
     assert torch.allclose(per_sample.mean(), loss)
-
-
-def test_latent_normalisation_round_trip_and_bad_stats():
-    norm = LatentNormalization(8, mean=list(range(8)), std=[2.0] * 8)
-    z = torch.randn(2, 8, 4, 4, 4)
-    assert torch.allclose(norm.denormalize(norm.normalize(z)), z, atol=1e-6)
-    assert torch.allclose(norm.normalize(z)[:, 3], (z[:, 3] - 3) / 2)
-    with pytest.raises(ValueError, match="1 or 8 values"):
-        LatentNormalization(8, mean=[0.0, 1.0])
-    with pytest.raises(ValueError, match="std must be > 0"):
-        LatentNormalization(8, std=0.0)
 
 
 def test_validation_generates_logs_iou_and_an_image_for_the_callback(monkeypatch):

@@ -267,7 +267,7 @@ class ImageTo3DPipeline(FlowStages):
             noise = SparseTensor(self._noise(gen, coords.shape[0], flow.in_channels), c)
             with self._on_device(flow):
                 slat = self._sample(spec, flow, noise, cond, bar)
-            return self._denormalize(slat, "shape")
+            return self.normalization["shape"].denormalize(slat)
 
     # -- export --------------------------------------------------------------------------------------
     def export_glb(self, result: GenerationResult, path: Union[str, Path], *, decimation_target: int = 1_000_000,

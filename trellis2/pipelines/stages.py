@@ -16,6 +16,7 @@ from PIL import Image
 from torch import nn
 from tqdm.auto import tqdm
 
+from trellis2.flow.normalization import LatentNormalization
 from trellis2.models.conditioners import ImageConditioner
 from trellis2.models.scvae import SubdivisionGuide, decode_material_features
 from trellis2.pipelines.background import BackgroundRemover
@@ -71,7 +72,7 @@ class FlowStages:
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be fp32 or bf16, got {precision!r}")
         self.device = torch.device(device)
-        self.normalization = {k: (torch.tensor(v[0], dtype=torch.float32), torch.tensor(v[1], dtype=torch.float32))
+        self.normalization = {k: LatentNormalization(len(v[0]), v[0], v[1], what=f"{name}: {k} normalization")
                               for k, v in normalization.items() if v is not None}
         self.conditioner = conditioner.eval()
         self.background_remover = background_remover
@@ -118,14 +119,6 @@ class FlowStages:
                                   **spec.params)
         return out.samples
 
-    def _denormalize(self, x: SparseTensor, key: str) -> SparseTensor:
-        mean, std = (t.to(x.device) for t in self.normalization[key])
-        return x.replace(x.feats * std + mean)
-
-    def _normalize(self, x: SparseTensor, key: str) -> SparseTensor:
-        mean, std = (t.to(x.device) for t in self.normalization[key])
-        return x.replace((x.feats - mean) / std)
-
     def _prepare_image(self, image: Union[Image.Image, str, Path], preprocess: bool) -> Image.Image:
         """The conditioning image: read (a path), alpha kept or background removed, cropped, premultiplied."""
         if isinstance(image, (str, Path)):
@@ -150,9 +143,10 @@ class FlowStages:
         ``alpha`` (N, 1) rows for ``coords`` (N, 4), which the guided decode must land on."""
         with clock.stage("material", total=int(spec.params["steps"])) as bar:
             noise = shape_slat.replace(self._noise(gen, shape_slat.num_voxels, flow.out_channels))
+            shape_cond = self.normalization["shape"].normalize(shape_slat)
             with self._on_device(flow):
-                tex = self._sample(spec, flow, noise, cond, bar, concat_cond=self._normalize(shape_slat, "shape"))
-            tex = self._denormalize(tex, "tex")
+                tex = self._sample(spec, flow, noise, cond, bar, concat_cond=shape_cond)
+            tex = self.normalization["tex"].denormalize(tex)
         with clock.stage("material_decode"), self._on_device(decoder) as tdec, self._autocast():
             tout = tdec(tex, guide=guide)
             if not torch.equal(tout.out.coords, coords.to(tout.out.coords.device)):

@@ -56,7 +56,7 @@ from trellis2.utils.weights import (
     read_state_dict,
 )
 
-__all__ = ["FlowInputs", "FlowMatchingSystem", "FrozenModules", "load_frozen_module"]
+__all__ = ["FlowInputs", "FlowMatchingSystem", "FrozenModules", "conditioner_tokens", "load_frozen_module"]
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +87,20 @@ class FrozenModules:
 
     def get(self, name: str) -> Optional[nn.Module]:
         return self.modules.get(name)
+
+
+def conditioner_tokens(batch: Mapping[str, Any], conditioner: Optional[nn.Module], what: str) -> torch.Tensor:
+    """Condition tokens (B, N, C) of an image-conditioned batch, in fp32: its pre-computed ``cond``, or the
+    frozen ``conditioner`` on its ``image``; ``what`` names the system in errors."""
+    if "cond" in batch:
+        cond = batch["cond"]
+    elif "image" in batch:
+        if conditioner is None:
+            raise ValueError(f"{what}: the batch holds `image` but no conditioner is configured")
+        cond = conditioner(batch["image"])
+    else:
+        raise KeyError(f"{what}: a batch needs an `image` or pre-computed `cond`, got {sorted(batch)}")
+    return cond.float()
 
 
 def load_frozen_module(spec: Optional[Mapping[str, Any]], weights: Optional[str], what: str,

@@ -45,13 +45,13 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
-from typing import Any, Mapping, Optional, Sequence, Union
+from typing import Any, Mapping, Optional, Union
 
 import numpy as np
 import torch
-from torch import nn
 
 from trellis2 import sparse as sp
+from trellis2.flow.normalization import LatentNormalization
 from trellis2.metrics.geometry import mesh_distance
 from trellis2.metrics.image import PSNR_CAP_DB
 from trellis2.models.conditioners import build_conditioner
@@ -60,9 +60,10 @@ from trellis2.models.scvae import SubdivisionGuide, VoxelBudgetExceeded
 from trellis2.models.scvae.mesh import decoded_ovoxels, ovoxel_meshes
 from trellis2.registry import SYSTEMS
 from trellis2.render import VoxelAttributes, eval_cameras, render_mesh
-from trellis2.systems.flow import FlowInputs, FlowMatchingSystem, FrozenModules, load_frozen_module
+from trellis2.systems.flow import (FlowInputs, FlowMatchingSystem, FrozenModules, conditioner_tokens,
+                                   load_frozen_module)
 
-__all__ = ["OFFICIAL_LATENT_STATS", "SparseLatentNormalization", "resolve_latent_stats", "SLatFlowSystem",
+__all__ = ["OFFICIAL_LATENT_STATS", "resolve_latent_stats", "SLatFlowSystem",
            "ShapeFlowSystem", "MaterialFlowSystem", "attribute_psnr"]
 
 log = logging.getLogger(__name__)
@@ -116,30 +117,6 @@ def resolve_latent_stats(spec: StatsSpec, kind: str) -> Optional[dict[str, list[
     return {"mean": list(spec["mean"]), "std": list(spec["std"])}
 
 
-class SparseLatentNormalization(nn.Module):
-    """Per-channel ``(z − mean) / std`` of sparse latent features (N, C); no stats: the identity."""
-
-    def __init__(self, channels: int, stats: Optional[Mapping[str, Sequence[float]]] = None, what: str = "latent_stats"):
-        super().__init__()
-        mean = torch.zeros(channels) if stats is None else torch.as_tensor(stats["mean"], dtype=torch.float32).flatten()
-        std = torch.ones(channels) if stats is None else torch.as_tensor(stats["std"], dtype=torch.float32).flatten()
-        if mean.numel() != channels or std.numel() != channels:
-            raise ValueError(f"{what}: mean/std need {channels} values (the latent channels), got "
-                             f"{mean.numel()} / {std.numel()}")
-        if not bool((std > 0).all()):
-            raise ValueError(f"{what}: std must be > 0")
-        self.register_buffer("mean", mean, persistent=False)
-        self.register_buffer("std", std, persistent=False)
-
-    def normalize(self, z: sp.SparseTensor) -> sp.SparseTensor:
-        f = z.feats.float()
-        return z.replace((f - self.mean.to(f.device)) / self.std.to(f.device))
-
-    def denormalize(self, z: sp.SparseTensor) -> sp.SparseTensor:
-        f = z.feats.float()
-        return z.replace(f * self.std.to(f.device) + self.mean.to(f.device))
-
-
 def _decoder_spec(spec: Optional[Mapping[str, Any]]) -> Optional[dict[str, Any]]:
     """The decoder part of an SC-VAE model config ``{encoder, decoder}``, or a decoder config as it is."""
     if spec is None:
@@ -187,7 +164,7 @@ class SLatFlowSystem(FlowMatchingSystem):
             conditioner=None if conditioner is None else build_conditioner(dict(conditioner)),
             decoder=load_frozen_module(_decoder_spec(scvae), scvae_weights, f"{self.kind} SC-VAE decoder"),
         )
-        self.normalization = SparseLatentNormalization(self.model.out_channels)
+        self.normalization = LatentNormalization(self.model.out_channels)
         self._pending_stats: dict[str, tuple[StatsSpec, str]] = {}
         self.set_stats("normalization", latent_stats, self.kind)
         self.val_samples, self.log_images = int(val_samples), int(log_images)
@@ -208,8 +185,9 @@ class SLatFlowSystem(FlowMatchingSystem):
             self._pending_stats[attr] = (spec, kind)
             return
         current = getattr(self, attr)
-        setattr(self, attr, SparseLatentNormalization(current.mean.numel(), resolve_latent_stats(spec, kind),
-                                                      what=f"{kind} latent stats").to(current.mean.device))
+        stats = resolve_latent_stats(spec, kind) or {}
+        setattr(self, attr, LatentNormalization(current.mean.numel(), stats.get("mean"), stats.get("std"),
+                                                what=f"{kind} latent stats").to(current.mean.device))
 
     def setup(self, stage: str) -> None:
         super().setup(stage)
@@ -267,16 +245,7 @@ class SLatFlowSystem(FlowMatchingSystem):
 
     def condition(self, batch: Mapping[str, Any]) -> torch.Tensor:
         """Conditioner tokens (B, N, C): pre-computed ``cond`` or the conditioner on ``image``."""
-        if "cond" in batch:
-            cond = batch["cond"]
-        elif "image" in batch:
-            conditioner = self.frozen.get("conditioner")
-            if conditioner is None:
-                raise ValueError(f"{self.kind}_flow: the batch holds `image` but no conditioner is configured")
-            cond = conditioner(batch["image"])
-        else:
-            raise KeyError(f"{self.kind}_flow: a batch needs an `image` or pre-computed `cond`, got {sorted(batch)}")
-        return cond.float()
+        return conditioner_tokens(batch, self.frozen.get("conditioner"), f"{self.kind}_flow")
 
     def model_kwargs(self, batch: Mapping[str, Any]) -> dict[str, Any]:
         return {}
@@ -399,7 +368,7 @@ class MaterialFlowSystem(SLatFlowSystem):
         if shape_channels < 1:
             raise ValueError(f"material_flow: the model takes {self.model.in_channels} input channels for "
                              f"{self.model.out_channels} outputs; it needs the shape latent's channels on top")
-        self.shape_normalization = SparseLatentNormalization(shape_channels)
+        self.shape_normalization = LatentNormalization(shape_channels)
         self.set_stats("shape_normalization", shape_stats, "shape")
         shape_dec = load_frozen_module(_decoder_spec(shape_scvae), shape_scvae_weights, "shape SC-VAE decoder")
         if shape_dec is not None:

@@ -30,50 +30,21 @@ takes the official ``ss_flow_img_dit_1_3B_64_bf16.safetensors`` directly (same k
 from __future__ import annotations
 
 import logging
-from typing import Any, Mapping, Optional, Sequence
+from typing import Any, Mapping, Optional
 
 import numpy as np
 import torch
-from torch import nn
 
+from trellis2.flow.normalization import LatentNormalization
 from trellis2.models.conditioners import build_conditioner
 from trellis2.registry import SYSTEMS
-from trellis2.systems.flow import FlowInputs, FlowMatchingSystem, FrozenModules, load_frozen_module
+from trellis2.systems.flow import (FlowInputs, FlowMatchingSystem, FrozenModules, conditioner_tokens,
+                                   load_frozen_module)
 from trellis2.systems.ss_vae import occupancy_iou, occupancy_views
 
-__all__ = ["SSFlowSystem", "LatentNormalization"]
+__all__ = ["SSFlowSystem"]
 
 log = logging.getLogger(__name__)
-
-class LatentNormalization(nn.Module):
-    """Per-channel ``(z − mean) / std`` of dense latents (B, C, ...); ``None`` stats are the identity."""
-
-    def __init__(self, channels: int, mean: Optional[Sequence[float]] = None, std: Optional[Sequence[float]] = None):
-        super().__init__()
-        mean = torch.zeros(channels) if mean is None else torch.as_tensor(mean, dtype=torch.float32).flatten()
-        std = torch.ones(channels) if std is None else torch.as_tensor(std, dtype=torch.float32).flatten()
-        if mean.numel() == 1:
-            mean = mean.expand(channels).clone()
-        if std.numel() == 1:
-            std = std.expand(channels).clone()
-        if mean.numel() != channels or std.numel() != channels:
-            raise ValueError(f"latent_stats: mean/std need 1 or {channels} values, got {mean.numel()} / {std.numel()}")
-        if not bool((std > 0).all()):
-            raise ValueError("latent_stats: std must be > 0")
-        self.register_buffer("mean", mean, persistent=False)
-        self.register_buffer("std", std, persistent=False)
-
-    def _shape(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        view = (1, -1) + (1,) * (z.dim() - 2)
-        return self.mean.view(view).to(z.dtype), self.std.view(view).to(z.dtype)
-
-    def normalize(self, z: torch.Tensor) -> torch.Tensor:
-        mean, std = self._shape(z)
-        return (z - mean) / std
-
-    def denormalize(self, z: torch.Tensor) -> torch.Tensor:
-        mean, std = self._shape(z)
-        return z * std + mean
 
 
 @SYSTEMS.register("ss_flow")
@@ -137,16 +108,7 @@ class SSFlowSystem(FlowMatchingSystem):
 
     def condition(self, batch: Mapping[str, Any]) -> torch.Tensor:
         """Conditioner tokens (B, N, C): pre-computed ``cond`` or the conditioner on ``image``."""
-        if "cond" in batch:
-            cond = batch["cond"]
-        elif "image" in batch:
-            conditioner = self.frozen.get("conditioner")
-            if conditioner is None:
-                raise ValueError("ss_flow: the batch holds `image` but no conditioner is configured")
-            cond = conditioner(batch["image"])
-        else:
-            raise KeyError(f"ss_flow: a batch needs an `image` or pre-computed `cond`, got {sorted(batch)}")
-        return cond.float()
+        return conditioner_tokens(batch, self.frozen.get("conditioner"), "ss_flow")
 
     def flow_inputs(self, batch: Mapping[str, Any]) -> FlowInputs:
         return FlowInputs(self.latents(batch), self.condition(batch))
