@@ -28,7 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from trellis2.data.checks import AssetCheckError, inspect_asset_file, check_mesh_arrays, check_voxel_count  # noqa: E402
+from trellis2.data.checks import inspect_asset_file, check_voxel_count  # noqa: E402
 from trellis2.ovoxel.errors import OVoxelError  # noqa: E402
 
 
@@ -45,6 +45,7 @@ def _timed(label: str, fn, *args, **kwargs):
 def cmd_to_ovoxel(args: argparse.Namespace) -> None:
     from trellis2.ovoxel import mesh_to_ovoxel
     from trellis2.ovoxel.asset import load_asset
+    from trellis2.ovoxel.convert import check_mesh_arrays
     from trellis2.ovoxel.material import voxelize_material
     from trellis2.ovoxel.storage import write_ovoxel
 
@@ -138,7 +139,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     try:
         args.fn(args)
-    except (AssetCheckError, OVoxelError, OSError) as exc:   # bad input: one line, no traceback
+    except (OVoxelError, OSError) as exc:   # bad input: one line, no traceback
         print(f"convert {args.cmd}: error: {exc}", file=sys.stderr)
         return 2
     return 0

@@ -3,16 +3,10 @@ import struct
 import numpy as np
 import pytest
 
-from trellis2.data.checks import (
-    CorruptAssetError,
-    InvalidMeshError,
-    MissingResourceError,
-    UnsupportedFormatError,
-    inspect_asset_file,
-    check_mesh_arrays,
-)
+from trellis2.data.checks import inspect_asset_file
 from trellis2.data.synthetic import make_asset
 from trellis2.ovoxel.asset import SUPPORTED_SUFFIXES
+from trellis2.ovoxel.errors import CorruptAssetError, MissingResourceError, UnsupportedFormatError
 
 
 def test_truncated_glb(tmp_path):
@@ -74,20 +68,6 @@ def test_shared_meshes_pass(shared_meshes):
     assert len(paths) >= 10
     for p in paths:
         inspect_asset_file(p)
-
-
-def test_mesh_arrays():
-    v = np.zeros((3, 3))
-    f = np.array([[0, 1, 2]])
-    check_mesh_arrays(v, f)
-    with pytest.raises(InvalidMeshError, match="empty"):
-        check_mesh_arrays(np.zeros((0, 3)), np.zeros((0, 3), int))
-    bad = v.copy()
-    bad[1, 2] = np.nan
-    with pytest.raises(InvalidMeshError, match="non-finite"):
-        check_mesh_arrays(bad, f)
-    with pytest.raises(InvalidMeshError, match="out of range"):
-        check_mesh_arrays(v, f + 1)
 
 
 @pytest.mark.parametrize("suffix", SUPPORTED_SUFFIXES)

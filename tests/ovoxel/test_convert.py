@@ -8,6 +8,7 @@ import trimesh
 from trellis2.ovoxel import (EmptyMeshError, FaceIndexError, MeshInputError, NonFiniteVerticesError,
                              mesh_to_ovoxel, ovoxel_to_mesh)
 from trellis2.ovoxel.asset import load_asset, normalize_vertices
+from trellis2.ovoxel.convert import check_mesh_arrays
 from trellis2.ovoxel.distance import mesh_distance, point_mesh_distance
 
 from ovoxel_testutils import SCALE, boundary_and_nonmanifold_edges, icosphere
@@ -222,6 +223,20 @@ def test_bad_mesh_input_raises_specific_errors(make, error, pattern):
     bv, bf = make(v, f)
     with pytest.raises(error, match=pattern):
         mesh_to_ovoxel(bv, bf, 32)
+
+
+def test_mesh_arrays_errors_name_the_mesh():
+    v = np.zeros((3, 3))
+    f = np.array([[0, 1, 2]])
+    check_mesh_arrays(v, f, name="a.obj")
+    with pytest.raises(EmptyMeshError, match="a.obj: empty"):
+        check_mesh_arrays(np.zeros((0, 3)), np.zeros((0, 3), int), name="a.obj")
+    bad = v.copy()
+    bad[1, 2] = np.nan
+    with pytest.raises(NonFiniteVerticesError, match="a.obj: .*non-finite"):
+        check_mesh_arrays(bad, f, name="a.obj")
+    with pytest.raises(FaceIndexError, match="a.obj: .*out of range"):
+        check_mesh_arrays(v, f + 1, name="a.obj")
 
 
 def test_bad_parameters():

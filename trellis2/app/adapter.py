@@ -22,19 +22,19 @@ from typing import Any, Callable, Mapping, Optional, Union
 
 from PIL import Image
 
+from trellis2.ovoxel.asset import SUPPORTED_SUFFIXES
 from trellis2.pipelines import (PIPELINE_TYPES, GenerationResult, ImageTo3DPipeline, PipelineSpec, SamplerSpec,
                                 TexturingPipeline, TexturingResult, preprocess_image)
 from trellis2.pipelines.release import MODEL_KEYS, STAGES, TEXTURING_MODEL_KEYS, TEXTURING_STAGES
 from trellis2.pipelines.spec import model_files
 
-__all__ = ["MAX_SEED", "SAMPLER_CONTROLS", "TEXTURE_SIZES", "MESH_SUFFIXES", "DemoDefaults", "TexturingDefaults",
+__all__ = ["MAX_SEED", "SAMPLER_CONTROLS", "TEXTURE_SIZES", "DemoDefaults", "TexturingDefaults",
            "DemoOutput", "DemoBackend", "TexturingUnavailableError", "PipelinesLoadingError", "random_seed"]
 
 MAX_SEED = 2**31 - 1
 SAMPLER_CONTROLS = ("steps", "guidance_strength", "guidance_rescale", "rescale_t")
 """The per-stage sampler parameters the page shows (the guidance interval stays the pipeline's)."""
 TEXTURE_SIZES = (256, 512, 1024, 2048, 4096)
-MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off")  # what the texturing pipeline reads
 
 
 class TexturingUnavailableError(RuntimeError):
@@ -229,8 +229,8 @@ class DemoBackend:
             raise TexturingUnavailableError("this demo was started without a texturing pipeline "
                                             "(the pipeline folder has no texturing_pipeline.json / .yaml)")
         mesh = Path(mesh)
-        if mesh.suffix.lower() not in MESH_SUFFIXES:
-            raise ValueError(f"{mesh.name}: a mesh must be one of {', '.join(MESH_SUFFIXES)}")
+        if mesh.suffix.lower() not in SUPPORTED_SUFFIXES:
+            raise ValueError(f"{mesh.name}: a mesh must be one of {', '.join(SUPPORTED_SUFFIXES)}")
         texturing = self.texturing
         result: TexturingResult = texturing.run(mesh, image, seed=int(seed), texture_size=_texture_size(texture_size),
                                                 sampler_params=_controls(sampler_params), progress=progress)

@@ -15,11 +15,12 @@ from typing import Any, Optional
 
 from PIL import Image
 
-from trellis2.app.adapter import (MAX_SEED, MESH_SUFFIXES, SAMPLER_CONTROLS, TEXTURE_SIZES, DemoBackend,
+from trellis2.app.adapter import (MAX_SEED, SAMPLER_CONTROLS, TEXTURE_SIZES, DemoBackend,
                                   PipelinesLoadingError, TexturingUnavailableError, random_seed)
 from trellis2.app.sessions import SessionDirs
 from trellis2.pipelines import GenerationError, ImageReadError
 from trellis2.ovoxel import AssetLoadError, MeshInputError
+from trellis2.ovoxel.asset import SUPPORTED_SUFFIXES
 from trellis2.pipelines.release import STAGES, TEXTURING_STAGES
 
 try:
@@ -169,8 +170,9 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
                                 "when it has none) and gets baked PBR textures.")
                     with gr.Row():
                         with gr.Column(scale=1):
-                            t_mesh = gr.File(label=f"Mesh ({', '.join(MESH_SUFFIXES)})", file_types=list(MESH_SUFFIXES),
-                                             type="filepath", elem_id="texturing-mesh")
+                            t_mesh = gr.File(label=f"Mesh ({', '.join(SUPPORTED_SUFFIXES)})",
+                                             file_types=list(SUPPORTED_SUFFIXES), type="filepath",
+                                             elem_id="texturing-mesh")
                             t_image = gr.Image(label="Image", type="pil", image_mode=None,
                                                sources=["upload", "clipboard"], height=300, elem_id="texturing-image")
                             t_cond = gr.Image(label="Preprocessed (what the model sees)", type="pil",

@@ -3,8 +3,9 @@
 Mesh loaders are lenient: trimesh turns a truncated GLB into a trimmed scene or an exception deep inside
 its parser, a text file named ``.obj`` into an empty mesh, and a missing texture into a warning and an
 untextured mesh. Data preparation wants each of these recorded as a failure with a reason a person can act
-on, so :func:`inspect_asset_file` inspects the container before any loader sees it, and
-:func:`check_mesh_arrays` checks the arrays a loader produced.
+on, so :func:`inspect_asset_file` inspects the container before any loader sees it, raising the asset
+errors of :mod:`trellis2.ovoxel.errors`; :func:`trellis2.ovoxel.convert.check_mesh_arrays` checks the
+arrays a loader produced.
 """
 
 from __future__ import annotations
@@ -15,21 +16,13 @@ import struct
 from pathlib import Path
 from typing import Iterator
 from urllib.parse import unquote
-from trellis2.ovoxel.asset import SUPPORTED_SUFFIXES
-from trellis2.ovoxel.convert import check_mesh_arrays as check_ovoxel_input
-from trellis2.ovoxel.errors import MeshInputError
 
+from trellis2.ovoxel.asset import check_asset_file, read_gltf_json
+from trellis2.ovoxel.errors import CorruptAssetError, EmptyOVoxelError, MissingResourceError, UnsupportedFormatError
 
 __all__ = [
     "MISSING_MATERIAL_LIBRARY",
-    "AssetCheckError",
-    "UnsupportedFormatError",
-    "CorruptAssetError",
-    "MissingResourceError",
-    "InvalidMeshError",
-    "EmptyOVoxelError",
     "inspect_asset_file",
-    "check_mesh_arrays",
     "check_voxel_count",
     "referenced_files",
 ]
@@ -37,30 +30,6 @@ __all__ = [
 # warning prefix of an OBJ whose material library is missing: its geometry is used, its "material" (a
 # loader default) is not
 MISSING_MATERIAL_LIBRARY = "material library"
-
-
-class AssetCheckError(ValueError):
-    """Base class: an asset file that cannot be used, with the reason in the message."""
-
-
-class UnsupportedFormatError(AssetCheckError):
-    pass
-
-
-class CorruptAssetError(AssetCheckError):
-    """The container is truncated or malformed."""
-
-
-class MissingResourceError(AssetCheckError):
-    """A file the asset references (texture, buffer, material library) does not exist."""
-
-
-class InvalidMeshError(AssetCheckError):
-    """The loaded geometry is empty, non-finite or has out-of-range indices."""
-
-
-class EmptyOVoxelError(AssetCheckError):
-    """The conversion produced no voxels (degenerate or zero-area geometry)."""
 
 
 def _is_external_uri(uri: str) -> bool:
@@ -227,21 +196,6 @@ _CHECKERS = {
 }
 
 
-def _glb_json(path: Path) -> dict | None:
-    """The JSON chunk of a GLB, read from its header alone; None when the container is malformed."""
-    with open(path, "rb") as f:
-        head = f.read(20)
-        if len(head) < 20 or head[:4] != b"glTF":
-            return None
-        chunk_len, chunk_type = struct.unpack_from("<I4s", head, 12)
-        if chunk_type != b"JSON":
-            return None
-        try:
-            return json.loads(f.read(chunk_len).decode("utf-8").rstrip(" \x00"))
-        except (UnicodeDecodeError, json.JSONDecodeError):
-            return None
-
-
 def referenced_files(path: str | os.PathLike) -> list[Path]:
     """The existing files an asset file references, in reference order without repeats: glTF/GLB
     buffers and images with external URIs, an OBJ's material libraries and their texture maps.
@@ -253,14 +207,8 @@ def referenced_files(path: str | os.PathLike) -> list[Path]:
     ext = p.suffix.lower()
     found: list[Path] = []
     if ext in (".gltf", ".glb"):
-        if ext == ".gltf":
-            try:
-                doc = json.loads(p.read_text(encoding="utf-8"))
-            except (UnicodeDecodeError, json.JSONDecodeError):
-                doc = None
-        else:
-            doc = _glb_json(p)
-        if isinstance(doc, dict):
+        doc = read_gltf_json(p)
+        if doc is not None:
             found = [p.parent / unquote(uri) for _, _, uri in _gltf_uris(doc)]
     elif ext == ".obj":
         try:
@@ -282,27 +230,10 @@ def referenced_files(path: str | os.PathLike) -> list[Path]:
 
 
 def inspect_asset_file(path: str | os.PathLike) -> list[str]:
-    """Raise an :class:`AssetCheckError` subclass naming the problem; else return a list of warnings
-    about things that do not stop the asset from being used (e.g. a dangling OBJ ``mtllib``)."""
-    p = Path(path)
-    if not p.is_file():
-        what = "not a file (a folder)" if p.is_dir() else "file not found"
-        raise MissingResourceError(f"{p.name}: {what}")
-    ext = p.suffix.lower()
-    if ext not in _CHECKERS:
-        raise UnsupportedFormatError(f"{p.name}: unsupported extension {ext!r}; supported: {', '.join(SUPPORTED_SUFFIXES)}")
-    if p.stat().st_size == 0:
-        raise CorruptAssetError(f"{p.name}: empty file")
-    return list(_CHECKERS[ext](p) or [])
-
-
-def check_mesh_arrays(vertices, faces, name: str = "mesh") -> None:
-    """Raise :class:`InvalidMeshError` if the geometry is malformed, empty, non-finite or indexes out of
-    range (the checks of :func:`trellis2.ovoxel.check_mesh_arrays`, named after the asset)."""
-    try:
-        check_ovoxel_input(vertices, faces)
-    except MeshInputError as exc:
-        raise InvalidMeshError(f"{name}: {exc}") from exc
+    """Raise a :class:`~trellis2.ovoxel.errors.AssetLoadError` subclass naming the problem; else return a
+    list of warnings about things that do not stop the asset from being used (e.g. a dangling OBJ ``mtllib``)."""
+    p = check_asset_file(path)
+    return list(_CHECKERS[p.suffix.lower()](p) or [])
 
 
 def check_voxel_count(num_voxels: int, resolution: int, name: str = "mesh") -> None:

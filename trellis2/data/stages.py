@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from trellis2.ovoxel.asset import load_asset
-from trellis2.ovoxel.convert import mesh_to_ovoxel
+from trellis2.ovoxel.convert import check_mesh_arrays, mesh_to_ovoxel
 from trellis2.ovoxel.material import voxelize_material
 from trellis2.ovoxel.storage import to_bytes
 from trellis2.render.camera import sphere_cameras
@@ -34,7 +34,7 @@ from trellis2.render.shading import sample_point_lights
 from trellis2.render.textured import render_textured, textured_mesh_from_asset
 
 from . import format as fmt
-from .checks import MISSING_MATERIAL_LIBRARY, inspect_asset_file, check_mesh_arrays, check_voxel_count
+from .checks import MISSING_MATERIAL_LIBRARY, inspect_asset_file, check_voxel_count
 from .filters import voxel_count_key
 
 __all__ = [

@@ -13,18 +13,23 @@ Public API::
     to_bytes / from_bytes / write_ovoxel / read_ovoxel / read_header     ``.ovx`` storage
 """
 
+from . import errors
 from .errors import (
     AssetLoadError,
     AssetNotFoundError,
+    CorruptAssetError,
     CorruptOVoxelFileError,
     EmptyMeshError,
+    EmptyOVoxelError,
     FaceIndexError,
     InvalidOVoxelError,
     MeshInputError,
+    MissingResourceError,
     NonFiniteVerticesError,
     OVoxelError,
     OVoxelFormatError,
     TruncatedOVoxelFileError,
+    UnsupportedFormatError,
     UnsupportedOVoxelVersionError,
 )
 from .structure import DEFAULT_AABB, OVoxel, linear_keys, morton_decode, morton_encode
@@ -60,16 +65,5 @@ __all__ = [
     "write_ovoxel",
     "read_ovoxel",
     "read_header",
-    "OVoxelError",
-    "InvalidOVoxelError",
-    "MeshInputError",
-    "EmptyMeshError",
-    "NonFiniteVerticesError",
-    "FaceIndexError",
-    "AssetLoadError",
-    "AssetNotFoundError",
-    "OVoxelFormatError",
-    "TruncatedOVoxelFileError",
-    "CorruptOVoxelFileError",
-    "UnsupportedOVoxelVersionError",
+    *errors.__all__,
 ]

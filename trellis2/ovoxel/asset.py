@@ -34,9 +34,10 @@ from typing import Optional, Union
 import numpy as np
 
 from .convert import check_mesh_arrays
-from .errors import AssetLoadError, AssetNotFoundError, EmptyMeshError, FaceIndexError, NonFiniteVerticesError
+from .errors import (AssetLoadError, AssetNotFoundError, CorruptAssetError, EmptyMeshError, FaceIndexError,
+                     MissingResourceError, NonFiniteVerticesError, UnsupportedFormatError)
 
-__all__ = ["Material", "Asset", "check_asset_file", "load_asset", "normalize_vertices", "y_up_to_z_up", "z_up_to_y_up",
+__all__ = ["Material", "Asset", "check_asset_file", "read_gltf_json", "load_asset", "normalize_vertices", "y_up_to_z_up", "z_up_to_y_up",
            "SUPPORTED_SUFFIXES", "Y_UP_SUFFIXES"]
 
 SUPPORTED_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off")
@@ -158,20 +159,27 @@ def _stack3(like, cols):
     return torch.stack(cols, dim=-1)
 
 
-def _read_gltf_json(path: Path) -> Optional[dict]:
+def read_gltf_json(path: Union[str, os.PathLike]) -> Optional[dict]:
+    """The JSON document of a ``.gltf`` file or of a ``.glb`` container (its first chunk, read from the header
+    alone), without the mesh loader; None when the container or its JSON is malformed. Raises ``OSError``
+    when the file cannot be read."""
+    path = Path(path)
     try:
         if path.suffix.lower() == ".gltf":
-            return json.loads(path.read_text(encoding="utf-8"))
-        with open(path, "rb") as fh:
-            head = fh.read(20)
-            if len(head) < 20 or head[:4] != b"glTF":
-                return None
-            length, ctype = struct.unpack("<II", head[12:20])
-            if ctype != 0x4E4F534A:
-                return None
-            return json.loads(fh.read(length).decode("utf-8"))
-    except (OSError, ValueError, UnicodeDecodeError):
+            doc = json.loads(path.read_text(encoding="utf-8"))
+        else:
+            with open(path, "rb") as fh:
+                head = fh.read(20)
+                if len(head) < 20 or head[:4] != b"glTF":
+                    return None
+                length, ctype = struct.unpack_from("<I4s", head, 12)
+                if ctype != b"JSON":
+                    return None
+                # the JSON chunk is padded to 4 bytes with spaces (writers that pad with NULs exist)
+                doc = json.loads(fh.read(length).decode("utf-8").rstrip(" \x00"))
+    except (UnicodeDecodeError, json.JSONDecodeError):
         return None
+    return doc if isinstance(doc, dict) else None
 
 
 _GL_COMPONENTS = {5120: "<i1", 5121: "<u1", 5122: "<i2", 5123: "<u2", 5125: "<u4", 5126: "<f4"}
@@ -203,7 +211,7 @@ def _gltf_buffers(path: Path, doc: dict) -> list[bytes]:
         else:
             target = path.parent / unquote(uri)
             if not target.is_file():
-                raise AssetLoadError(f"{path}: buffer {i} references missing file {uri!r}")
+                raise MissingResourceError(f"{path}: buffer {i} references missing file {uri!r}")
             out.append(target.read_bytes())
     return out
 
@@ -377,7 +385,7 @@ def _load_trimesh(path: Path, suffix: str):
     import trimesh
 
     if suffix in (".glb", ".gltf"):
-        doc = _read_gltf_json(path)
+        doc = read_gltf_json(path)
         posed = _apply_skins(path, doc) if isinstance(doc, dict) else None
         if posed is not None:
             return trimesh.load(io.BytesIO(json.dumps(posed).encode()), file_type="gltf",
@@ -517,15 +525,16 @@ def _corner_normals(geom, transform: np.ndarray, faces: np.ndarray, verts: np.nd
 
 def check_asset_file(path: Union[str, os.PathLike], what: str = "asset") -> Path:
     """``path`` as a :class:`~pathlib.Path` when it is a non-empty file of a supported format; otherwise
-    :class:`AssetNotFoundError` / :class:`AssetLoadError` naming the file."""
+    :class:`AssetNotFoundError`, :class:`UnsupportedFormatError` or :class:`CorruptAssetError` naming the file."""
     path = Path(path)
     if not path.is_file():
-        raise AssetNotFoundError(f"{what} file not found: {path}")
+        raise AssetNotFoundError(f"{what} file not found: {path}" + (" (a folder)" if path.is_dir() else ""))
     suffix = path.suffix.lower()
     if suffix not in SUPPORTED_SUFFIXES:
-        raise AssetLoadError(f"{path}: unsupported {what} format {suffix!r}; supported: {', '.join(SUPPORTED_SUFFIXES)}")
+        raise UnsupportedFormatError(f"{path}: unsupported {what} format {suffix!r}; "
+                                     f"supported: {', '.join(SUPPORTED_SUFFIXES)}")
     if path.stat().st_size == 0:
-        raise AssetLoadError(f"cannot read {what} {path}: empty file (0 bytes)")
+        raise CorruptAssetError(f"cannot read {what} {path}: empty file (0 bytes)")
     return path
 
 
@@ -580,7 +589,7 @@ def load_asset(path: Union[str, os.PathLike], *, normalize: bool = True, z_up: O
     else:
         raise AssetLoadError(f"{path} contains no triangle mesh (got {type(loaded).__name__})")
 
-    wraps = _gltf_wraps(_read_gltf_json(path)) if suffix in (".glb", ".gltf") else {}
+    wraps = _gltf_wraps(read_gltf_json(path)) if suffix in (".glb", ".gltf") else {}
     materials: list[Material] = []
     mat_index: dict[int, int] = {}
     all_v, all_f, all_m, all_uv, all_col, all_n = [], [], [], [], [], []

@@ -31,12 +31,23 @@ def _to_numpy(x: ArrayLike, name: str) -> np.ndarray:
         raise MeshInputError(f"{name} must be a NumPy array or torch tensor, got {type(x).__name__}") from exc
 
 
-def check_mesh_arrays(vertices: ArrayLike, faces: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
+def check_mesh_arrays(vertices: ArrayLike, faces: ArrayLike, *, name: Optional[str] = None
+                      ) -> tuple[np.ndarray, np.ndarray]:
     """Validate a triangle mesh and return ``(float64 (V, 3), int64 (F, 3))`` NumPy arrays.
 
     Raises :class:`MeshInputError` (shape/dtype), :class:`EmptyMeshError`, :class:`NonFiniteVerticesError`
-    or :class:`FaceIndexError` with a message that names the problem.
+    or :class:`FaceIndexError` with a message that names the problem (after ``name``, e.g. the asset's file
+    name, when given).
     """
+    try:
+        return _check_mesh_arrays(vertices, faces)
+    except MeshInputError as exc:
+        if name is None:
+            raise
+        raise type(exc)(f"{name}: {exc}") from exc
+
+
+def _check_mesh_arrays(vertices: ArrayLike, faces: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     v = _to_numpy(vertices, "vertices")
     f = _to_numpy(faces, "faces")
     if v.ndim != 2 or v.shape[1] != 3:

@@ -14,8 +14,12 @@ __all__ = [
     "EmptyMeshError",
     "NonFiniteVerticesError",
     "FaceIndexError",
+    "EmptyOVoxelError",
     "AssetLoadError",
     "AssetNotFoundError",
+    "UnsupportedFormatError",
+    "CorruptAssetError",
+    "MissingResourceError",
     "OVoxelFormatError",
     "TruncatedOVoxelFileError",
     "CorruptOVoxelFileError",
@@ -47,12 +51,29 @@ class FaceIndexError(MeshInputError, IndexError):
     """A face refers to a vertex index outside ``[0, num_vertices)``."""
 
 
+class EmptyOVoxelError(OVoxelError, ValueError):
+    """A conversion produced no voxels (degenerate or zero-area geometry)."""
+
+
 class AssetLoadError(OVoxelError, OSError):
-    """An asset file is missing, unreadable or in a format the loader cannot parse."""
+    """An asset file that cannot be used: missing, unreadable or in a format the loader cannot parse; the
+    reason is in the message."""
 
 
 class AssetNotFoundError(AssetLoadError, FileNotFoundError):
     """The asset file does not exist."""
+
+
+class UnsupportedFormatError(AssetLoadError):
+    """The file's format (extension or container version) is not one the loader reads."""
+
+
+class CorruptAssetError(AssetLoadError):
+    """The container is empty, truncated or malformed."""
+
+
+class MissingResourceError(AssetLoadError):
+    """A file the asset references (texture, buffer, material library) does not exist."""
 
 
 class OVoxelFormatError(OVoxelError, ValueError):
