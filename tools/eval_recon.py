@@ -37,7 +37,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off")
 COLUMNS = [
     ("asset", "asset", "{}"),
     ("faces", "faces", "{:d}"),
@@ -72,8 +71,10 @@ def _shard_paths(spec: str) -> list[str] | None:
     if p.is_file() and p.suffix == ".tar":
         return [str(p)]
     if p.is_dir():
+        from trellis2.ovoxel.asset import SUPPORTED_SUFFIXES
+
         tars = sorted(str(x) for x in p.rglob("*.tar"))
-        has_meshes = any(x.suffix.lower() in MESH_SUFFIXES for x in p.iterdir())
+        has_meshes = any(x.suffix.lower() in SUPPORTED_SUFFIXES for x in p.iterdir())
         return tars if tars and not has_meshes else None
     return None
 
@@ -108,11 +109,11 @@ def iter_assets(spec: str, limit: int | None):
     folder = Path(spec)
     if not folder.is_dir():
         raise SystemExit(f"--meshes: {spec} is neither a folder of meshes nor data shards")
-    from trellis2.ovoxel.asset import load_asset
+    from trellis2.ovoxel.asset import SUPPORTED_SUFFIXES, load_asset
 
-    files = sorted(f for f in folder.iterdir() if f.suffix.lower() in MESH_SUFFIXES)
+    files = sorted(f for f in folder.iterdir() if f.suffix.lower() in SUPPORTED_SUFFIXES)
     if not files:
-        raise SystemExit(f"--meshes: no mesh files ({', '.join(MESH_SUFFIXES)}) in {folder}")
+        raise SystemExit(f"--meshes: no mesh files ({', '.join(SUPPORTED_SUFFIXES)}) in {folder}")
     for f in files[:limit] if limit else files:
         try:
             asset = load_asset(f)

@@ -32,7 +32,6 @@ if str(REPO) not in sys.path:
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-MESH_SUFFIXES = {".glb", ".gltf", ".obj", ".ply", ".stl", ".off"}
 KINDS = ("shaded", "normal", "depth")
 
 
@@ -81,11 +80,12 @@ def _ovoxel_asset(path: Path):
 def render_asset(path: Path, cameras, kinds, *, seed: int = 0, background=None, up: str = "auto") -> dict[str, torch.Tensor]:
     """Images (B, C, H, W) in [0, 1] by kind for one asset. ``up`` is a mesh file's up axis (``auto``: y for
     glTF, z otherwise); O-Voxel files are in the Z-up world frame and take only ``auto``."""
+    from trellis2.ovoxel.asset import SUPPORTED_SUFFIXES
     from trellis2.render import load_textured_mesh, render_mesh, render_textured, sample_point_lights, shade
 
     lights = sample_point_lights(cameras, torch.Generator().manual_seed(seed))
     out = {}
-    if path.suffix.lower() in MESH_SUFFIXES:
+    if path.suffix.lower() in SUPPORTED_SUFFIXES:
         mesh = load_textured_mesh(path, z_up={"auto": None, "y": True, "z": False}[up])
         vertices, faces = mesh.vertices, mesh.faces
         if "shaded" in kinds:
