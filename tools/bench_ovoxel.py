@@ -209,7 +209,7 @@ def main(argv=None) -> None:
     torch.set_num_threads(args.threads)
     from trellis2.ovoxel import mesh_to_ovoxel, ovoxel_to_mesh
     from trellis2.ovoxel.asset import load_asset
-    from trellis2.ovoxel.distance import mesh_distance
+    from trellis2.ovoxel.distance import hausdorff_distance
     from trellis2.ovoxel.material import ATTR_LAYOUT, voxelize_material
 
     mesh_dir = Path(args.shared) / "assets" / "meshes"
@@ -263,7 +263,7 @@ def main(argv=None) -> None:
         dists = []
         for ov in (ov64, ov256):
             v, f = ovoxel_to_mesh(ov)
-            d = mesh_distance(asset.vertices, asset.faces, v.numpy(), f.numpy(), samples=args.distance_samples)
+            d = hausdorff_distance(asset.vertices, asset.faces, v.numpy(), f.numpy(), samples=args.distance_samples)
             dists.append(f"{d.hausdorff * ov.resolution:.3f} / {d.mean * ov.resolution:.4f}")
         emu = mesh_to_ovoxel(asset.vertices, asset.faces, 256, emulate_official_precision=True)
         dd = (emu.dual_vertices - ov256.dual_vertices).norm(dim=1)

@@ -9,7 +9,7 @@ from trellis2.ovoxel import (EmptyMeshError, FaceIndexError, MeshInputError, Non
                              mesh_to_ovoxel, ovoxel_to_mesh)
 from trellis2.ovoxel.asset import load_asset, normalize_vertices
 from trellis2.ovoxel.convert import check_mesh_arrays
-from trellis2.ovoxel.distance import mesh_distance, point_mesh_distance
+from trellis2.ovoxel.distance import hausdorff_distance, point_mesh_distance
 
 from ovoxel_testutils import SCALE, boundary_and_nonmanifold_edges, icosphere
 
@@ -60,7 +60,7 @@ def test_sphere_round_trip(sphere, res):
     v, f = sphere
     ov = mesh_to_ovoxel(v, f, res)
     mv, mf = ovoxel_to_mesh(ov)
-    d = mesh_distance(v, f, mv.numpy(), mf.numpy(), samples=60_000)
+    d = hausdorff_distance(v, f, mv.numpy(), mf.numpy(), samples=60_000)
     assert d.hausdorff * res <= 0.05, d
     assert d.mean * res <= 0.005, d
     assert boundary_and_nonmanifold_edges(mf.numpy()) == (0, 0)
@@ -95,7 +95,7 @@ def test_axis_aligned_cube_keeps_sharp_corners():
     v = v * SCALE
     ov = mesh_to_ovoxel(v, f, 32)
     mv, mf = ovoxel_to_mesh(ov)
-    d = mesh_distance(v, f, mv.numpy(), mf.numpy(), samples=60_000)
+    d = hausdorff_distance(v, f, mv.numpy(), mf.numpy(), samples=60_000)
     assert d.hausdorff * 32 <= 0.05, d
     # each of the 8 cube corners is reproduced by a dual vertex
     corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * SCALE
@@ -109,7 +109,7 @@ def test_rotated_cube():
     v, _, _ = normalize_vertices(v @ rot.T)
     ov = mesh_to_ovoxel(v, f, 64)
     mv, mf = ovoxel_to_mesh(ov)
-    d = mesh_distance(v, f, mv.numpy(), mf.numpy(), samples=60_000)
+    d = hausdorff_distance(v, f, mv.numpy(), mf.numpy(), samples=60_000)
     assert d.hausdorff * 64 <= 0.25, d
 
 
@@ -123,7 +123,7 @@ def test_nested_spheres_give_two_components():
     m = trimesh.Trimesh(mv.numpy(), mf.numpy(), process=False)
     m.remove_unreferenced_vertices()
     assert len(m.split(only_watertight=False)) == 2
-    d = mesh_distance(v, f, mv.numpy(), mf.numpy(), samples=60_000)
+    d = hausdorff_distance(v, f, mv.numpy(), mf.numpy(), samples=60_000)
     assert d.hausdorff * 64 <= 0.05, d
 
 
@@ -187,7 +187,7 @@ def test_unwelded_sphere(sphere):
     ov = mesh_to_ovoxel(soup_v, soup_f, 64)
     assert torch.equal(ov.coords, mesh_to_ovoxel(v, f, 64).coords)   # same triangles, same voxels
     mv, mf = ovoxel_to_mesh(ov)
-    d = mesh_distance(v, f, mv.numpy(), mf.numpy(), samples=60_000)
+    d = hausdorff_distance(v, f, mv.numpy(), mf.numpy(), samples=60_000)
     assert d.hausdorff * 64 <= 0.05, d
 
 

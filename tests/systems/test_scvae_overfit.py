@@ -25,7 +25,7 @@ def test_tiny_shape_vae_overfits_one_asset(tmp_path):
     from trellis2.data.synthetic import make_asset
     from trellis2.ovoxel import mesh_to_ovoxel, ovoxel_to_mesh
     from trellis2.ovoxel.asset import load_asset
-    from trellis2.ovoxel.distance import mesh_distance
+    from trellis2.ovoxel.distance import hausdorff_distance
 
     torch.manual_seed(0)
     path = tmp_path / "asset.glb"
@@ -34,7 +34,7 @@ def test_tiny_shape_vae_overfits_one_asset(tmp_path):
     v, f = np.asarray(asset.vertices), np.asarray(asset.faces)
     ov = mesh_to_ovoxel(v, f, RES)
     rv, rf = ovoxel_to_mesh(ov)
-    round_trip = mesh_distance(rv.numpy(), rf.numpy(), v, f, samples=20000).mean * RES
+    round_trip = hausdorff_distance(rv.numpy(), rf.numpy(), v, f, samples=20000).mean * RES
 
     coords = torch.cat([torch.zeros(len(ov.coords), 1, dtype=torch.int32), ov.coords.to(torch.int32)], 1)
     feats = torch.cat([ov.dual_vertices.float(), ov.flags.float()], 1)
@@ -56,7 +56,7 @@ def test_tiny_shape_vae_overfits_one_asset(tmp_path):
         (rec,) = system.reconstruct(batch)
     assert float(metrics["flag_acc"]) >= 0.99, metrics
     assert rec["faces"].shape[0] > 0
-    recon = mesh_distance(rec["vertices"].numpy(), rec["faces"].numpy(), v, f, samples=20000).mean * RES
+    recon = hausdorff_distance(rec["vertices"].numpy(), rec["faces"].numpy(), v, f, samples=20000).mean * RES
     print(f"flag accuracy {float(metrics['flag_acc']):.4f}; mean surface distance: reconstruction {recon:.3f} "
           f"voxel, O-Voxel round trip {round_trip:.3f} voxel")
     assert recon <= round_trip + 1.0, (recon, round_trip, metrics)

@@ -29,7 +29,7 @@ from lightning.pytorch.callbacks import Callback
 from trellis2.registry import CALLBACKS
 
 from .image_log import caption, log_image
-from trellis2.ovoxel.distance import mesh_distance
+from trellis2.ovoxel.distance import hausdorff_distance
 from trellis2.render import VoxelAttributes, eval_cameras, render_mesh
 
 __all__ = ["Reconstruction"]
@@ -114,7 +114,7 @@ class Reconstruction(Callback):
             gv, gf = rec["gt_vertices"].float().cpu(), rec["gt_faces"].cpu()
             views.append(caption(self._normal_views(gv, gf), f"{label}: truth"))
             if self.distance_points and f.numel():
-                d = mesh_distance(v.numpy(), f.numpy(), gv.numpy(), gf.numpy(), samples=self.distance_points)
+                d = hausdorff_distance(v.numpy(), f.numpy(), gv.numpy(), gf.numpy(), samples=self.distance_points)
                 m["distance_mean_voxels"] = d.mean * resolution
                 m["distance_max_voxels"] = d.hausdorff * resolution
             elif self.distance_points:

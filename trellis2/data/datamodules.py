@@ -169,7 +169,7 @@ def shape_sample(key: str, ov, quantize: Callable) -> dict:
     return {"key": key, "coords": ov.coords.to(torch.int16), "shape_u8": shape}
 
 
-def read_ovoxel(raw: Mapping[str, Any], resolution: int):
+def sample_ovoxel(raw: Mapping[str, Any], resolution: int):
     """The sample's O-Voxel at ``resolution`` (a :class:`~trellis2.ovoxel.OVoxel`), or a named error."""
     name = fmt.ovoxel_field(resolution)
     if name not in raw:
@@ -194,7 +194,7 @@ class OVoxelDecoder:
         self.with_mesh = with_mesh
 
     def __call__(self, raw: Mapping[str, Any]) -> dict:
-        ov = read_ovoxel(raw, self.resolution)
+        ov = sample_ovoxel(raw, self.resolution)
         name = fmt.ovoxel_field(self.resolution)
         coords = ov.coords
         if coords.numel() and (coords.min() < 0 or coords.max() >= self.resolution):

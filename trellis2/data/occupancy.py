@@ -18,7 +18,7 @@ from typing import Any, Mapping, Optional, Sequence
 import torch
 
 from ..registry import DATAMODULES
-from .datamodules import ShardDataModule, read_ovoxel
+from .datamodules import ShardDataModule, sample_ovoxel
 from .filters import SampleFilter
 
 __all__ = ["occupancy_cells", "dense_occupancy", "OccupancyDecoder", "collate_occupancy", "OccupancyDataModule"]
@@ -55,7 +55,7 @@ class OccupancyDecoder:
         occupancy_cells(torch.zeros(0, 3), self.resolution, self.grid)  # validates the pair now
 
     def __call__(self, raw: Mapping[str, Any]) -> dict:
-        ov = read_ovoxel(raw, self.resolution)
+        ov = sample_ovoxel(raw, self.resolution)
         cells = occupancy_cells(ov.coords, self.resolution, self.grid)
         return {"key": raw["__key__"], "cells": cells.to(torch.int16), "grid": self.grid}
 

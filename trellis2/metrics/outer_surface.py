@@ -31,11 +31,12 @@ def fibonacci_directions(n: int) -> np.ndarray:
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
 
-def look_at_extrinsics(eye: np.ndarray, target: np.ndarray | None = None) -> np.ndarray:
-    """(V, 4, 4) world→camera matrices, OpenCV convention (x right, y down, z forward)."""
+def _y_up_views_of_origin(eye: np.ndarray) -> np.ndarray:
+    """(V, 4, 4) world→camera matrices (OpenCV: x right, y down, z forward) of cameras at ``eye`` looking at
+    the origin, +y up (+z within 2.6° of the y axis), in float64. The metric's own view frames: the
+    renderers' :func:`trellis2.render.camera.look_at_extrinsics` is +z up and switches axis only at the pole."""
     eye = np.asarray(eye, dtype=np.float64).reshape(-1, 3)
-    target = np.zeros(3) if target is None else np.asarray(target, dtype=np.float64)
-    forward = target - eye
+    forward = -eye
     forward /= np.linalg.norm(forward, axis=1, keepdims=True)
     up = np.tile(np.array([0.0, 1.0, 0.0]), (len(eye), 1))
     near_pole = np.abs(forward @ np.array([0.0, 1.0, 0.0])) > 0.999
@@ -59,7 +60,7 @@ def outer_surface_cameras(
         raise ValueError(f"n_views must be positive, got {n_views}")
     half = math.radians(fov_deg) / 2.0
     distance = bound_radius / math.sin(half)
-    ext = look_at_extrinsics(fibonacci_directions(n_views) * distance)
+    ext = _y_up_views_of_origin(fibonacci_directions(n_views) * distance)
     focal = 0.5 * resolution / math.tan(half)
     intr = np.tile(np.array([[focal, 0, resolution / 2], [0, focal, resolution / 2], [0, 0, 1]], float), (n_views, 1, 1))
     return ext, intr

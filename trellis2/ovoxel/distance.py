@@ -13,7 +13,7 @@ import numpy as np
 from numba import njit, prange
 from ._parallel import threads_for
 
-__all__ = ["point_mesh_distance", "sample_surface", "MeshDistance", "mesh_distance"]
+__all__ = ["point_mesh_distance", "sample_surface", "HausdorffDistance", "hausdorff_distance"]
 
 
 @njit(cache=True, inline="always")
@@ -186,8 +186,8 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, seed: in
 
 
 @dataclass
-class MeshDistance:
-    """Two-sided surface distances (in the units of the inputs)."""
+class HausdorffDistance:
+    """Two-sided surface distances, Hausdorff (max) and mean (in the units of the inputs)."""
 
     hausdorff: float      # max of both directed Hausdorff distances
     mean: float           # mean of both directions' mean distances
@@ -197,13 +197,14 @@ class MeshDistance:
     b_to_a_mean: float
 
 
-def mesh_distance(va, fa, vb, fb, samples: int = 100_000, seed: int = 0) -> MeshDistance:
-    """Sampled two-sided Hausdorff and mean distance between meshes A and B (exact point → mesh)."""
+def hausdorff_distance(va, fa, vb, fb, samples: int = 100_000, seed: int = 0) -> HausdorffDistance:
+    """Sampled two-sided Hausdorff and mean (Euclidean) distance between meshes A and B (exact point → mesh);
+    the paper's MD (mean squared distance) is :func:`trellis2.metrics.geometry.mesh_distance`."""
     pa = sample_surface(va, fa, samples, seed)
     pb = sample_surface(vb, fb, samples, seed + 1)
     dab = point_mesh_distance(pa, vb, fb)
     dba = point_mesh_distance(pb, va, fa)
-    return MeshDistance(
+    return HausdorffDistance(
         hausdorff=float(max(dab.max(), dba.max())),
         mean=float(0.5 * (dab.mean() + dba.mean())),
         a_to_b_max=float(dab.max()), b_to_a_max=float(dba.max()),
