@@ -7,7 +7,8 @@
 * :data:`PIPELINE_TYPES`, :data:`DEFAULT_PIPELINE_TYPE`, :data:`MAX_NUM_TOKENS` (the 1536 cascade cap).
 * :data:`PAPER_MODEL_CONFIGS` — each released checkpoint's ``ckpts/<x>.json`` (``{name, args}``), so a
   paper-size pipeline can be built (e.g. on the meta device) without the weights. The two ``*_1024`` flows
-  share the architecture of the ``*_512`` ones (only their weights differ).
+  share the architecture of the ``*_512`` ones (only their weights differ). :func:`release_model_configs`
+  gives that layout at other sizes (the tiny pipeline's).
 * :data:`TEXTURING_MODEL_KEYS` / :data:`TEXTURING_STAGES` — the models and sampler block of the release's
   ``texturing_pipeline.json`` (mesh + image → PBR textures): the shape SC-VAE encoder
   (:data:`PAPER_SHAPE_ENCODER_CONFIG`, ``ckpts/shape_enc_next_dc_f16c32_fp16``), the two texture flows and the
@@ -16,7 +17,7 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable, Mapping
 
 __all__ = [
     "MODEL_KEYS",
@@ -30,6 +31,7 @@ __all__ = [
     "CASCADE_STEP",
     "PAPER_MODEL_FILES",
     "PAPER_MODEL_CONFIGS",
+    "release_model_configs",
     "paper_pipeline_args",
     "TEXTURING_MODEL_KEYS",
     "TEXTURING_STAGES",
@@ -113,24 +115,34 @@ _SC_DEC = {"model_channels": [1024, 512, 256, 128, 64], "latent_channels": 32, "
            "block_type": _CNX, "up_block_type": ["SparseResBlockC2S3d"] * 4,
            "block_args": [{"use_checkpoint": False}] * 3 + [{"use_checkpoint": True}] * 2, "use_fp16": True}
 
-PAPER_MODEL_CONFIGS: dict[str, dict[str, Any]] = {
-    "sparse_structure_flow_model": {"name": "SparseStructureFlowModel", "args": _flow_args(
-        resolution=16, in_channels=8, out_channels=8)},
-    "sparse_structure_decoder": {"name": "SparseStructureDecoder", "args": {
-        "out_channels": 1, "latent_channels": 8, "num_res_blocks": 2, "num_res_blocks_middle": 2,
-        "channels": [512, 128, 32], "use_fp16": True}},
-    "shape_slat_flow_model_512": {"name": "ElasticSLatFlowModel", "args": _flow_args(
-        resolution=32, in_channels=32, out_channels=32)},
-    "shape_slat_flow_model_1024": {"name": "ElasticSLatFlowModel", "args": _flow_args(
-        resolution=64, in_channels=32, out_channels=32)},
-    "shape_slat_decoder": {"name": "FlexiDualGridVaeDecoder", "args": {"resolution": 256, **_SC_DEC}},
-    "tex_slat_flow_model_512": {"name": "ElasticSLatFlowModel", "args": _flow_args(
-        resolution=32, in_channels=64, out_channels=32)},
-    "tex_slat_flow_model_1024": {"name": "ElasticSLatFlowModel", "args": _flow_args(
-        resolution=64, in_channels=64, out_channels=32)},
-    "tex_slat_decoder": {"name": "SparseUnetVaeDecoder", "args": {"out_channels": 6, "pred_subdiv": False,
-                                                                  **_SC_DEC}},
-}
+
+def release_model_configs(flow_args: Callable[..., dict[str, Any]], ss_decoder_args: Mapping[str, Any],
+                          sc_decoder_args: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """The ``{name, args}`` of every :data:`MODEL_KEYS` model in the release's layout (official class names,
+    resolutions and latent channels) at the given sizes: ``flow_args(resolution=, in_channels=,
+    out_channels=)`` the flow DiTs' args, ``ss_decoder_args`` the SS decoder's, ``sc_decoder_args`` those the
+    two SC-VAE decoders share."""
+    def flow(name: str, resolution: int, in_channels: int, out_channels: int) -> dict[str, Any]:
+        return {"name": name, "args": flow_args(resolution=resolution, in_channels=in_channels,
+                                                out_channels=out_channels)}
+
+    return {
+        "sparse_structure_flow_model": flow("SparseStructureFlowModel", 16, 8, 8),
+        "sparse_structure_decoder": {"name": "SparseStructureDecoder", "args": {
+            "out_channels": 1, "latent_channels": 8, **ss_decoder_args}},
+        "shape_slat_flow_model_512": flow("ElasticSLatFlowModel", 32, 32, 32),
+        "shape_slat_flow_model_1024": flow("ElasticSLatFlowModel", 64, 32, 32),
+        "shape_slat_decoder": {"name": "FlexiDualGridVaeDecoder", "args": {"resolution": 256, **sc_decoder_args}},
+        "tex_slat_flow_model_512": flow("ElasticSLatFlowModel", 32, 64, 32),
+        "tex_slat_flow_model_1024": flow("ElasticSLatFlowModel", 64, 64, 32),
+        "tex_slat_decoder": {"name": "SparseUnetVaeDecoder", "args": {"out_channels": 6, "pred_subdiv": False,
+                                                                      **sc_decoder_args}},
+    }
+
+
+PAPER_MODEL_CONFIGS: dict[str, dict[str, Any]] = release_model_configs(
+    _flow_args, {"num_res_blocks": 2, "num_res_blocks_middle": 2, "channels": [512, 128, 32], "use_fp16": True},
+    _SC_DEC)
 
 
 PAPER_SHAPE_ENCODER_FILE = "ckpts/shape_enc_next_dc_f16c32_fp16"

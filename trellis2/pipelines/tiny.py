@@ -32,7 +32,7 @@ from safetensors.torch import save_file
 from torch import nn
 
 from trellis2.pipelines.release import (MODEL_KEYS, OFFICIAL_SAMPLER_PARAMS, OFFICIAL_SIGMA_MIN, STAGES,
-                                        TEXTURING_MODEL_KEYS, TEXTURING_STAGES)
+                                        TEXTURING_MODEL_KEYS, TEXTURING_STAGES, release_model_configs)
 from trellis2.pipelines.spec import build_pipeline_model
 from trellis2.sparse import SparseTensor
 from trellis2.utils.presets import preset_kwargs
@@ -56,23 +56,8 @@ def _flow(**extra: Any) -> dict[str, Any]:
 _SC = {"model_channels": [64, 32, 16, 8, 8], "latent_channels": 32, "num_blocks": [1, 1, 1, 1, 0],
        "block_type": ["SparseConvNeXtBlock3d"] * 5, "up_block_type": ["SparseResBlockC2S3d"] * 4}
 
-TINY_MODEL_CONFIGS: dict[str, dict[str, Any]] = {
-    "sparse_structure_flow_model": {"name": "SparseStructureFlowModel", "args": _flow(
-        resolution=16, in_channels=8, out_channels=8)},
-    "sparse_structure_decoder": {"name": "SparseStructureDecoder", "args": {
-        "out_channels": 1, "latent_channels": 8, "num_res_blocks": 1, "num_res_blocks_middle": 1,
-        "channels": [32, 16, 8]}},
-    "shape_slat_flow_model_512": {"name": "ElasticSLatFlowModel", "args": _flow(
-        resolution=32, in_channels=32, out_channels=32)},
-    "shape_slat_flow_model_1024": {"name": "ElasticSLatFlowModel", "args": _flow(
-        resolution=64, in_channels=32, out_channels=32)},
-    "shape_slat_decoder": {"name": "FlexiDualGridVaeDecoder", "args": {"resolution": 256, **_SC}},
-    "tex_slat_flow_model_512": {"name": "ElasticSLatFlowModel", "args": _flow(
-        resolution=32, in_channels=64, out_channels=32)},
-    "tex_slat_flow_model_1024": {"name": "ElasticSLatFlowModel", "args": _flow(
-        resolution=64, in_channels=64, out_channels=32)},
-    "tex_slat_decoder": {"name": "SparseUnetVaeDecoder", "args": {"out_channels": 6, "pred_subdiv": False, **_SC}},
-}
+TINY_MODEL_CONFIGS: dict[str, dict[str, Any]] = release_model_configs(
+    _flow, {"num_res_blocks": 1, "num_res_blocks_middle": 1, "channels": [32, 16, 8]}, _SC)
 
 TINY_SHAPE_ENCODER_CONFIG = {"name": "FlexiDualGridVaeEncoder", "args": {
     "model_channels": _SC["model_channels"][::-1], "latent_channels": 32, "num_blocks": [0, 1, 1, 1, 1],
