@@ -37,7 +37,7 @@ if str(REPO_ROOT) not in sys.path:
 from trellis2.models import build, preset_kwargs  # noqa: E402
 from trellis2.models.dit import SavedTensorMeter  # noqa: E402
 from trellis2.sparse import SparseTensor  # noqa: E402
-from trellis2.utils.cpu import cpu_model, matmul_gflops  # noqa: E402
+from trellis2.sparse.cpu import cpu_model, matmul_gflops  # noqa: E402
 
 try:
     from tqdm import tqdm

@@ -6,7 +6,7 @@ Columns: neighbour-map build (ms, kept separate), min-of-N forward and forward+b
 effective GFLOP/s (2·pairs·Ci·Co / t, active pairs only), the ratio to spconv fp32 forward at 1
 thread, saved-for-backward memory. spconv (``pip install spconv``, CPU build) runs at 1 thread, since
 its 2-thread CPU path races; the run also reports that race. The header names the CPU and its measured
-matmul rate per dtype and engine (``torch.mm``; oneDNN for fp32, :mod:`trellis2.utils.cpu`); every row
+matmul rate per dtype and engine (``torch.mm``; oneDNN for fp32, :mod:`trellis2.sparse.cpu`); every row
 shows the rate of the GEMM it runs on ("mm GFLOP/s": its dtype, thread count and engine), so a bf16 row
 on a CPU without bf16 hardware reads as such. The torch backend's fp32 GEMM engine is oneDNN by default
 (``TorchBackend(gemm="auto")``); the ``torch-masked (torch.mm)`` row is the same algorithm on ``torch.mm``,
@@ -44,7 +44,7 @@ if str(REPO_ROOT) not in sys.path:
 
 from trellis2.sparse import build_neighbor_map  # noqa: E402
 from trellis2.sparse.backends.torch_backend import Gemm, TorchBackend, masked_plan, min_block_rows_for  # noqa: E402
-from trellis2.utils.cpu import cpu_model, matmul_gflops, onednn_available  # noqa: E402
+from trellis2.sparse.cpu import cpu_model, matmul_gflops, onednn_available  # noqa: E402
 
 try:
     from tqdm import tqdm

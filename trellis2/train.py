@@ -81,7 +81,7 @@ from trellis2.registry import (  # noqa: E402
 from trellis2.render.losses import _candidate_paths as lpips_weight_paths  # noqa: E402
 from trellis2.sparse.backends import DEFAULT_BACKEND as DEFAULT_SPARSE_BACKEND  # noqa: E402
 from trellis2.sparse.backends import ENV_VAR as SPARSE_BACKEND_ENV_VAR  # noqa: E402
-from trellis2.utils.cpu import cpu_model, matmul_gflops  # noqa: E402
+from trellis2.sparse.cpu import cpu_model, matmul_gflops  # noqa: E402
 from trellis2.utils.fsdp import full_optimizer_state  # noqa: E402
 from trellis2.utils.launch_env import MultiProcessRunIdError, env_is_rank_zero  # noqa: E402
 from trellis2.callbacks.preemption import TrainingPreempted  # noqa: E402

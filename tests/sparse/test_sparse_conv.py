@@ -21,7 +21,7 @@ from trellis2.sparse import (
     use_backend,
 )
 from trellis2.sparse.backends.torch_backend import Gemm, KernelMatrices, TorchBackend, build_masked_plan, neighbor_masks
-from trellis2.utils.cpu import onednn_available
+from trellis2.sparse.cpu import onednn_available
 
 ALGORITHMS = ["masked", "offset"]
 

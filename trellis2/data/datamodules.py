@@ -260,7 +260,7 @@ class LatentDecoder:
     features of ``latent_{concat_latent}.npz`` (the material flow's shape latent; same coords required); ``ss``: dense
     ``ss_{ss}.npy`` tensor; ``cond``: precomputed prompt features ``cond_{cond}.npy`` — per view (V, N, C)
     arrays give the (N, C) features of the chosen view; ``image``: one prompt view, official crop
-    (:func:`trellis2.utils.images.crop_view`: square bbox crop, LANCZOS resize, premultiplied RGB (3, S, S) in
+    (:func:`trellis2.render.crop.crop_view`: square bbox crop, LANCZOS resize, premultiplied RGB (3, S, S) in
     [0, 1]). One view per sample — uniformly random when ``random_view``, else view 0 — shared by ``image``
     and per-view ``cond``; its index is ``view``.
     """

@@ -2,7 +2,7 @@
 
 The ``occupancy_views`` data module (``DATAMODULES``) is the ``occupancy`` one (O-Voxel shards → dense
 ``grid``³ occupancy, see :mod:`trellis2.data.occupancy`) plus one rendered view per sample, cropped as in
-official training (:func:`trellis2.utils.images.crop_view`): a uniformly random view in training, view 0 in
+official training (:func:`trellis2.render.crop.crop_view`): a uniformly random view in training, view 0 in
 evaluation. Batches::
 
     {"occupancy": (B, 1, G, G, G), "image": (B, 3, S, S) premultiplied RGB in [0, 1], "views": (B,) view

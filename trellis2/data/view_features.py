@@ -2,7 +2,7 @@
 so that training need not run the ViT each step (CPU training, or a GPU budget spent on the flow only).
 
 :func:`encode_view_features` reads a prepared dataset (O-Voxel or latent shards), crops every view as in
-training (:func:`trellis2.utils.images.crop_view` at the conditioner's ``image_size``), and writes a copy of
+training (:func:`trellis2.render.crop.crop_view` at the conditioner's ``image_size``), and writes a copy of
 each sample with one more member, ``cond_{name}.npy`` — the (V, N, C) tokens of its V views (float16 by
 default) — into ``{output}/{split}-NNNNNN.tar`` with a manifest whose rows carry ``has_cond_{name}``.
 ``LatentDataModule(cond=name)`` then picks one view's features per sample (uniformly at random in training)

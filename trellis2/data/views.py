@@ -1,6 +1,6 @@
 """Prompt-view transforms: a rendered RGBA view → the conditioning image of the flows.
 
-The official training crop is :func:`trellis2.utils.images.crop_view` (bbox of alpha > threshold, square,
+The official training crop is :func:`trellis2.render.crop.crop_view` (bbox of alpha > threshold, square,
 LANCZOS resize, premultiplied RGB). :class:`ViewSampler` picks one view of a shard sample (uniformly at random in training) and applies it.
 """
 
@@ -11,7 +11,7 @@ from typing import Any, Mapping, Optional
 
 import torch
 
-from trellis2.utils.images import EmptyViewError, alpha_bbox, crop_view, square_crop_box
+from trellis2.render.crop import EmptyViewError, alpha_bbox, crop_view, square_crop_box
 
 from . import format as fmt
 

@@ -178,7 +178,7 @@ class ImageConditioner(nn.Module):
 
     def prepare_images(self, images: ImageInput) -> torch.Tensor:
         """PIL images / uint8 (H, W, 3|4) arrays → float (B, 3, S, S) RGB in [0, 1], LANCZOS-resized to
-        ``image_size`` (the official). Alpha is dropped: premultiply first (:func:`trellis2.utils.images.crop_view`)."""
+        ``image_size`` (the official). Alpha is dropped: premultiply first (:func:`trellis2.render.crop.crop_view`)."""
         if isinstance(images, (Image.Image, np.ndarray)):
             images = [images]
         out = []

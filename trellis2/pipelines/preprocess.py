@@ -10,7 +10,7 @@ from typing import Union
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from trellis2.utils.images import EmptyViewError, alpha_bbox, square_crop_box
+from trellis2.render.crop import EmptyViewError, alpha_bbox, square_crop_box
 from trellis2.pipelines.background import BackgroundRemover
 
 __all__ = ["ImageReadError", "ALPHA_THRESHOLD", "read_image", "has_real_alpha", "preprocess_image"]

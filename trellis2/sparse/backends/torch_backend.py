@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 from ...registry import SPARSE_CONV_BACKENDS
-from ...utils.cpu import onednn_available, onednn_mm
+from ..cpu import onednn_available, onednn_mm
 from ..neighbor import NeighborMap, numba_threads, radix_argsort
 from ._rows import RowGather, RowScatter, new_rows
 from .base import SparseConvBackend

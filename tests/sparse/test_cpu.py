@@ -9,7 +9,7 @@ import time
 import pytest
 import torch
 
-from trellis2.utils.cpu import cpu_model, matmul_gflops, onednn_available, onednn_mm
+from trellis2.sparse.cpu import cpu_model, matmul_gflops, onednn_available, onednn_mm
 
 
 def test_cpu_model_reads_the_first_model_name_line(tmp_path):
