@@ -281,13 +281,13 @@ def main(argv: list[str] | None = None) -> int:
 
     from tqdm import tqdm
 
-    from trellis2.metrics.render_metrics import eval_views, load_lpips
+    from trellis2.metrics.render_metrics import eval_views, load_lpips_distance
 
     torch.set_num_threads(args.threads)
     lpips_fn, lpips_note = None, "off"
     if args.lpips in ("auto", "pretrained", "random"):
         try:
-            lpips_fn = load_lpips(pretrained=args.lpips != "random", backbone_path=args.lpips_weights)
+            lpips_fn = load_lpips_distance(pretrained=args.lpips != "random", backbone_path=args.lpips_weights)
             lpips_note = "VGG, random trunk (not comparable)" if args.lpips == "random" else "VGG"
         except FileNotFoundError as exc:
             if args.lpips == "pretrained":

@@ -100,9 +100,9 @@ def test_voxel_and_textured_material_images_agree_on_a_uniform_material():
 
 
 def test_lpips_loader_wraps_the_renderers_lpips_per_image():
-    from trellis2.metrics import load_lpips
+    from trellis2.metrics import load_lpips_distance
 
-    fn = load_lpips(pretrained=False)  # random VGG trunk: only the plumbing is checked here
+    fn = load_lpips_distance(pretrained=False)  # random VGG trunk: only the plumbing is checked here
     a, b = torch.rand(3, 3, 64, 64), torch.rand(3, 3, 64, 64)
     d = fn(a, b)
     assert d.shape == (3,) and (d > 0).all()
@@ -113,12 +113,12 @@ def test_lpips_loader_wraps_the_renderers_lpips_per_image():
 
 
 def test_missing_vgg_weights_fail_loudly_or_switch_lpips_off(tmp_path, monkeypatch):
-    from trellis2.metrics import load_lpips
+    from trellis2.metrics import load_lpips_distance
 
     monkeypatch.setenv("TORCH_HOME", str(tmp_path))  # an empty torch hub cache
     monkeypatch.delenv("TRELLIS2_LPIPS_VGG", raising=False)
     with pytest.raises(FileNotFoundError, match="vgg16"):
-        load_lpips(pretrained=True)
+        load_lpips_distance(pretrained=True)
     with pytest.warns(UserWarning, match="LPIPS disabled"):
         metric = NormalMapMetric(resolution=RES, lpips="auto")
     assert metric.keys == ("normal_psnr",)

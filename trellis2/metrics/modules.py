@@ -26,7 +26,7 @@ from .image import PSNR_CAP_DB, psnr
 from .base import AssetMeanMetric, mesh_list
 from .clip import load_clip
 from .mesh_input import as_triangle_mesh
-from .render_metrics import load_lpips
+from .render_metrics import load_lpips_distance
 
 __all__ = [
     "AssetMeanMetric",
@@ -139,7 +139,7 @@ class ImageLPIPSMetric(AssetMeanMetric):
     """LPIPS per view (images in [0, 1]), averaged per asset then over assets.
 
     ``lpips_fn`` maps two ``(B, 3, H, W)`` batches in [0, 1] to ``(B,)`` distances; by default the
-    project's loader :func:`trellis2.metrics.render_metrics.load_lpips` (VGG, pretrained weights).
+    project's loader :func:`trellis2.metrics.render_metrics.load_lpips_distance` (VGG, pretrained weights).
     """
 
     keys = ("lpips",)
@@ -149,7 +149,7 @@ class ImageLPIPSMetric(AssetMeanMetric):
                  **kwargs: Any):
         super().__init__(**kwargs)
         if lpips_fn is None:
-            lpips_fn = load_lpips()
+            lpips_fn = load_lpips_distance()
         self.lpips_fn = lpips_fn
         self.batch_size = batch_size
 

@@ -34,8 +34,8 @@ from .point_mesh import MeshScene
 
 __all__ = [
     "EVAL_RESOLUTION",
-    "MATERIAL_CHANNELS",
-    "load_lpips",
+    "MATERIAL_IMAGES",
+    "load_lpips_distance",
     "resolve_lpips",
     "eval_views",
     "eval_lights",
@@ -48,10 +48,11 @@ __all__ = [
 
 EVAL_RESOLUTION = 512
 EVAL_LIGHT_SEED = 0
-MATERIAL_CHANNELS = ("base_color", "mra", "shaded")
+MATERIAL_IMAGES = ("base_color", "mra", "shaded")  # the material image groups compared
 
 
-def load_lpips(pretrained: bool = True, *, backbone_path=None, device=None) -> Callable[[Tensor, Tensor], Tensor]:
+def load_lpips_distance(pretrained: bool = True, *, backbone_path=None,
+                        device=None) -> Callable[[Tensor, Tensor], Tensor]:
     """LPIPS (VGG) as ``fn(a, b) -> (B,)`` for images ``(B, 3, H, W)`` in [0, 1], through the project's
     loader :func:`trellis2.render.load_lpips` (weights read from disk only; ``pretrained=False`` gives a
     random trunk, for tests). Raises ``FileNotFoundError`` naming where the VGG16 weights were looked for."""
@@ -75,11 +76,11 @@ def resolve_lpips(lpips: str, lpips_fn=None):
         return lpips_fn
     if lpips == "auto":
         try:
-            return load_lpips(pretrained=True)
+            return load_lpips_distance(pretrained=True)
         except FileNotFoundError as exc:
             warnings.warn(f"LPIPS disabled: {exc}", stacklevel=3)
             return None
-    return load_lpips(pretrained=(lpips == "pretrained"))
+    return load_lpips_distance(pretrained=(lpips == "pretrained"))
 
 
 def eval_views(resolution: int = EVAL_RESOLUTION, device=None):
@@ -235,7 +236,7 @@ class MaterialMapMetric(AssetMeanMetric):
     higher_is_better = None
 
     def __init__(self, lpips: str = "pretrained", lpips_fn: Callable[[Tensor, Tensor], Tensor] | None = None,
-                 channels: tuple[str, ...] = MATERIAL_CHANNELS, cap_db: float = PSNR_CAP_DB, **kwargs):
+                 channels: tuple[str, ...] = MATERIAL_IMAGES, cap_db: float = PSNR_CAP_DB, **kwargs):
         lpips_fn = resolve_lpips(lpips, lpips_fn)
         self.keys = tuple(f"{c}_{m}" for c in channels for m in (("psnr", "lpips") if lpips_fn else ("psnr",)))
         super().__init__(**kwargs)

@@ -21,13 +21,11 @@ import numpy as np
 import torch
 from PIL import Image
 
+from trellis2.models.conditioners import IMAGENET_MEAN, IMAGENET_STD
 from trellis2.registry import BACKGROUND_REMOVERS
 
 __all__ = ["ModelFileNotFoundError", "BackgroundRemover", "NoBackgroundRemoval", "RembgRemover", "BiRefNetRemover",
            "build_background_remover"]
-
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 class ModelFileNotFoundError(FileNotFoundError):
