@@ -26,11 +26,11 @@ def bench_prepare(meshes: Path, out: Path, resolution: int, views: int, view_siz
     from trellis2.data.prepare import PrepareConfig, prepare
     from trellis2.data.shards import read_manifest
 
-    from trellis2.data.synthetic import generate
+    from trellis2.data.synthetic import write_synthetic_assets
 
     # warm-up (Numba compilation, first-call allocations) on a throwaway synthetic asset: not a per-asset cost
     with tempfile.TemporaryDirectory() as warm:
-        generate(Path(warm) / "in", num=1, progress=False)
+        write_synthetic_assets(Path(warm) / "in", num=1, progress=False)
         prepare(PrepareConfig(inputs=[str(Path(warm) / "in")], output=str(Path(warm) / "out"),
                               resolutions=[resolution], num_views=min(views, 1), view_size=32, workers=1,
                               threads_per_worker=threads, progress=False))

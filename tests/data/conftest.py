@@ -6,7 +6,7 @@ import pytest
 
 from trellis2.data import stages
 from trellis2.data.prepare import PrepareConfig, prepare
-from trellis2.data.synthetic import generate
+from trellis2.data.synthetic import write_synthetic_assets
 
 
 @pytest.fixture(scope="session")
@@ -14,7 +14,7 @@ def synthetic_shards(tmp_path_factory):
     """10 synthetic assets prepared at 32³ and 64³ with 2 views of 32²: 7 train samples in 3 shards
     (uneven), 3 val samples in 1 shard (split given by a CSV list)."""
     root = tmp_path_factory.mktemp("synthetic_shards")
-    paths = generate(root / "assets", num=10, seed=0, progress=False)
+    paths = write_synthetic_assets(root / "assets", num=10, seed=0, progress=False)
     csv = root / "assets.csv"
     csv.write_text("path,score,split\n" + "".join(
         f"assets/{p.name},{i / 2:.1f},{'val' if i in (2, 5, 8) else 'train'}\n" for i, p in enumerate(paths)))

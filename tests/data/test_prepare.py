@@ -10,7 +10,7 @@ import pytest
 
 from trellis2.data.prepare import PrepareConfig, discover_inputs, load_config, prepare
 from trellis2.data.shards import list_shards, read_manifest, scan_shards
-from trellis2.data.synthetic import generate, make_asset
+from trellis2.data.synthetic import make_asset, write_synthetic_assets
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -92,7 +92,7 @@ def _run_prepare_cli(args, **kw):
 @pytest.mark.slow
 def test_kill_midway_then_rerun_completes_without_duplicates(tmp_path):
     assets = tmp_path / "assets"
-    generate(assets, num=10, seed=1, progress=False)
+    write_synthetic_assets(assets, num=10, seed=1, progress=False)
     out = tmp_path / "out"
     args = [f"inputs=[{assets}]", f"output={out}", "resolutions=[32]", "num_views=1", "view_size=32",
             "shard_max_samples=2", "val_fraction=0.2", "progress=false", "workers=1"]

@@ -18,7 +18,7 @@ import torch
 from trellis2.data import shards as shards_module
 from trellis2.data.prepare import PrepareConfig, finished, prepare
 from trellis2.data.shards import list_shards, read_manifest, scan_shards
-from trellis2.data.synthetic import generate
+from trellis2.data.synthetic import write_synthetic_assets
 
 REPO = Path(__file__).resolve().parents[2]
 TINY = dict(resolutions=[16], num_views=0, material=False, progress=False)
@@ -35,7 +35,7 @@ def _failures(out: Path) -> dict:
 
 
 def test_in_process_run_leaves_signals_threads_and_env_alone(tmp_path, monkeypatch):
-    generate(tmp_path / "in", num=2, seed=3, progress=False)
+    write_synthetic_assets(tmp_path / "in", num=2, seed=3, progress=False)
     monkeypatch.setenv("OMP_NUM_THREADS", "3")
 
     def handler(signum, frame):  # the caller's own handler must survive the run
@@ -58,7 +58,7 @@ def test_in_process_run_leaves_signals_threads_and_env_alone(tmp_path, monkeypat
 
 def test_ctrl_c_in_process_commits_what_finished(tmp_path, ctrl_c_at_sample):
     """A KeyboardInterrupt in the middle of the (in-process) run stops it; finished samples are committed."""
-    generate(tmp_path / "in", num=4, seed=4, progress=False)
+    write_synthetic_assets(tmp_path / "in", num=4, seed=4, progress=False)
     ctrl_c_at_sample(3)
     out = tmp_path / "out"
     summary = prepare(PrepareConfig(inputs=[str(tmp_path / "in")], output=str(out), workers=1, **TINY))
@@ -80,7 +80,7 @@ def _run_prepare_cli(args):
 @pytest.mark.slow
 def test_sigint_stops_the_default_single_worker_cli_promptly(tmp_path):
     assets = tmp_path / "assets"
-    generate(assets, num=12, seed=5, progress=False)
+    write_synthetic_assets(assets, num=12, seed=5, progress=False)
     out = tmp_path / "out"
     args = [f"inputs=[{assets}]", f"output={out}", "resolutions=[32]", "num_views=0", "material=false",
             "shard_max_samples=1", "progress=false"]                          # workers=1: the default
@@ -117,7 +117,7 @@ def test_sigint_stops_the_default_single_worker_cli_promptly(tmp_path):
 
 def test_unreadable_and_dangling_files_are_failures_not_aborts(tmp_path, monkeypatch):
     inp = tmp_path / "in"
-    paths = generate(inp, num=3, seed=6, progress=False)
+    paths = write_synthetic_assets(inp, num=3, seed=6, progress=False)
     locked = paths[1]
     (inp / "gone.glb").symlink_to(inp / "no_such_target.glb")               # a dangling link
     real_open = open
@@ -199,7 +199,7 @@ def test_gltf_key_covers_every_referenced_file(tmp_path):
     assert keys["a"] != keys["b"] and keys["a"] != keys["c"] and keys["a"] == keys["d"]
     # a file without references keeps the plain file hash (existing datasets keep their keys)
     glb = tmp_path / "x.glb"
-    generate(tmp_path / "g", num=1, progress=False)[0].rename(glb)
+    write_synthetic_assets(tmp_path / "g", num=1, progress=False)[0].rename(glb)
     assert asset_key(glb) == shards_module.sha256_file(glb)
 
 
@@ -220,7 +220,7 @@ def test_gltf_variants_with_the_same_json_are_all_prepared(tmp_path):
 
 
 def test_small_dataset_keeps_one_validation_asset(tmp_path):
-    paths = generate(tmp_path / "in", num=15, seed=7, progress=False)
+    paths = write_synthetic_assets(tmp_path / "in", num=15, seed=7, progress=False)
     from trellis2.data.shards import split_for_key
 
     asset_key = getattr(shards_module, "asset_key", shards_module.sha256_file)  # the key before glTF resources
@@ -241,7 +241,7 @@ def test_validation_asset_is_not_lost_when_the_first_choice_fails(tmp_path, monk
     from trellis2.data import stages
     from trellis2.data.shards import asset_key, split_score
 
-    paths = generate(tmp_path / "in", num=6, seed=7, progress=False)
+    paths = write_synthetic_assets(tmp_path / "in", num=6, seed=7, progress=False)
     first_choice = min(paths, key=lambda p: split_score(asset_key(p)))
     real_call = stages.OVoxelSampleBuilder.__call__
 

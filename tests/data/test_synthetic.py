@@ -4,7 +4,7 @@ import json
 import numpy as np
 import trimesh
 
-from trellis2.data.synthetic import ASSET_KINDS, generate, make_asset
+from trellis2.data.synthetic import ASSET_KINDS, make_asset, write_synthetic_assets
 
 
 def test_assets_are_deterministic_by_seed_and_index():
@@ -16,7 +16,7 @@ def test_assets_are_deterministic_by_seed_and_index():
 
 
 def test_generate_writes_loadable_pbr_glbs(tmp_path):
-    paths = generate(tmp_path, num=len(ASSET_KINDS) * 2, seed=0, progress=False)
+    paths = write_synthetic_assets(tmp_path, num=len(ASSET_KINDS) * 2, seed=0, progress=False)
     info = json.loads((tmp_path / "assets.json").read_text())
     assert len(paths) == len(info["assets"]) == 2 * len(ASSET_KINDS)
     kinds, modes = set(), set()

@@ -38,7 +38,7 @@ from trellis2.data.datamodules import OVoxelDecoder, collate_ovoxel, materialize
 from trellis2.data.prepare import PrepareConfig, prepare
 from trellis2.data.shards import list_shards
 from trellis2.data.stream import SkipStats, iter_shard_samples
-from trellis2.data.synthetic import generate
+from trellis2.data.synthetic import write_synthetic_assets
 from trellis2.data.views import ViewSampler
 from trellis2.metrics.geometry import mesh_distance
 from trellis2.models import preset_kwargs
@@ -92,7 +92,7 @@ def module_one_thread():
 def data(tmp_path_factory, module_one_thread):
     """Shards of the 4 assets, their O-Voxel batch, meshes and view images, and the tiny random DINOv3."""
     tmp = tmp_path_factory.mktemp("slat_overfit")
-    generate(tmp / "assets", NUM_ASSETS, 0, None)
+    write_synthetic_assets(tmp / "assets", NUM_ASSETS, 0, None)
     prepare(PrepareConfig(inputs=[str(tmp / "assets")], output=str(tmp / "shards"), resolutions=[RES],
                           num_views=NUM_VIEWS, view_size=VIEW_PX, store_mesh=False, val_fraction=0.0, progress=False))
     raws = sorted(iter_shard_samples([str(p) for p in list_shards(tmp / "shards", "train")], SkipStats()),

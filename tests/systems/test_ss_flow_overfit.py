@@ -23,7 +23,7 @@ from trellis2.data.occupancy import dense_occupancy, occupancy_cells
 from trellis2.data.prepare import PrepareConfig, prepare
 from trellis2.data.shards import list_shards
 from trellis2.data.stream import SkipStats, iter_shard_samples
-from trellis2.data.synthetic import generate
+from trellis2.data.synthetic import write_synthetic_assets
 from trellis2.data.views import ViewSampler
 from trellis2.models import build, preset_kwargs
 from trellis2.ovoxel import from_bytes
@@ -39,7 +39,7 @@ VAE_STEPS, FLOW_STEPS, WIDTH = 200, 900, 128
 
 def _assets(tmp_path):
     """(occupancies (4, 1, 16, 16, 16), raw shard samples) of 4 synthetic assets with rendered views."""
-    generate(tmp_path / "assets", NUM_ASSETS, 0, None)
+    write_synthetic_assets(tmp_path / "assets", NUM_ASSETS, 0, None)
     prepare(PrepareConfig(inputs=[str(tmp_path / "assets")], output=str(tmp_path / "shards"), resolutions=[RES],
                           num_views=NUM_VIEWS, view_size=VIEW_PX, material=False, store_mesh=False,
                           val_fraction=0.0, progress=False))

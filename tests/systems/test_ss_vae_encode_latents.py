@@ -22,10 +22,10 @@ TINY = {"in_channels": 1, "latent_channels": 8, "num_res_blocks": 1, "num_res_bl
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory):
     from trellis2.data.prepare import PrepareConfig, prepare
-    from trellis2.data.synthetic import generate
+    from trellis2.data.synthetic import write_synthetic_assets
 
     root = tmp_path_factory.mktemp("ss_shards")
-    generate(root / "assets", num=4, seed=1, progress=False)
+    write_synthetic_assets(root / "assets", num=4, seed=1, progress=False)
     summary = prepare(PrepareConfig(inputs=[str(root / "assets")], output=str(root / "shards"), resolutions=[RES],
                                     num_views=1, view_size=16, val_fraction=0.25, progress=False))
     assert summary["failed"] == 0, summary

@@ -28,7 +28,7 @@ from .shards import list_shards, read_manifest
 from .stream import EpochLoader, ShardSource, ShardStream
 from .views import ViewSampler
 from .prepare import PrepareConfig, finished, prepare_whole
-from .synthetic import generate
+from .synthetic import write_synthetic_assets
 
 __all__ = [
     "DatasetSpec",
@@ -390,7 +390,7 @@ class ShardDataModule(LightningDataModule):
             return
         opts = dict(self.synthetic)
         assets = out.parent / (out.name + "_assets")
-        generate(assets, int(opts.pop("num", 16)), int(opts.pop("seed", 0)), opts.pop("kinds", None))
+        write_synthetic_assets(assets, int(opts.pop("num", 16)), int(opts.pop("seed", 0)), opts.pop("kinds", None))
         opts.setdefault("resolutions", [getattr(self, "resolution", 64)])
         opts.setdefault("num_views", 0)
         opts.setdefault("val_fraction", 0.125)

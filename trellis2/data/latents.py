@@ -31,7 +31,7 @@ from .datamodules import LatentDecoder, ShardDataModule, _num_tokens, collate_la
 from .encode import encode_dataset
 from .filters import SampleFilter
 from .prepare import PrepareConfig, finished, prepare_whole
-from .synthetic import generate
+from .synthetic import write_synthetic_assets
 from .shards import ShardWriter, list_shards, read_manifest, write_manifest
 from .stream import SkipStats, iter_shard_samples
 
@@ -131,7 +131,7 @@ def make_synthetic_latents(output: str | Path, *, num: int = 4, seed: int = 0, r
     assets = output.parent / (output.name + "_assets")
     ovoxels = output.parent / (output.name + "_ovoxel")
     if not finished(ovoxels):  # absent, or an interrupted preparation (continued here)
-        generate(assets, int(num), int(seed), asset_kinds)
+        write_synthetic_assets(assets, int(num), int(seed), asset_kinds)
         prepare_whole(PrepareConfig(inputs=[str(assets)], output=str(ovoxels), resolutions=[int(resolution)],
                                     num_views=int(num_views), view_size=int(view_size),
                                     val_fraction=float(val_fraction), workers=int(workers), progress=progress))

@@ -33,7 +33,7 @@ __all__ = [
     "ASSET_KINDS",
     "SyntheticAsset",
     "make_asset",
-    "generate",
+    "write_synthetic_assets",
     "main",
 ]
 
@@ -365,7 +365,7 @@ def make_asset(seed: int, index: int, kinds: Sequence[str] | None = None) -> Syn
     return SyntheticAsset(name, kind, description, glb, len(parts), num_faces, specs)
 
 
-def generate(out_dir: str | Path, num: int, seed: int = 0, kinds: Sequence[str] | None = None,
+def write_synthetic_assets(out_dir: str | Path, num: int, seed: int = 0, kinds: Sequence[str] | None = None,
              progress: bool = True) -> list[Path]:
     """Write ``num`` assets as ``out_dir/<name>.glb`` plus ``out_dir/assets.json`` describing them."""
     from tqdm.auto import tqdm
@@ -392,7 +392,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--kinds", nargs="*", default=None, help=f"subset of {sorted(ASSET_KINDS)}")
     args = parser.parse_args(argv)
-    paths = generate(args.out, args.num, args.seed, args.kinds)
+    paths = write_synthetic_assets(args.out, args.num, args.seed, args.kinds)
     print(f"wrote {len(paths)} assets to {args.out}")
     return 0
 

@@ -55,7 +55,7 @@ from trellis2.data.latents import join_latents
 from trellis2.data.prepare import PrepareConfig, prepare
 from trellis2.data.shards import list_shards
 from trellis2.data.stream import SkipStats, iter_shard_samples
-from trellis2.data.synthetic import generate
+from trellis2.data.synthetic import write_synthetic_assets
 from trellis2.data.views import ViewSampler
 from trellis2.metrics import psnr
 from trellis2.metrics.geometry import mesh_distance
@@ -171,7 +171,7 @@ def _train(experiment: str, run_dir: Path, overrides: Sequence[str], steps: int,
 
 
 def _prepare_data(cfg: TinyGeneratorConfig, out: Path) -> Path:
-    generate(out / "assets", cfg.num_assets, cfg.seed, progress=cfg.progress)
+    write_synthetic_assets(out / "assets", cfg.num_assets, cfg.seed, progress=cfg.progress)
     summary = prepare(PrepareConfig(inputs=[str(out / "assets")], output=str(out / "shards"),
                                     resolutions=[cfg.resolution], num_views=cfg.num_views, view_size=cfg.view_size,
                                     val_fraction=0.0, seed=cfg.seed, progress=cfg.progress))
