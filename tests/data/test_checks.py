@@ -1,6 +1,5 @@
 import struct
 
-import numpy as np
 import pytest
 
 from trellis2.data.checks import inspect_asset_file
