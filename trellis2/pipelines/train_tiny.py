@@ -2,8 +2,8 @@
 
 :func:`train_tiny_generator` runs, in one process, the stages users run one by one:
 
-1. **data** — ``num_assets`` synthetic PBR assets (:func:`trellis2.data.synthetic.generate`) prepared into
-   shards at ``resolution``³ with rendered views (:func:`trellis2.data.prepare.prepare`), all in the
+1. **data** — ``num_assets`` synthetic PBR assets (:func:`trellis2.data.synthetic.write_synthetic_assets`)
+   prepared into shards at ``resolution``³ with rendered views (:func:`trellis2.data.prepare.prepare`), all in the
    training split;
 2. **conditioner** — a tiny random DINOv3 ViT saved with ``save_pretrained`` (no download): the one image
    encoder of the three flows and of the pipeline;
