@@ -1,6 +1,7 @@
 """trellis2.flow — the flow-matching core (plain torch): the rectified-flow path, training timestep
 samplers (``TIMESTEP_SAMPLERS``: ``uniform``, ``logit_normal``), CFG condition dropout, ODE samplers
-with guidance (``FLOW_SAMPLERS``: ``euler``, ``heun``) and the per-timestep-bin loss helper.
+with guidance (``FLOW_SAMPLERS``: ``euler``, ``heun``), the per-timestep-bin loss helper and the per-channel
+latent normalisation.
 
 Conventions are the official TRELLIS.2 ones: t = 0 is data, t = 1 is noise, ``σ = sigma_min = 1e-5``,
 models are called ``model(x_t, 1000·t, cond, **kwargs)`` and predict the velocity ``(1 − σ)·ε − x0``.
@@ -9,6 +10,7 @@ See ``docs/training.md`` (flow matching).
 
 from trellis2.flow.bins import DEFAULT_NUM_BINS, BinAccumulator, timestep_bin_sums, timestep_bins
 from trellis2.flow.cfg import DEFAULT_P_UNCOND, NullCondition, batch_cat, cfg_dropout, null_condition_like
+from trellis2.flow.normalization import LatentNormalization
 from trellis2.flow.path import (
     SIGMA_MIN,
     TIME_SCALE,
@@ -32,4 +34,5 @@ __all__ = [
     "DEFAULT_P_UNCOND", "NullCondition", "null_condition_like", "cfg_dropout", "batch_cat",
     "FlowSampler", "EulerSampler", "HeunSampler", "SampleOutput", "time_grid", "build_flow_sampler",
     "DEFAULT_NUM_BINS", "timestep_bin_sums", "timestep_bins", "BinAccumulator",
+    "LatentNormalization",
 ]

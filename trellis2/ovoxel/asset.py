@@ -37,8 +37,8 @@ from .convert import check_mesh_arrays
 from .errors import (AssetLoadError, AssetNotFoundError, CorruptAssetError, EmptyMeshError, FaceIndexError,
                      MissingResourceError, NonFiniteVerticesError, UnsupportedFormatError)
 
-__all__ = ["Material", "Asset", "check_asset_file", "read_gltf_json", "load_asset", "normalize_vertices", "y_up_to_z_up", "z_up_to_y_up",
-           "SUPPORTED_SUFFIXES", "Y_UP_SUFFIXES"]
+__all__ = ["Material", "Asset", "check_asset_file", "read_gltf_json", "load_asset", "normalize_vertices", "y_up_to_z_up",
+           "z_up_to_y_up", "SUPPORTED_SUFFIXES", "Y_UP_SUFFIXES"]
 
 SUPPORTED_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off")
 Y_UP_SUFFIXES = (".glb", ".gltf")          # formats whose specification fixes +Y as up
@@ -386,7 +386,7 @@ def _load_trimesh(path: Path, suffix: str):
 
     if suffix in (".glb", ".gltf"):
         doc = read_gltf_json(path)
-        posed = _apply_skins(path, doc) if isinstance(doc, dict) else None
+        posed = _apply_skins(path, doc) if doc is not None else None
         if posed is not None:
             return trimesh.load(io.BytesIO(json.dumps(posed).encode()), file_type="gltf",
                                 resolver=trimesh.resolvers.FilePathResolver(str(path.parent) + os.sep),
