@@ -15,7 +15,7 @@ PACKAGE_ROOT = Path(__file__).resolve().parent.parent / "trellis2"
 
 # docs/architecture.md: a module may import only from its own layer or lower ones.
 LAYERS = {
-    "registry": 0, "utils": 0,
+    "registry": 0,
     "ovoxel": 1, "sparse": 1, "render": 1, "metrics": 1,
     "models": 2, "flow": 2,
     "data": 3, "systems": 3, "callbacks": 3,
@@ -23,8 +23,8 @@ LAYERS = {
     "recipes": 5,
 }
 # Edges inside a layer, all one way (documented there): metrics → render → ovoxel, metrics → ovoxel;
-# utils → registry; callbacks → data; generate → pipelines; app → pipelines.
-SAME_LAYER_EDGES = {("metrics", "render"), ("metrics", "ovoxel"), ("render", "ovoxel"), ("utils", "registry"),
+# callbacks → data; generate → pipelines; app → pipelines.
+SAME_LAYER_EDGES = {("metrics", "render"), ("metrics", "ovoxel"), ("render", "ovoxel"),
                     ("callbacks", "data"), ("generate", "pipelines"), ("app", "pipelines")}
 # The inference side (the pipelines, their CLI and web demo) runs without the training stack.
 INFERENCE_PACKAGES = ("pipelines", "generate", "app")

@@ -38,7 +38,7 @@ from trellis2.models import build  # noqa: E402
 from trellis2.models.dit import SavedTensorMeter  # noqa: E402
 from trellis2.models.presets import preset_kwargs  # noqa: E402
 from trellis2.sparse import SparseTensor  # noqa: E402
-from trellis2.utils.cpu import cpu_model, matmul_gflops  # noqa: E402
+from trellis2.sparse.cpu import cpu_model, matmul_gflops  # noqa: E402
 
 try:
     from tqdm import tqdm

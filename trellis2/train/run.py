@@ -32,7 +32,7 @@ from trellis2.callbacks.preemption import TrainingPreempted
 from trellis2.train.build import build, resolve_backends, validate
 from trellis2.train.config import EXIT_CONFIG_ERROR, ConfigError, amp_device, finalize_config, open_struct, to_plain
 from trellis2.train.launch_env import MultiProcessRunIdError, env_is_rank_zero
-from trellis2.utils.cpu import cpu_model, matmul_gflops
+from trellis2.sparse.cpu import cpu_model, matmul_gflops
 
 __all__ = ["config_hash", "find_preempted_run", "continue_csv_logs", "train", "summary_line", "run"]
 
