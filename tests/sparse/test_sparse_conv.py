@@ -21,7 +21,7 @@ from trellis2.sparse import (
     use_backend,
 )
 from trellis2.sparse.backends.torch_backend import Gemm, KernelMatrices, TorchBackend, build_masked_plan, neighbor_masks
-from trellis2.sparse.cpu import onednn_available
+from trellis2.sparse.cpu import onednn_available, onednn_supports
 
 ALGORITHMS = ["masked", "offset"]
 
@@ -269,11 +269,26 @@ def test_gemm_engine_rule_and_errors():
 
 
 @pytest.mark.skipif(not onednn_available(), reason="this PyTorch build has no oneDNN")
+def test_onednn_engine_refuses_a_dtype_this_cpu_cannot_run():
+    """An AVX2-only CPU has no oneDNN bf16 matmul: asking for it is a clear error, not a primitive failure
+    deep in the convolution; ``auto`` never picks oneDNN for half types."""
+    cpu = torch.device("cpu")
+    assert Gemm("auto", torch.bfloat16, cpu).engine == "mm"
+    if onednn_supports(torch.bfloat16):
+        assert Gemm("onednn", torch.bfloat16, cpu).engine == "onednn"
+    else:
+        with pytest.raises(ValueError, match="no torch.bfloat16 matmul on this CPU"):
+            Gemm("onednn", torch.bfloat16, cpu)
+
+
+@pytest.mark.skipif(not onednn_available(), reason="this PyTorch build has no oneDNN")
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 def test_gemm_engines_agree_forward_and_backward(algorithm, dtype):
     """oneDNN (the fp32 CPU default) and torch.mm give the same convolution and gradients, with bias,
     for a single-union block (strided weight views) and for many unions (stacked weights)."""
+    if not onednn_supports(dtype):
+        pytest.skip(f"oneDNN has no {dtype} matmul on this CPU")
     tol = dict(rtol=1e-5, atol=1e-5) if dtype == torch.float32 else dict(rtol=2e-2, atol=2e-2)
     for c in (random_coords((20,), (4, 4, 4), seed=3), shell_coords(16)):  # < 32 rows: one block
         nmap = build_neighbor_map(c)

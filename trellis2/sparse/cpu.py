@@ -12,6 +12,7 @@ there. :func:`onednn_mm` is that product, :func:`matmul_gflops` measures either 
 
 from __future__ import annotations
 
+import functools
 import platform
 import time
 from pathlib import Path
@@ -19,7 +20,7 @@ from typing import Optional, Union
 
 import torch
 
-__all__ = ["cpu_model", "matmul_gflops", "onednn_available", "onednn_mm"]
+__all__ = ["cpu_model", "matmul_gflops", "onednn_available", "onednn_supports", "onednn_mm"]
 
 _CPUINFO = Path("/proc/cpuinfo")
 
@@ -46,6 +47,20 @@ def cpu_model(cpuinfo: Union[str, Path, None] = None) -> str:
 def onednn_available() -> bool:
     """oneDNN's matmul primitive is callable from this PyTorch build (CPU builds with mkldnn)."""
     return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+
+
+@functools.lru_cache(maxsize=None)  # a fact of this CPU and build: probed once per dtype
+def onednn_supports(dtype: torch.dtype) -> bool:
+    """oneDNN's matmul primitive runs ``dtype`` on this CPU. bf16/fp16 need ISA support that CPUs
+    without AVX512-BF16/AMX (e.g. an AVX2-only AMD EPYC) lack: there oneDNN refuses the primitive."""
+    if not onednn_available():
+        return False
+    one = torch.ones(1, 1, dtype=dtype)
+    try:
+        torch.ops.mkldnn._linear_pointwise(one, one, None, "none", [], "")
+    except RuntimeError:
+        return False
+    return True
 
 
 def onednn_mm(a: torch.Tensor, b: torch.Tensor, bias: Optional[torch.Tensor] = None) -> torch.Tensor:

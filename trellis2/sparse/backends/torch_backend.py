@@ -44,7 +44,7 @@ import numpy as np
 import torch
 
 from ...registry import SPARSE_CONV_BACKENDS
-from ..cpu import onednn_available, onednn_mm
+from ..cpu import cpu_model, onednn_available, onednn_mm, onednn_supports
 from ..neighbor import NeighborMap, numba_threads, radix_argsort
 from ._rows import RowGather, RowScatter, new_rows
 from .base import SparseConvBackend
@@ -97,6 +97,8 @@ class Gemm:
         _check_gemm_engine(engine)
         if engine == "onednn" and not (device.type == "cpu" and onednn_available()):
             raise ValueError(f"the oneDNN GEMM needs CPU tensors and a PyTorch build with mkldnn (got {device})")
+        if engine == "onednn" and not onednn_supports(dtype):
+            raise ValueError(f"oneDNN has no {dtype} matmul on this CPU ({cpu_model()}); use gemm='mm' or 'auto'")
         if engine == "auto":
             engine = "onednn" if device.type == "cpu" and dtype == torch.float32 and onednn_available() else "mm"
         self.engine = engine
