@@ -42,6 +42,7 @@ hydra:
     dir: .
   output_subdir: null
   job:
+    name: generate           # not the entry module's name (__main__)
     chdir: false
   job_logging:
     root:

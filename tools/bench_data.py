@@ -14,19 +14,17 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from trellis2.data.prepare import PrepareConfig, prepare
+from trellis2.data.shards import read_manifest
+from trellis2.utils.cli import run_main
 
 
 def bench_prepare(meshes: Path, out: Path, resolution: int, views: int, view_size: int, threads: int) -> dict:
-    from trellis2.data.prepare import PrepareConfig, prepare
-    from trellis2.data.shards import read_manifest
-
-    from trellis2.data.synthetic import generate
+    from trellis2.data.synthetic import generate  # here, not at the top: --help answers without loading trimesh
 
     # warm-up (Numba compilation, first-call allocations) on a throwaway synthetic asset: not a per-asset cost
     with tempfile.TemporaryDirectory() as warm:
@@ -76,7 +74,7 @@ def _measure(dm, seconds: float) -> tuple[int, int, int, float]:
 
 
 def bench_loader(data: Path, resolution: int, workers_list, seconds: float, max_voxels: int, repeats: int) -> None:
-    import torch
+    import torch  # here, not at the top (as the data module, Lightning): --help answers without loading them
 
     from trellis2.data.datamodules import OVoxelDataModule
 
@@ -141,7 +139,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     os.environ["OMP_NUM_THREADS"] = str(args.threads)
-    import torch
+    import torch  # after the arguments (and OMP_NUM_THREADS): --help answers without loading torch
 
     torch.set_num_threads(args.threads)
     print(f"machine: {os.cpu_count()} CPUs; torch {torch.__version__}; {args.threads} torch thread(s) per process; "
@@ -164,4 +162,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_main(main)

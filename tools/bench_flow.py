@@ -25,20 +25,18 @@ import argparse
 import os
 import sys
 import time
-from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
-import torch
+from trellis2.models.presets import preset_kwargs
+from trellis2.utils.cli import run_main
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-if str(REPO_ROOT) not in sys.path:
-    sys.path.insert(0, str(REPO_ROOT))
+if TYPE_CHECKING:  # annotations only
+    import torch
 
-from trellis2.models import build  # noqa: E402
-from trellis2.models.dit import SavedTensorMeter  # noqa: E402
-from trellis2.models.presets import preset_kwargs  # noqa: E402
-from trellis2.sparse import SparseTensor  # noqa: E402
-from trellis2.utils.cpu import cpu_model, matmul_gflops  # noqa: E402
+    from trellis2.sparse import SparseTensor
+
+# torch and the models are imported inside the functions that use them, which run after the arguments are
+# read: --help and a bad argument answer without loading them
 
 try:
     from tqdm import tqdm
@@ -50,6 +48,10 @@ COND_TOKENS = 1029  # DINOv3 tokens at 512 px
 
 def sparse_input(tokens: int, channels: int, device: torch.device, seed: int = 0, grid: int = 64) -> SparseTensor:
     """Two samples of ``tokens`` and ``3·tokens/4`` distinct voxels of a ``grid³`` grid (sorted)."""
+    import torch
+
+    from trellis2.sparse import SparseTensor
+
     g = torch.Generator().manual_seed(seed)
     coords = []
     for b, n in enumerate((tokens, tokens * 3 // 4)):
@@ -59,10 +61,16 @@ def sparse_input(tokens: int, channels: int, device: torch.device, seed: int = 0
     return SparseTensor(torch.randn(coords.shape[0], channels, generator=g), coords).to(device)
 
 
-def make_step(name: str, preset: str, tokens: int, attn: str, ckpt: bool | int, dtype: torch.dtype,
+def make_step(name: str, preset: str, tokens: int, attn: str, ckpt: bool | int, dtype: str,
               device: torch.device) -> tuple[Callable[[], None], torch.nn.Module, int]:
     """A closure running one forward + backward, the model, and the step's token count. ``ckpt``: True
-    checkpoints every block, an int k the first k blocks (elastic checkpointing at a fixed k)."""
+    checkpoints every block, an int k the first k blocks (elastic checkpointing at a fixed k); ``dtype``:
+    ``float32``, or the autocast dtype's name."""
+    import torch
+
+    from trellis2.models import build
+
+    dtype = getattr(torch, dtype)
     model = build(name, preset=preset, attn_backend=attn).to(device).train()
     with torch.no_grad():  # non-degenerate weights: the official init zeroes the head
         model.out_layer.weight.normal_(std=0.02)
@@ -100,6 +108,10 @@ def measure(step: Callable[[], None], model: torch.nn.Module, device: torch.devi
     The first step (the warm-up) also counts the saved activations; ``repeats=0`` reports that step's own
     time (first-call overheads included), for cases where one step takes many minutes (bf16 on CPUs
     without bf16 units)."""
+    import torch
+
+    from trellis2.models.dit import SavedTensorMeter
+
     meter = SavedTensorMeter(exclude=tuple(model.parameters()))
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
@@ -127,7 +139,7 @@ def measure(step: Callable[[], None], model: torch.nn.Module, device: torch.devi
 
 CHANGES = {
     "baseline": dict(change="baseline (fp32, sdpa)"),
-    "bf16": dict(dtype=torch.bfloat16, change="bf16 autocast"),
+    "bf16": dict(dtype="bfloat16", change="bf16 autocast"),
     "reference": dict(attn="reference", change="reference attention"),
     "checkpoint": dict(ckpt=True, change="all blocks checkpointed"),
 }
@@ -143,7 +155,7 @@ def cases(models: list[str], presets: list[str], tokens: list[int], changes: lis
     for preset in presets:
         for name, n in workloads:
             base = dict(group=f"{name} {preset} {n}", name=name, preset=preset, tokens=n, attn="sdpa",
-                        ckpt=False, dtype=torch.float32)
+                        ckpt=False, dtype="float32")
             out.extend({**base, **CHANGES[c]} for c in ["baseline"] + [c for c in changes if c != "baseline"])
             out.extend({**base, "ckpt": k, "change": f"first {k} blocks checkpointed"} for k in elastic_k
                        if 0 < k <= preset_kwargs(name, preset)["num_blocks"])
@@ -165,6 +177,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.repeats < 0:
         ap.error(f"--repeats must be >= 0, got {args.repeats}")
+    import torch
+
+    from trellis2.utils.cpu import cpu_model, matmul_gflops
+
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
@@ -205,4 +221,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_main(main)

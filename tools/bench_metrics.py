@@ -19,14 +19,14 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+from trellis2.utils.cli import run_main
+
+# torch and the metrics are imported inside the functions that use them, which run after the arguments are
+# read: --help answers without loading them
 
 
 def timed(fn, *args, repeat: int = 1, **kwargs):
@@ -60,6 +60,7 @@ def print_table(title: str, rows: list[tuple[str, float, str]], reference: str) 
 
 
 def part_md(n_points: int, quick: bool) -> None:
+    import torch
     import trimesh
     from scipy.spatial import cKDTree
 
@@ -120,6 +121,8 @@ def part_md(n_points: int, quick: bool) -> None:
 
 
 def part_depth(quick: bool) -> None:
+    import torch
+
     from trellis2.metrics import MeshScene, as_triangle_mesh, camera_rays, outer_surface_cameras
 
     _, (gv, gf) = bench_mesh()
@@ -206,6 +209,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="smaller subsets (a smoke run)")
     parser.add_argument("--parts", default="md,depth,nn")
     args = parser.parse_args()
+    import torch
+
     torch.set_num_threads(args.threads)
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
     print(f"torch threads: {torch.get_num_threads()}; open3d and scipy use all {os.cpu_count()} cores")
@@ -219,4 +224,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -19,10 +19,9 @@ runs alternate between the versions in one process and each takes the minimum of
 from __future__ import annotations
 
 import argparse
-import importlib
+import importlib.util
 import io
 import os
-import platform
 import subprocess
 import sys
 import tarfile
@@ -30,7 +29,7 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from trellis2.utils.cli import run_main
 
 # official converter on the same machine class (reference-figures.md): faces, voxels@64, voxels@256, s@256
 OFFICIAL = {
@@ -66,17 +65,6 @@ def _best(fn, repeats: int):
     return min(walls), min(cpus), out
 
 
-def cpu_model() -> str:
-    """The processor's model name (``/proc/cpuinfo`` on Linux, else what ``platform`` knows)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text(encoding="utf-8", errors="replace").splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def import_baseline(rev: str, repo: Path, into: Path):
     """Import the ``trellis2/ovoxel`` package of git revision ``rev`` of ``repo`` as a top-level package
     extracted under ``into`` (its modules import each other relatively, so it runs on its own)."""
@@ -95,9 +83,13 @@ def import_baseline(rev: str, repo: Path, into: Path):
             tf.extractall(into / "extract", filter="data")
         else:
             tf.extractall(into / "extract")
-    (into / "extract" / "trellis2" / "ovoxel").rename(into / name)
-    sys.path.insert(0, str(into))
-    return importlib.import_module(name), sha
+    package = into / name
+    (into / "extract" / "trellis2" / "ovoxel").rename(package)
+    spec = importlib.util.spec_from_file_location(name, package / "__init__.py", submodule_search_locations=[str(package)])
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # before it runs: its relative imports resolve through sys.modules
+    spec.loader.exec_module(module)
+    return module, sha
 
 
 def baseline_table(emit, files, load_asset, ours, bases: dict, repeats: int, res: int = 256) -> None:
@@ -207,7 +199,8 @@ def main(argv=None) -> None:
 
     numba.set_num_threads(args.threads)
     torch.set_num_threads(args.threads)
-    from trellis2.ovoxel import mesh_to_ovoxel, ovoxel_to_mesh
+    from trellis2.ovoxel import mesh_to_ovoxel, ovoxel_to_mesh  # after the thread settings, as numba and torch
+    from trellis2.utils.cpu import cpu_model
     from trellis2.ovoxel.asset import load_asset
     from trellis2.ovoxel.distance import mesh_distance
     from trellis2.ovoxel.material import ATTR_LAYOUT, voxelize_material
@@ -302,4 +295,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

@@ -16,12 +16,13 @@ import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
+import numpy as np
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+from trellis2.utils.cli import run_main
+
+REPO = Path(__file__).resolve().parents[1]
+# torch and the renderer are imported inside the functions that use them, which run after the arguments are
+# read: --help answers without loading them
 
 
 def bench_mesh(n_faces: int, shared: Path | None) -> tuple[np.ndarray, np.ndarray, str]:
@@ -73,9 +74,11 @@ def memory_probe(mesh_file: str, resolution: int, threads: int) -> None:
     import threading
 
     import psutil
+    import torch
+
+    from trellis2.render import eval_cameras, render_mesh
 
     torch.set_num_threads(threads)
-    from trellis2.render import eval_cameras, render_mesh
 
     data = np.load(mesh_file)
     v, f = torch.from_numpy(data["v"]), torch.from_numpy(data["f"])
@@ -127,8 +130,11 @@ def main(argv=None) -> None:
         memory_probe(args.memory_probe, args.resolution, args.threads)
         return
 
-    torch.set_num_threads(args.threads)
+    import torch
+
     from trellis2.render import eval_cameras, rasterize, render_mesh
+
+    torch.set_num_threads(args.threads)
 
     try:
         import open3d as o3d
@@ -229,4 +235,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

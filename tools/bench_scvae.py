@@ -23,31 +23,36 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from trellis2.models.presets import preset_kwargs
+from trellis2.registry import SPARSE_CONV_BACKENDS
+from trellis2.utils.cli import run_main
 
-from trellis2 import sparse as sp  # noqa: E402
-from trellis2.models.presets import preset_kwargs  # noqa: E402
-from trellis2.registry import SPARSE_CONV_BACKENDS  # noqa: E402
-from trellis2.sparse.backends.torch_backend import TorchBackend  # noqa: E402
-from trellis2.systems.scvae import ShapeVAE  # noqa: E402
-
+# torch, the sparse backends and the SC-VAE are imported inside the functions that use them, which run after
+# the arguments are read: --help answers without loading them
 
 DEFAULT_MESHES = ("bunny.ply", "fandisk.obj", "quadknot.obj", "teapot.stl")
 
 
-@SPARSE_CONV_BACKENDS.register("torch-mm")
-class TorchMMBackend(TorchBackend):
-    """The torch backend with every GEMM on ``torch.mm`` (MKL on x86 CPUs)."""
+def register_torch_mm_backend() -> None:
+    """Register ``torch-mm``: the torch backend with every GEMM on ``torch.mm`` (MKL on x86 CPUs)."""
+    from trellis2.sparse.backends.torch_backend import TorchBackend
 
-    name = "torch-mm"
+    if "torch-mm" in SPARSE_CONV_BACKENDS:
+        return
 
-    def __init__(self):
-        super().__init__(gemm="mm")
+    class TorchMMBackend(TorchBackend):
+        name = "torch-mm"
+
+        def __init__(self):
+            super().__init__(gemm="mm")
+
+    SPARSE_CONV_BACKENDS.register("torch-mm")(TorchMMBackend)
 
 
 def shell_ovoxel_feats(res: int, seed: int):
+    import torch
+
     g = torch.Generator().manual_seed(seed)
     ax = torch.arange(res)
     xyz = torch.stack(torch.meshgrid(ax, ax, ax, indexing="ij"), -1).reshape(-1, 3)
@@ -58,6 +63,8 @@ def shell_ovoxel_feats(res: int, seed: int):
 
 
 def mesh_ovoxel_feats(path: Path, res: int):
+    import torch
+
     from trellis2.ovoxel import mesh_to_ovoxel
     from trellis2.ovoxel.asset import load_asset
 
@@ -67,6 +74,10 @@ def mesh_ovoxel_feats(path: Path, res: int):
 
 
 def make_batches(samples, batch: int):
+    import torch
+
+    from trellis2 import sparse as sp
+
     out = []
     for i in range(0, len(samples) - batch + 1, batch):
         group = samples[i : i + batch]
@@ -77,6 +88,8 @@ def make_batches(samples, batch: int):
 
 
 def bench(system, batches, device, steps: int, warmup: int, dtype):
+    import torch
+
     opt = torch.optim.AdamW(system.parameters(), lr=1e-4, weight_decay=0.0)
     times = []
     voxels = 0
@@ -120,6 +133,12 @@ def main(argv=None) -> int:
     p.add_argument("--checkpoint", action="store_true", help="gradient checkpointing of every block")
     args = p.parse_args(argv)
 
+    import torch
+
+    from trellis2 import sparse as sp
+    from trellis2.systems.scvae import ShapeVAE
+
+    register_torch_mm_backend()
     device = torch.device(args.device)
     shared = Path(__file__).resolve().parents[2] / "shared" / "assets" / "meshes"
     paths = [Path(m) for m in args.meshes] if args.meshes else [
@@ -166,4 +185,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

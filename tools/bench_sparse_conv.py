@@ -32,19 +32,20 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Optional
+from typing import TYPE_CHECKING, Callable, Optional
 
 import numpy as np
-import torch
-import torch.nn.functional as F
+
+from trellis2.utils.cli import run_main
+
+if TYPE_CHECKING:  # annotations only
+    import torch
+
+    from trellis2.sparse.backends.torch_backend import TorchBackend
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-if str(REPO_ROOT) not in sys.path:
-    sys.path.insert(0, str(REPO_ROOT))
-
-from trellis2.sparse import build_neighbor_map  # noqa: E402
-from trellis2.sparse.backends.torch_backend import Gemm, TorchBackend, masked_plan, min_block_rows_for  # noqa: E402
-from trellis2.utils.cpu import cpu_model, matmul_gflops, onednn_available  # noqa: E402
+# torch and the sparse backends are imported inside the functions that use them, which run after the
+# arguments are read: --help answers without loading them
 
 try:
     from tqdm import tqdm
@@ -58,6 +59,8 @@ except ImportError:  # pragma: no cover
 def shell_coords(res: int, radius_frac: float = 0.4, half_thickness: float = 1.0) -> torch.Tensor:
     """Voxels whose centre (i + 0.5) lies within ``half_thickness`` of a sphere of radius ``radius_frac·res``
     centred in a ``res³`` grid, sorted, batch 0. Built column by column (no res³ array)."""
+    import torch
+
     r = radius_frac * res
     c = (np.arange(res) + 0.5 - res / 2).astype(np.float64)
     dxy2 = c[:, None] ** 2 + c[None, :] ** 2  # (res, res)
@@ -91,6 +94,8 @@ def shell_coords(res: int, radius_frac: float = 0.4, half_thickness: float = 1.0
 
 def mesh_surface_coords(path: Path, res: int, samples_per_voxel: float = 8.0) -> Optional[torch.Tensor]:
     """Voxels of a ``res³`` grid over [-0.5, 0.5]³ touched by dense surface samples of a mesh (trimesh)."""
+    import torch
+
     try:
         import trimesh
     except ImportError:
@@ -111,12 +116,16 @@ def mesh_surface_coords(path: Path, res: int, samples_per_voxel: float = 8.0) ->
 
 
 def solid_coords(side: int) -> torch.Tensor:
+    import torch
+
     r = torch.arange(side)
     xyz = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
     return torch.cat([torch.zeros(xyz.shape[0], 1, dtype=torch.long), xyz], 1).to(torch.int32)
 
 
 def random_occupancy_coords(side: int, frac: float, seed: int = 0) -> torch.Tensor:
+    import torch
+
     g = torch.Generator().manual_seed(seed)
     lin = torch.nonzero(torch.rand(side**3, generator=g) < frac).squeeze(1)
     xyz = torch.stack([lin // (side * side), (lin // side) % side, lin % side], 1)
@@ -187,6 +196,8 @@ def min_time(fn: Callable[[], object], repeats: int) -> float:
 
 @contextlib.contextmanager
 def threads(n: int):
+    import torch
+
     prev = torch.get_num_threads()
     torch.set_num_threads(n)
     try:
@@ -197,6 +208,8 @@ def threads(n: int):
 
 def saved_bytes(fn: Callable[[], torch.Tensor]) -> int:
     """Bytes of tensors saved for backward by ``fn``'s autograd graph (weights counted too)."""
+    import torch
+
     seen: dict[int, int] = {}
 
     def pack(t: torch.Tensor):
@@ -223,6 +236,8 @@ class SpconvRunner:
         self.spc = spc
 
     def make(self, coords: torch.Tensor, weight: torch.Tensor):
+        import torch
+
         spc = self.spc
         co, ci = weight.shape[0], weight.shape[-1]
         conv = spc.SubMConv3d(ci, co, 3, bias=False, indice_key="bench", algo=spc.ConvAlgo.Native)
@@ -236,6 +251,12 @@ class SpconvRunner:
 
 
 def run_workload(wl: Workload, args, spconv: Optional[SpconvRunner], rows: list, peaks: dict, progress) -> None:
+    import torch
+    import torch.nn.functional as F
+
+    from trellis2.sparse import build_neighbor_map
+    from trellis2.sparse.backends.torch_backend import Gemm, masked_plan, min_block_rows_for
+
     coords = wl.coords()
     if coords is None:
         return
@@ -362,6 +383,10 @@ def run_workload(wl: Workload, args, spconv: Optional[SpconvRunner], rows: list,
 def backends_to_time(args, dtype: torch.dtype) -> list[tuple[str, TorchBackend]]:
     """The (label, backend) rows of one dtype: masked, masked on ``torch.mm`` where its default engine
     is another (fp32 with oneDNN), offset (fp32 unless ``--all``), auto (with ``--auto``)."""
+    import torch
+
+    from trellis2.sparse.backends.torch_backend import Gemm, TorchBackend
+
     impls = [("torch-masked", TorchBackend("masked"))]
     if Gemm("auto", dtype, torch.device("cpu")).engine != "mm":
         impls.append(("torch-masked (torch.mm)", TorchBackend("masked", gemm="mm")))
@@ -423,6 +448,11 @@ def print_table(rows: list) -> None:
 
 
 def neighbor_suite(args) -> None:
+    import torch
+
+    from trellis2.sparse import build_neighbor_map
+    from trellis2.sparse.backends.torch_backend import masked_plan
+
     cases = [
         ("shell R=64", lambda: shell_coords(64)),
         ("shell R=256 (263,240)", lambda: shell_coords(256)),
@@ -462,6 +492,10 @@ def main(argv=None) -> None:
     p.add_argument("--dense-limit-mb", type=float, default=256.0)
     p.add_argument("--only", default=None, help="run only workloads whose name contains this text")
     args = p.parse_args(argv)
+    import torch
+
+    from trellis2.utils.cpu import cpu_model, matmul_gflops, onednn_available
+
     explicit_dtypes = args.dtypes is not None
     args.dtypes = [getattr(torch, d) for d in (args.dtypes or ["float32", "bfloat16"])]
     print(f"# {cpu_model()}, {os.cpu_count()} logical CPUs, torch {torch.__version__}, min of {args.repeats} runs, "
@@ -509,4 +543,4 @@ def main(argv=None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    run_main(main)

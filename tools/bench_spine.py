@@ -10,11 +10,9 @@ Lightning step of a toy model without and with all spine callbacks.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from trellis2.utils.cli import run_main
 
 
 def _timeit(fn, repeats: int) -> float:
@@ -34,7 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=40, help="steps of the whole-step rows")
     args = parser.parse_args(argv)
 
-    import lightning.pytorch as pl
+    import lightning.pytorch as pl  # after the arguments: --help answers without loading Lightning and torch
     import torch
     from tqdm import tqdm
 
@@ -112,4 +110,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

@@ -22,30 +22,31 @@ import argparse
 import json
 import math
 import os
-import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import torch
-import torch.nn.functional as F
+from bench_sparse_conv import shell_coords  # the sibling tool (this script's folder is first on sys.path)
+from trellis2.utils.cli import run_main
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO_ROOT))
-sys.path.insert(0, str(REPO_ROOT / "tools"))
+if TYPE_CHECKING:  # annotations only
+    import torch
 
-from bench_sparse_conv import shell_coords  # noqa: E402
-from trellis2.sparse import build_neighbor_map  # noqa: E402
-from trellis2.sparse.backends.torch_backend import TorchBackend  # noqa: E402
-from trellis2.sparse.backends.triton_backend import TritonBackend, triton_available  # noqa: E402
+# torch and the sparse backends are imported inside the functions that use them, which run after the
+# arguments are read: --help answers without loading them
 
 
 def sync(device):
+    import torch
+
     if device.type == "cuda":
         torch.cuda.synchronize(device)
 
 
 def timed(fn, device, repeats: int) -> float:
     """Min-of-N seconds (CUDA events on GPU)."""
+    import torch
+
     best = math.inf
     for _ in range(repeats):
         if device.type == "cuda":
@@ -63,11 +64,15 @@ def timed(fn, device, repeats: int) -> float:
 
 
 def rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    import torch
+
     a, b = a.double(), b.double()
     return float((a - b).norm() / b.norm().clamp(min=1e-30))
 
 
 def conv_and_grads(backend, x0, w0, b0, nmap, g):
+    import torch
+
     x = x0.clone().requires_grad_()
     w = w0.clone().requires_grad_()
     b = None if b0 is None else b0.clone().requires_grad_()
@@ -77,6 +82,8 @@ def conv_and_grads(backend, x0, w0, b0, nmap, g):
 
 
 def dense_reference(feats, coords, weight, bias):
+    import torch.nn.functional as F
+
     c = coords.long()
     ext = (c[:, 1:].max(0).values + 1).tolist()
     dense = feats.new_zeros(1, feats.shape[1], *ext)
@@ -86,6 +93,12 @@ def dense_reference(feats, coords, weight, bias):
 
 
 def checks(device, quick: bool, interpret: bool) -> list[dict]:
+    import torch
+
+    from trellis2.sparse import build_neighbor_map
+    from trellis2.sparse.backends.torch_backend import TorchBackend
+    from trellis2.sparse.backends.triton_backend import TritonBackend
+
     rows = []
     cases = [  # (shell res, Ci, Co, dtype, bias, splitk)
         (12, 24, 40, torch.float32, True, None),
@@ -130,6 +143,12 @@ def checks(device, quick: bool, interpret: bool) -> list[dict]:
 
 
 def timings(device, quick: bool, interpret: bool, repeats: int) -> list[dict]:
+    import torch
+
+    from trellis2.sparse import build_neighbor_map
+    from trellis2.sparse.backends.torch_backend import TorchBackend
+    from trellis2.sparse.backends.triton_backend import TritonBackend
+
     rows = []
     if interpret:
         cases = [(12, 32, 32, torch.float32)]
@@ -225,6 +244,10 @@ def main(argv=None) -> int:
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--no-timing", action="store_true")
     args = p.parse_args(argv)
+    import torch
+
+    from trellis2.sparse.backends.triton_backend import triton_available
+
     if not triton_available():
         print("triton is not importable")
         return 2
@@ -258,4 +281,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

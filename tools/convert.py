@@ -26,10 +26,9 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from trellis2.data.checks import AssetCheckError, inspect_asset_file, check_mesh_arrays, check_voxel_count  # noqa: E402
-from trellis2.ovoxel.errors import OVoxelError  # noqa: E402
+from trellis2.data.checks import AssetCheckError, inspect_asset_file, check_mesh_arrays, check_voxel_count
+from trellis2.ovoxel.errors import OVoxelError
+from trellis2.utils.cli import run_main
 
 
 UP_TO_Z_UP = {"auto": None, "y": True, "z": False}   # --up → load_asset(z_up=...)
@@ -145,4 +144,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_main(main)

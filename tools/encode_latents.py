@@ -22,20 +22,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
-from pathlib import Path
 from typing import Optional
 
-import torch
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from trellis2.data.encode import encode_dataset  # noqa: E402
-from trellis2.models.loading import load_model  # noqa: E402
-from trellis2.models.scvae import SCVAEEncoder  # noqa: E402
-from trellis2.models.ss_vae import SSVAEEncoder  # noqa: E402
-
-__all__ = ["main"]
+from trellis2.utils.cli import run_main
 
 
 def main(argv: Optional[list[str]] = None) -> int:
@@ -56,12 +45,20 @@ def main(argv: Optional[list[str]] = None) -> int:
     p.add_argument("--ss-resolution", type=int, default=None, help="occupancy grid size (default: latent grid)")
     p.add_argument("--max-voxels", type=int, default=1_000_000, help="voxel budget of one encoder batch")
     p.add_argument("--no-views", action="store_true", help="do not copy the prompt views")
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--device", default=None, help="cuda | cpu (default: cuda when available)")
     args = p.parse_args(argv)
     if args.encoder is None and args.ss_encoder is None:
         p.error("give --encoder and/or --ss-encoder")
     if args.encoder is not None and args.name is None:
         p.error("--encoder needs --name")
+    import torch  # after the arguments: --help answers without loading torch and the models
+
+    from trellis2.data.encode import encode_dataset
+    from trellis2.models.loading import load_model
+    from trellis2.models.scvae import SCVAEEncoder
+    from trellis2.models.ss_vae import SSVAEEncoder
+
+    device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     encoder = ss_encoder = None
     if args.encoder and args.preset:  # official weights: no config beside them
         encoder = load_model({"name": "scvae_encoder", "preset": args.preset}, weights=args.encoder, what="--encoder")
@@ -73,11 +70,11 @@ def main(argv: Optional[list[str]] = None) -> int:
     summary = encode_dataset(
         encoder, args.data, args.output, args.name, args.resolution, ss_encoder=ss_encoder, ss_name=args.ss_name,
         ss_grid=args.ss_grid, kind=args.kind, splits=tuple(args.splits), stats_split=args.stats_split,
-        ss_resolution=args.ss_resolution, max_voxels=args.max_voxels, copy_views=not args.no_views, device=args.device,
+        ss_resolution=args.ss_resolution, max_voxels=args.max_voxels, copy_views=not args.no_views, device=device,
     )
     print(json.dumps(summary, indent=2))
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

@@ -16,9 +16,9 @@ a folder of ``.tar`` files, or a glob); from shards the normalised ``mesh.npz`` 
 Writes ``per_asset.csv`` and ``table.md`` (per-asset rows and the mean) under ``--out`` and prints the
 table. An asset that cannot be read or scored does not stop the run: it gets a row with its ``error``
 in the CSV and a line under "Failed" in the table, the mean covers the scored assets, and the exit
-status is 1 (0 when every asset was scored). Metrics (``trellis2.metrics``): MD ×1e6 and F1 @ 1e-8 on full surfaces (1 M + 1 M points,
-point-to-mesh), CD ×1e6 and F1 @ 1e-6 on outer surfaces (100 depth views, 1 M + 1 M points), normal-map
-PSNR / LPIPS over the 4 evaluation views.
+status is 1 (0 when every asset was scored). Metrics (:mod:`trellis2.metrics.evaluate`, which runs the
+evaluation): MD ×1e6 and F1 @ 1e-8 on full surfaces (1 M + 1 M points, point-to-mesh), CD ×1e6 and F1 @ 1e-6
+on outer surfaces (100 depth views, 1 M + 1 M points), normal-map PSNR / LPIPS over the 4 evaluation views.
 """
 
 from __future__ import annotations
@@ -32,12 +32,12 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from trellis2.ovoxel.asset import SUPPORTED_SUFFIXES
+from trellis2.utils.cli import run_main
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+# numpy, torch and the metrics are imported inside the functions that use them, which run after the
+# arguments are read: --help answers without loading them
 
-MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".stl", ".off")
 COLUMNS = [
     ("asset", "asset", "{}"),
     ("faces", "faces", "{:d}"),
@@ -73,34 +73,35 @@ def _shard_paths(spec: str) -> list[str] | None:
         return [str(p)]
     if p.is_dir():
         tars = sorted(str(x) for x in p.rglob("*.tar"))
-        has_meshes = any(x.suffix.lower() in MESH_SUFFIXES for x in p.iterdir())
+        has_meshes = any(x.suffix.lower() in SUPPORTED_SUFFIXES for x in p.iterdir())
         return tars if tars and not has_meshes else None
     return None
 
 
-def iter_assets(spec: str, limit: int | None):
-    """Yield ``(name, vertices (V, 3) float64, faces (F, 3) int64, asset or None, error or None)``
-    normalised to the unit cube; ``asset`` (a :class:`trellis2.ovoxel.asset.Asset`, with materials) for
-    mesh files. An asset that cannot be read is yielded with ``None`` arrays and the exception."""
+def iter_references(spec: str, limit: int | None):
+    """Yield a :class:`~trellis2.metrics.evaluate.ReferenceMesh` per asset of ``spec`` (normalised to the unit
+    cube; with its textured ``asset`` for mesh files); one that cannot be read carries the exception."""
+    import numpy as np
+
+    from trellis2.metrics.evaluate import ReferenceMesh
+
     shards = _shard_paths(spec)
     count = 0
     if shards is not None:
-        try:
-            import webdataset as wds
+        import webdataset as wds
 
-            from trellis2.data.format import decode_mesh
-        except ImportError as exc:
-            raise SystemExit(f"reading shards needs webdataset and trellis2.data.format.decode_mesh: {exc}")
+        from trellis2.data.format import decode_mesh
+
         for sample in wds.WebDataset(shards, shardshuffle=False, empty_check=False):
             if "mesh.npz" not in sample:
                 continue
             try:
                 mesh = decode_mesh(sample["mesh.npz"])
             except Exception as exc:  # noqa: BLE001 - one broken sample is one failed row
-                yield sample["__key__"], None, None, None, exc
+                yield ReferenceMesh(sample["__key__"], None, None, error=exc)
             else:
-                yield (sample["__key__"], np.asarray(mesh["vertices"], np.float64),
-                       np.asarray(mesh["faces"], np.int64), None, None)
+                yield ReferenceMesh(sample["__key__"], np.asarray(mesh["vertices"], np.float64),
+                                    np.asarray(mesh["faces"], np.int64))
             count += 1
             if limit and count >= limit:
                 return
@@ -110,53 +111,24 @@ def iter_assets(spec: str, limit: int | None):
         raise SystemExit(f"--meshes: {spec} is neither a folder of meshes nor data shards")
     from trellis2.ovoxel.asset import load_asset
 
-    files = sorted(f for f in folder.iterdir() if f.suffix.lower() in MESH_SUFFIXES)
+    files = sorted(f for f in folder.iterdir() if f.suffix.lower() in SUPPORTED_SUFFIXES)
     if not files:
-        raise SystemExit(f"--meshes: no mesh files ({', '.join(MESH_SUFFIXES)}) in {folder}")
+        raise SystemExit(f"--meshes: no mesh files ({', '.join(SUPPORTED_SUFFIXES)}) in {folder}")
     for f in files[:limit] if limit else files:
         try:
             asset = load_asset(f)
         except Exception as exc:  # noqa: BLE001 - one unreadable file is one failed row
-            yield f.stem, None, None, None, exc
+            yield ReferenceMesh(f.stem, None, None, error=exc)
             continue
-        yield f.stem, np.asarray(asset.vertices, np.float64), np.asarray(asset.faces, np.int64), asset, None
+        yield ReferenceMesh(f.stem, np.asarray(asset.vertices, np.float64), np.asarray(asset.faces, np.int64),
+                            asset=asset)
 
 
-# --- reconstruction --------------------------------------------------------------------------------
-def ovoxel_roundtrip(vertices: np.ndarray, faces: np.ndarray, resolution: int) -> dict:
-    from trellis2.ovoxel import mesh_to_ovoxel, ovoxel_to_mesh
-
-    t0 = time.perf_counter()
-    ov = mesh_to_ovoxel(vertices.astype(np.float32), faces, resolution)
-    t1 = time.perf_counter()
-    rv, rf = ovoxel_to_mesh(ov)
-    t2 = time.perf_counter()
-    return {"vertices": rv.detach().cpu().numpy().astype(np.float64), "faces": rf.detach().cpu().numpy(),
-            "tokens": int(ov.num_voxels), "encode_s": t1 - t0, "decode_s": t2 - t1, "ovoxel": ov}
-
-
-def material_row(asset, rec: dict, image_size: int, lpips_fn) -> dict:
-    """PSNR (and LPIPS) of base colour, metallic-roughness-alpha and shaded images: the O-Voxel's voxel
-    materials on its reconstructed mesh vs the textured asset."""
-    from trellis2.metrics import psnr, textured_material_images, voxel_material_images
-    from trellis2.ovoxel.material import ATTR_LAYOUT, voxelize_material
-    from trellis2.render import textured_mesh_from_asset
-
-    ov = rec["ovoxel"]
-    attrs = voxelize_material(asset, ov)
-    feats = torch.cat([attrs[name].reshape(ov.num_voxels, ch).float() / 255.0 for name, ch in ATTR_LAYOUT], dim=1)
-    pred = voxel_material_images(rec["vertices"], rec["faces"], ov.coords, feats, ov.resolution, image_size=image_size)
-    gt = textured_material_images(textured_mesh_from_asset(asset), image_size=image_size)
-    row = {}
-    for name in ("base_color", "mra", "shaded"):
-        row[f"{name}_psnr"] = float(psnr(pred[name], gt[name]).mean())
-        if lpips_fn is not None:
-            row[f"{name}_lpips"] = float(lpips_fn(pred[name], gt[name]).mean())
-    return row
-
-
+# --- the SC-VAE's reconstruction ---------------------------------------------------------------------
 def load_system(ckpt: str):
     """The LightningModule a trellis2 checkpoint was written by (its EMA weights when present), in eval."""
+    import torch
+
     from trellis2.registry import SYSTEMS
 
     path = Path(ckpt)
@@ -175,30 +147,37 @@ def load_system(ckpt: str):
     return system.eval()
 
 
-def vae_reconstruction(system, vertices: np.ndarray, faces: np.ndarray, resolution: int, name: str) -> dict:
-    """Mesh → O-Voxel → SC-VAE encode/decode (the system's inference ``reconstruct``) → mesh."""
+def vae_reconstruction(system, resolution: int):
+    """Mesh → O-Voxel → SC-VAE encode/decode (the system's inference ``reconstruct``) → mesh, as a
+    ``reconstruct`` callable of :func:`~trellis2.metrics.evaluate.evaluate_reconstructions`."""
+    import numpy as np
+    import torch
+
     from trellis2.data.datamodules import collate_ovoxel, materialize, shape_sample
+    from trellis2.metrics.evaluate import Reconstruction
     from trellis2.models.scvae.features import encode_shape_features
     from trellis2.ovoxel import mesh_to_ovoxel
     from trellis2.ovoxel.storage import quantize_dual_vertices
 
-    ov = mesh_to_ovoxel(vertices.astype(np.float32), faces, resolution)
-    # the samples the data module makes from shards, so the VAE sees what it was trained on
-    batch = materialize(collate_ovoxel([shape_sample(name, ov, quantize_dual_vertices)]))
-    with torch.no_grad():
-        x = batch["shape"]
-        enc = system.encoder(x.replace(encode_shape_features(x.feats[:, :3], x.feats[:, 3:] > 0.5)), sample_posterior=False)
-        tokens = int(enc.latent.feats.shape[0])
-        t0 = time.perf_counter()
-        recs = system.reconstruct(batch, 1)
-        t1 = time.perf_counter()
-    if not recs:
-        return {"vertices": np.zeros((0, 3)), "faces": np.zeros((0, 3), np.int64), "tokens": tokens,
-                "encode_s": float("nan"), "decode_s": t1 - t0}
-    rec = recs[0]
-    return {"vertices": rec["vertices"].detach().cpu().numpy().astype(np.float64),
-            "faces": rec["faces"].detach().cpu().numpy(), "tokens": tokens, "encode_s": float("nan"),
-            "decode_s": t1 - t0}
+    def reconstruct(ref) -> Reconstruction:
+        ov = mesh_to_ovoxel(ref.vertices.astype(np.float32), ref.faces, resolution)
+        # the samples the data module makes from shards, so the VAE sees what it was trained on
+        batch = materialize(collate_ovoxel([shape_sample(ref.name, ov, quantize_dual_vertices)]))
+        with torch.no_grad():
+            x = batch["shape"]
+            enc = system.encoder(x.replace(encode_shape_features(x.feats[:, :3], x.feats[:, 3:] > 0.5)),
+                                 sample_posterior=False)
+            tokens = int(enc.latent.feats.shape[0])
+            t0 = time.perf_counter()
+            recs = system.reconstruct(batch, 1)
+            t1 = time.perf_counter()
+        if not recs:
+            return Reconstruction(np.zeros((0, 3)), np.zeros((0, 3), np.int64), tokens, float("nan"), t1 - t0)
+        rec = recs[0]
+        return Reconstruction(rec["vertices"].detach().cpu().numpy().astype(np.float64),
+                              rec["faces"].detach().cpu().numpy(), tokens, float("nan"), t1 - t0)
+
+    return reconstruct
 
 
 # --- output ----------------------------------------------------------------------------------------
@@ -221,39 +200,9 @@ def mean_row(rows: list[dict], columns=COLUMNS) -> dict:
     for key, _, fmt in columns[1:]:
         vals = [r[key] for r in rows if r.get(key) is not None and not (isinstance(r[key], float) and math.isnan(r[key]))]
         if vals:
-            m = float(np.mean(vals))
+            m = sum(vals) / len(vals)
             out[key] = int(round(m)) if "d" in fmt else m
     return out
-
-
-def evaluate_asset(args, name: str, gv: np.ndarray, gf: np.ndarray, asset, system, cameras, lpips_fn) -> dict:
-    """One asset's row: reconstruction (O-Voxel round trip or SC-VAE) and every metric."""
-    from trellis2.metrics import MeshScene, as_triangle_mesh, mesh_distance, normal_images, outer_chamfer_distance, psnr
-
-    rec = (vae_reconstruction(system, gv, gf, args.resolution, name) if system is not None
-           else ovoxel_roundtrip(gv, gf, args.resolution))
-    row = {"asset": name, "faces": int(len(gf)), "tokens": rec["tokens"], "encode_s": rec["encode_s"],
-           "decode_s": rec["decode_s"]}
-    rv, rf = rec["vertices"], rec["faces"]
-    if len(rf) == 0:
-        row.update(md=float("nan"), md_f1=0.0, cd=float("nan"), cd_f1=0.0, normal_psnr=float("nan"))
-        return row
-    # validate each mesh and build its BVH once, for all the metrics of this pair
-    pm, gm = as_triangle_mesh(rv, rf, name="reconstruction"), as_triangle_mesh(gv, gf, name=name)
-    scenes = {"pred_scene": MeshScene(pm), "gt_scene": MeshScene(gm)}
-    md = mesh_distance(pm, None, gm, None, n_points=args.md_points, seed=args.seed, **scenes)
-    cd = outer_chamfer_distance(pm, None, gm, None, n_points=args.cd_points, n_views=args.cd_views,
-                                resolution=args.cd_view_resolution, seed=args.seed, **scenes)
-    a = normal_images(pm, cameras=cameras, backend=args.normal_backend, scene=scenes["pred_scene"])
-    b = normal_images(gm, cameras=cameras, backend=args.normal_backend, scene=scenes["gt_scene"])
-    row.update(md=md.reported, md_f1=md.f1, md_precision=md.precision, md_recall=md.recall,
-               cd=cd.reported, cd_f1=cd.f1, cd_precision=cd.precision, cd_recall=cd.recall,
-               normal_psnr=float(psnr(a, b).mean()))
-    if lpips_fn is not None:
-        row["normal_lpips"] = float(lpips_fn(a, b).mean())
-    if args.materials and asset is not None and "ovoxel" in rec:
-        row.update(material_row(asset, rec, args.image_size, lpips_fn))
-    return row
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -278,9 +227,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     args = parser.parse_args(argv)
 
-    from tqdm import tqdm
+    import torch
 
-    from trellis2.metrics.render_metrics import eval_views, load_lpips
+    from trellis2.metrics.evaluate import EvalSettings, evaluate_reconstructions
+    from trellis2.metrics.render_metrics import load_lpips
 
     torch.set_num_threads(args.threads)
     lpips_fn, lpips_note = None, "off"
@@ -293,36 +243,19 @@ def main(argv: list[str] | None = None) -> int:
                 raise SystemExit(str(exc))
             lpips_note = "n/a: VGG16 weights not on disk"
             print(f"LPIPS disabled: {exc}", file=sys.stderr)
-    cameras = eval_views(args.image_size)
     system = load_system(args.ckpt) if args.ckpt else None
     if system is not None and getattr(system, "resolution", args.resolution) != args.resolution:
         raise SystemExit(f"--resolution {args.resolution} does not match the checkpoint's {system.resolution}")
-    # compile the converter's Numba kernels before anything is timed
-    tet = np.array([[0, 0, 0], [0.3, 0, 0], [0, 0.3, 0], [0, 0, 0.3]], float) - 0.1
-    ovoxel_roundtrip(tet, np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]]), args.resolution)
-
-    rows: list[dict] = []
-    assets = list(iter_assets(args.meshes, args.limit))
+    references = list(iter_references(args.meshes, args.limit))
     # created once the inputs are known to be good: a failed call leaves no empty folder behind
     out_dir = Path(args.out or f"eval_recon_R{args.resolution}")
     out_dir.mkdir(parents=True, exist_ok=True)
-    bar = tqdm(assets, desc=f"eval R={args.resolution}", unit="asset")
-    t_start = time.perf_counter()
-    failed: list[dict] = []
-    for name, gv, gf, asset, error in bar:
-        bar.set_postfix_str(name)
-        t_asset = time.perf_counter()
-        try:
-            if error is not None:
-                raise error
-            row = evaluate_asset(args, name, gv, gf, asset, system, cameras, lpips_fn)
-        except Exception as exc:  # noqa: BLE001 - the other assets are still scored
-            failed.append({"asset": name, "error": f"{type(exc).__name__}: {exc}"})
-            print(f"failed {name}: {type(exc).__name__}: {exc}", file=sys.stderr)
-            continue
-        row["eval_s"] = time.perf_counter() - t_asset
-        rows.append(row)
-    total = time.perf_counter() - t_start
+    settings = EvalSettings(md_points=args.md_points, cd_points=args.cd_points, cd_views=args.cd_views,
+                            cd_view_resolution=args.cd_view_resolution, image_size=args.image_size,
+                            normal_backend=args.normal_backend, materials=args.materials, seed=args.seed)
+    result = evaluate_reconstructions(references, args.resolution, settings, lpips_fn=lpips_fn,
+                                      reconstruct=None if system is None else vae_reconstruction(system, args.resolution))
+    rows, failed = result.rows, result.failed
 
     fields = [k for k, _, _ in COLUMNS] + ["md_precision", "md_recall", "cd_precision", "cd_recall", "eval_s", "error"]
     if args.materials:
@@ -336,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     header = (f"{source} at {args.resolution}³, {len(rows)} assets{failed_note} from `{Path(args.meshes).name}`; "
               f"MD {args.md_points:,} + {args.md_points:,} points, CD {args.cd_views} views / "
               f"{args.cd_points:,} points, normal maps 4 views at {args.image_size}², LPIPS: {lpips_note}; "
-              f"{total:.0f} s total with {torch.get_num_threads()} threads.")
+              f"{result.seconds:.0f} s total with {torch.get_num_threads()} threads.")
     table = markdown_table(rows + [mean_row(rows)], COLUMNS)
     mat_rows = [r for r in rows if "base_color_psnr" in r]
     if mat_rows:
@@ -354,4 +287,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

@@ -10,15 +10,13 @@ import argparse
 import collections
 import json
 import math
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from trellis2.data import format as fmt  # noqa: E402
-from trellis2.data.shards import FailureLog, list_shards, read_manifest  # noqa: E402
+from trellis2.data import format as fmt
+from trellis2.data.shards import FailureLog, list_shards, read_manifest
+from trellis2.utils.cli import run_main
 
 
 def histogram(values, bins: int = 10, width: int = 40) -> list[str]:
@@ -201,4 +199,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_main(main)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 
-from trellis2.pipelines.tiny import SIZES, make_tiny_pipeline
+from trellis2.utils.cli import run_main
 
 
 def main(argv=None) -> int:
@@ -21,13 +21,17 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=12, help="sampling steps of every stage")
     parser.add_argument("--texturing-resolution", type=int, default=None,
                         help="O-Voxel resolution of texturing_pipeline.json (default: the tiny pipeline's)")
-    parser.add_argument("--size", choices=SIZES, default="tiny",
+    parser.add_argument("--size", default="tiny",
                         help="model sizes: tiny (tests, demos) or small (the small model presets, for timings)")
     args = parser.parse_args(argv)
+    from trellis2.pipelines.tiny import SIZES, make_tiny_pipeline  # after the arguments: --help skips torch
+
+    if args.size not in SIZES:
+        parser.error(f"argument --size: invalid choice: {args.size!r} (choose from {', '.join(SIZES)})")
     extra = {} if args.texturing_resolution is None else {"texturing_resolution": args.texturing_resolution}
     print(make_tiny_pipeline(args.out_dir, seed=args.seed, steps=args.steps, size=args.size, **extra))
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_main(main)

@@ -22,15 +22,18 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
+import numpy as np
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+from trellis2.utils.cli import run_main
+
+if TYPE_CHECKING:  # annotations only
+    import torch
+
+# torch and the renderer are imported inside the functions that use them, which run after the arguments are
+# read: --help answers without loading them
 
 MESH_SUFFIXES = {".glb", ".gltf", ".obj", ".ply", ".stl", ".off"}
 KINDS = ("shaded", "normal", "depth")
@@ -53,11 +56,10 @@ def make_cameras(spec: str, resolution: int):
 
 def _ovoxel_asset(path: Path):
     """(vertices, faces, (attribute names, sizes, field) or None) of an O-Voxel file, via trellis2.ovoxel."""
-    try:
-        from trellis2.ovoxel import ovoxel_to_mesh
-        from trellis2.ovoxel.storage import read_ovoxel
-    except ImportError as exc:
-        raise SystemExit(f"{path}: reading O-Voxel files needs trellis2.ovoxel ({exc})")
+    import torch
+
+    from trellis2.ovoxel import ovoxel_to_mesh
+    from trellis2.ovoxel.storage import read_ovoxel
     from trellis2.render import VoxelAttributes
 
     ov = read_ovoxel(path)
@@ -81,6 +83,8 @@ def _ovoxel_asset(path: Path):
 def render_asset(path: Path, cameras, kinds, *, seed: int = 0, background=None, up: str = "auto") -> dict[str, torch.Tensor]:
     """Images (B, C, H, W) in [0, 1] by kind for one asset. ``up`` is a mesh file's up axis (``auto``: y for
     glTF, z otherwise); O-Voxel files are in the Z-up world frame and take only ``auto``."""
+    import torch
+
     from trellis2.render import load_textured_mesh, render_mesh, render_textured, sample_point_lights, shade
 
     lights = sample_point_lights(cameras, torch.Generator().manual_seed(seed))
@@ -153,6 +157,8 @@ def main(argv=None) -> list[Path]:
     args = ap.parse_args(argv)
     if not args.input.is_file():
         raise SystemExit(f"input not found: {args.input}")
+    import torch
+
     if args.threads:
         torch.set_num_threads(args.threads)
     cameras = make_cameras(args.views, args.resolution)
@@ -180,5 +186,10 @@ def main(argv=None) -> list[Path]:
     return written
 
 
-if __name__ == "__main__":
+def _command() -> int:
     main()
+    return 0
+
+
+if __name__ == "__main__":
+    run_main(_command)

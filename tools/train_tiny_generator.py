@@ -19,17 +19,15 @@ import json
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from trellis2.recipes.train_tiny import DEFAULT_STEPS, TinyGeneratorConfig, train_tiny_generator  # noqa: E402
+from trellis2.utils.cli import run_main
 
 
-def _pairs(values, what: str, cast) -> dict:
+def _pairs(values, what: str, cast, experiments) -> dict:
     out = {}
     for item in values or []:
         name, sep, value = item.partition("=")
-        if not sep or name not in DEFAULT_STEPS:
-            raise SystemExit(f"--{what} {item!r}: expected EXPERIMENT=VALUE with EXPERIMENT one of {sorted(DEFAULT_STEPS)}")
+        if not sep or name not in experiments:
+            raise SystemExit(f"--{what} {item!r}: expected EXPERIMENT=VALUE with EXPERIMENT one of {sorted(experiments)}")
         out[name] = cast(value)
     return out
 
@@ -46,8 +44,12 @@ def main(argv=None) -> int:
     parser.add_argument("--sampler-steps", type=int, default=12)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1: fastest on a busy CPU; 0: as is)")
     args = parser.parse_args(argv)
+    # after the arguments: --help answers without loading torch, Lightning and the models
+    from trellis2.recipes.train_tiny import DEFAULT_STEPS, TinyGeneratorConfig, train_tiny_generator
+
     cfg = TinyGeneratorConfig(num_assets=args.num_assets, seed=args.seed, steps_scale=args.steps_scale,
-                              steps=_pairs(args.steps, "steps", int), lr=_pairs(args.lr, "lr", float),
+                              steps=_pairs(args.steps, "steps", int, DEFAULT_STEPS),
+                              lr=_pairs(args.lr, "lr", float, DEFAULT_STEPS),
                               sampler_steps=args.sampler_steps, prompt_asset=args.prompt_asset,
                               threads=args.threads or None)
     try:
@@ -62,4 +64,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_main(main)

@@ -179,7 +179,9 @@ SPARSE_CONV_BACKENDS: Registry = Registry("sparse_conv_backend", ("trellis2.spar
 RASTERIZERS: Registry = Registry("rasterizer", ("trellis2.render.rasterize",))
 MODELS: Registry = Registry("model", ("trellis2.models.scvae", "trellis2.models.ss_vae", "trellis2.models.dit",
                                       "trellis2.recipes.toy_mlp"))
-DATAMODULES: Registry = Registry("datamodule", ("trellis2.data", "trellis2.recipes.synthetic_vectors"))
+DATAMODULES: Registry = Registry("datamodule", ("trellis2.data.datamodules", "trellis2.data.latents",
+                                                 "trellis2.data.occupancy", "trellis2.data.occupancy_views",
+                                                 "trellis2.recipes.synthetic_vectors"))
 SYSTEMS: Registry = Registry("system", ("trellis2.systems", "trellis2.recipes.toy_regression"))
 CALLBACKS: Registry = Registry("callback", ("trellis2.callbacks",))
 METRICS: Registry = Registry("metric", ("trellis2.metrics",))

@@ -1,4 +1,4 @@
-# Latent shards for the flow models (trellis2.data.LatentDataModule), written by the encoding tool:
+# Latent shards for the flow models (trellis2.data.latents.LatentDataModule), written by the encoding tool:
 # sparse latents latent_<name>.npz, structure latents ss_<name>.npy, prompt features cond_<name>.npy
 # and/or the prompt views of the prepared shards.
 name: latent

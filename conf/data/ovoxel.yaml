@@ -1,4 +1,4 @@
-# O-Voxel shards for the shape SC-VAE (trellis2.data.OVoxelDataModule). Make the shards with
+# O-Voxel shards for the shape SC-VAE (trellis2.data.datamodules.OVoxelDataModule). Make the shards with
 #   python -m trellis2.data.prepare inputs=[<meshes>] output=data/shards resolutions=[256]
 name: ovoxel
 path: ${oc.select:paths.data_dir,data}/shards

@@ -1,4 +1,4 @@
-# Shape-flow data (trellis2.data.LatentDataModule): the shape SC-VAE latents of each asset
+# Shape-flow data (trellis2.data.latents.LatentDataModule): the shape SC-VAE latents of each asset
 # (latent_<latent>.npz, 32 channels on unique(coords // 16), from tools/encode_latents.py, which also writes
 # latent_<latent>_stats.json beside them) and one prompt view (uniformly random in training), official crop.
 # Batches are bounded by a token budget (max_voxels); every rank runs the same number of steps.

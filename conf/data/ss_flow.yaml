@@ -1,4 +1,4 @@
-# SS-flow data (trellis2.data.OccupancyViewDataModule): each sample's O-Voxel at `resolution` becomes a
+# SS-flow data (trellis2.data.occupancy_views.OccupancyViewDataModule): each sample's O-Voxel at `resolution` becomes a
 # grid³ occupancy, unique(coords // (resolution / grid)) (official: the 1024 shape-latent coords, 64³),
 # plus one prompt view (uniformly random in training), official crop: alpha > 0 bbox, square, LANCZOS to
 # image_size, premultiplied. Make the shards (with views) with

@@ -1,4 +1,4 @@
-# Dense occupancy grids for the sparse-structure VAE (trellis2.data.OccupancyDataModule): each sample's
+# Dense occupancy grids for the sparse-structure VAE (trellis2.data.occupancy.OccupancyDataModule): each sample's
 # O-Voxel at `resolution` becomes a grid³ occupancy, unique(coords // (resolution / grid)).
 # Official: the coords of the 1024 shape latent (1024 / 16 = 64). Make the shards with
 #   python -m trellis2.data.prepare inputs=[<meshes>] output=data/shards resolutions=[256]

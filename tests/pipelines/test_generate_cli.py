@@ -79,7 +79,7 @@ def _compose(*overrides):
 
 
 def test_configuration_errors_exit_2(tiny_pipeline_dir, tmp_path, capsys, make_image):
-    from trellis2.generate import run
+    from trellis2.generate.runner import run
 
     make_image().save(tmp_path / "a.png")
     assert run(_compose(f"image={tmp_path / 'a.png'}", f"pipeline={tmp_path / 'nowhere'}", f"output={tmp_path}")) == 2

@@ -235,7 +235,7 @@ def _compose(*overrides):
 
 def test_cli_textures_a_mesh_and_reports_bad_inputs_in_one_line(tiny_pipeline_dir, shared_meshes, tmp_path, capsys,
                                                                make_image, one_torch_thread):
-    from trellis2.generate import run
+    from trellis2.generate.runner import run
 
     make_image().save(tmp_path / "a.png")
     common = [f"image={tmp_path / 'a.png'}", f"pipeline={tiny_pipeline_dir}", f"output={tmp_path / 'out'}",

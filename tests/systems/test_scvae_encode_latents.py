@@ -1,39 +1,32 @@
-"""tools/encode_latents.py: a trained SC-VAE encoder over prepared shards → latent shards the flow data
-module reads, with structure occupancy and per-channel statistics."""
+"""trellis2.data.encode (what tools/encode_latents.py runs): a trained SC-VAE encoder over prepared shards →
+latent shards the flow data module reads, with structure occupancy and per-channel statistics."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 
 import numpy as np
 import pytest
 import torch
 
+from trellis2.data.encode import encode_dataset
 from trellis2.models import load_model
 from trellis2.models.scvae import SCVAEEncoder
 from trellis2.train.config import compose_config
 from trellis2.train.run import train
 
 
-def _tool(repo_root):
-    spec = importlib.util.spec_from_file_location("encode_latents", repo_root / "tools" / "encode_latents.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 @pytest.mark.slow
-def test_encode_latents_end_to_end(tmp_path, repo_root):
+def test_encode_latents_end_to_end(tmp_path):
     previous = torch.get_num_threads()
     torch.set_num_threads(1)  # as the one_torch_thread fixture of tests/conftest.py
     try:
-        _encode_latents_end_to_end(tmp_path, repo_root)
+        _encode_latents_end_to_end(tmp_path)
     finally:
         torch.set_num_threads(previous)
 
 
-def _encode_latents_end_to_end(tmp_path, repo_root):
+def _encode_latents_end_to_end(tmp_path):
     from trellis2.data import format as fmt
     from trellis2.data.datamodules import OVoxelDecoder, collate_ovoxel, materialize
     from trellis2.data.latents import LatentDataModule
@@ -45,10 +38,9 @@ def _encode_latents_end_to_end(tmp_path, repo_root):
     cfg = compose_config(["+experiment=scvae_stage1", "debug=fast"], output_dir=run)
     summary = train(cfg)
     data_dir, res = cfg.data.path, int(cfg.data.resolution)
-    tool = _tool(repo_root)
     encoder = load_model(summary["last_checkpoint"], export="encoder", expect=SCVAEEncoder)
     out = tmp_path / "latents"
-    result = tool.encode_dataset(encoder, data_dir, out, "shape_32", res, progress=False)
+    result = encode_dataset(encoder, data_dir, out, "shape_32", res, progress=False)
     rows = read_manifest(out)
     source = {r["key"]: r for r in read_manifest(data_dir)}
     assert len(rows) == len(source) and sum(result["samples"].values()) == len(rows)
@@ -84,4 +76,4 @@ def _encode_latents_end_to_end(tmp_path, repo_root):
     assert batch["latent"].feats.shape[1] == encoder.latent_channels and batch["ss"].shape[1:] == (res // 16,) * 3
 
     with pytest.raises(FileExistsError):
-        tool.encode_dataset(encoder, data_dir, out, "shape_32", res, progress=False)
+        encode_dataset(encoder, data_dir, out, "shape_32", res, progress=False)

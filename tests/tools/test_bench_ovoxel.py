@@ -32,15 +32,13 @@ def _has_git_history() -> bool:
 def test_baseline_revision_is_imported_as_its_own_package(tmp_path):
     bench = _bench()
     path_before = list(sys.path)
-    try:
-        mod, sha = bench.import_baseline("HEAD", ROOT, tmp_path)
-    finally:
-        sys.path[:] = path_before
+    mod, sha = bench.import_baseline("HEAD", ROOT, tmp_path)
+    assert sys.path == path_before  # imported from its folder, without adding it to the search path
     assert mod.__name__ == f"ovoxel_baseline_{sha}"
+    assert callable(mod.mesh_to_ovoxel)  # loads its submodules (the package imports them on first use)
     # its modules come from the extracted revision, not from the working tree's package
     assert Path(mod.__file__).resolve().parent == (tmp_path / mod.__name__).resolve()
     assert Path(sys.modules[f"{mod.__name__}.convert"].__file__).resolve().parent == Path(mod.__file__).resolve().parent
-    assert callable(mod.mesh_to_ovoxel)
 
 
 def test_unknown_revision_is_a_clear_error(tmp_path):
@@ -48,6 +46,3 @@ def test_unknown_revision_is_a_clear_error(tmp_path):
     with pytest.raises(SystemExit, match="--baseline no-such-revision-xyz"):
         bench.import_baseline("no-such-revision-xyz", ROOT, tmp_path)
 
-
-def test_cpu_model_is_named():
-    assert _bench().cpu_model().strip()

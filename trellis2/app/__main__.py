@@ -22,21 +22,13 @@ import time
 from pathlib import Path
 from typing import Optional
 
-_STARTED = time.perf_counter()  # before the heavy imports below, so "ready ... after start" counts them
+from trellis2.utils.cli import run_main
 
-import torch  # noqa: E402
-
-from trellis2.app.adapter import TEXTURE_SIZES, DemoBackend  # noqa: E402
-from trellis2.app.sessions import SessionDirs  # noqa: E402
-from trellis2.app.ui import CACHE_CLEANUP, build_demo  # noqa: E402
-from trellis2.pipelines import PipelineConfigError, read_pipeline_spec, read_texturing_spec  # noqa: E402
-from trellis2.pipelines.spec import TEXTURING_FILES  # noqa: E402
-from trellis2.registry import UnknownPluginError  # noqa: E402
+_STARTED = time.perf_counter()  # before the heavy imports of main(), so "ready ... after start" counts them
 
 __all__ = ["main", "parse_args"]
 
 EXIT_CONFIG_ERROR = 2
-_LOAD_ERRORS = (FileNotFoundError, PipelineConfigError, UnknownPluginError, ImportError, ValueError, KeyError)
 
 
 def parse_args(argv: Optional[list[str]] = None) -> argparse.Namespace:
@@ -49,8 +41,8 @@ def parse_args(argv: Optional[list[str]] = None) -> argparse.Namespace:
     p.add_argument("--port", type=int, default=7860)
     p.add_argument("--device", default="auto", help="auto (cuda when available) | cpu | cuda | cuda:N")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
-    p.add_argument("--texture-size", type=int, choices=TEXTURE_SIZES, default=None,
-                   help="texture size shown at start (default: the pipeline export's)")
+    p.add_argument("--texture-size", type=int, default=None,
+                   help="texture size shown at start, one of the page's sizes (default: the pipeline export's)")
     p.add_argument("--decimation-target", type=int, default=None,
                    help="face budget shown at start (default: the pipeline export's)")
     p.add_argument("--sessions-dir", default=None,
@@ -70,6 +62,17 @@ def _config_error(exc: BaseException) -> int:
 def main(argv: Optional[list[str]] = None) -> int:
     args = parse_args(argv)
     os.environ["GRADIO_ANALYTICS_ENABLED"] = "False"
+    # after the arguments: --help and a bad option answer without loading torch, the pipelines and gradio
+    import torch
+
+    from trellis2.app.adapter import DemoBackend
+    from trellis2.app.sessions import SessionDirs
+    from trellis2.app.ui import CACHE_CLEANUP, build_demo
+    from trellis2.pipelines import PipelineConfigError, read_pipeline_spec, read_texturing_spec
+    from trellis2.pipelines.spec import TEXTURING_FILES
+    from trellis2.registry import UnknownPluginError
+
+    load_errors = (FileNotFoundError, PipelineConfigError, UnknownPluginError, ImportError, ValueError, KeyError)
     if args.threads:
         torch.set_num_threads(args.threads)
     device = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
@@ -81,7 +84,7 @@ def main(argv: Optional[list[str]] = None) -> int:
             texturing_spec = read_texturing_spec(folder)
         backend = DemoBackend.from_specs(spec, texturing_spec, device=device, texture_size=args.texture_size,
                                          decimation_target=args.decimation_target)
-    except _LOAD_ERRORS as exc:
+    except load_errors as exc:
         return _config_error(exc)
     signal.signal(signal.SIGTERM, _stop_on_sigterm)
     with SessionDirs(args.sessions_dir) as sessions:
@@ -99,7 +102,7 @@ def main(argv: Optional[list[str]] = None) -> int:
                   f"loading the models", flush=True)
             try:
                 backend.load()
-            except _LOAD_ERRORS as exc:
+            except load_errors as exc:
                 return _config_error(exc)
             print(f"trellis2.app: models loaded ({time.perf_counter() - _STARTED:.1f} s after start)", flush=True)
             demo.block_thread()
@@ -111,4 +114,4 @@ def main(argv: Optional[list[str]] = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

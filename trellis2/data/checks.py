@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Iterator
 from urllib.parse import unquote
 from trellis2.ovoxel.asset import SUPPORTED_SUFFIXES
-from trellis2.ovoxel.convert import check_mesh_arrays as check_ovoxel_input
 from trellis2.ovoxel.errors import MeshInputError
 
 
@@ -299,6 +298,9 @@ def inspect_asset_file(path: str | os.PathLike) -> list[str]:
 def check_mesh_arrays(vertices, faces, name: str = "mesh") -> None:
     """Raise :class:`InvalidMeshError` if the geometry is malformed, empty, non-finite or indexes out of
     range (the checks of :func:`trellis2.ovoxel.check_mesh_arrays`, named after the asset)."""
+    # here, not at the top: hashing assets (asset_key reads referenced_files) must not load torch and numba
+    from trellis2.ovoxel.convert import check_mesh_arrays as check_ovoxel_input
+
     try:
         check_ovoxel_input(vertices, faces)
     except MeshInputError as exc:

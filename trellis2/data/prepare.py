@@ -38,10 +38,9 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, Optional, Sequence
 
 from trellis2.ovoxel.asset import SUPPORTED_SUFFIXES
-from .stages import StageFailure
+from trellis2.utils.cli import run_main
 from .shards import (FailureLog, ShardWriter, asset_key, atomic_write_text, scan_shards, split_for_key, split_score,
                      write_manifest)
-from .stages import OVoxelSampleBuilder
 
 __all__ = ["PrepareConfig", "AssetTask", "discover_inputs", "prepare", "prepare_whole", "finished", "load_config", "main"]
 
@@ -189,6 +188,8 @@ def _init_worker(config: dict, threads: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and shuts the pool down
     import torch
 
+    from .stages import OVoxelSampleBuilder  # not at the top: see _results
+
     torch.set_num_threads(threads)
     _WORKER_BUILDER = OVoxelSampleBuilder(PrepareConfig(**config))
 
@@ -196,6 +197,8 @@ def _init_worker(config: dict, threads: int) -> None:
 def _run_task(task: AssetTask, builder: Optional[Callable[[AssetTask], tuple[dict, dict]]] = None) -> dict:
     """Process one asset; never raises an ``Exception`` (failures come back as data). A
     ``KeyboardInterrupt`` propagates, so Ctrl-C stops an in-process run."""
+    from .stages import StageFailure  # not at the top: see _results
+
     t0 = time.perf_counter()
     try:
         members, record = (builder or _WORKER_BUILDER)(task)
@@ -253,6 +256,12 @@ HASH_STAGE = "hash"  # failures of this stage have no key; they are re-examined 
 def _results(cfg: PrepareConfig, tasks: list[AssetTask]) -> Iterator[dict]:
     """Results of the tasks, in process (``workers <= 1``: Ctrl-C interrupts the asset being processed,
     signal handlers are untouched and the thread setting is restored afterwards) or in a spawn pool."""
+    if not tasks:
+        return
+    # the stages (torch, rendering) load only when there is an asset to process: a rerun with nothing
+    # left to do stays a fraction of a second
+    from .stages import OVoxelSampleBuilder
+
     config = asdict(cfg)
     if cfg.workers <= 1:
         with _thread_limit(cfg.threads_per_worker):
@@ -546,4 +555,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_main(main)

@@ -13,63 +13,35 @@ Public API::
     to_bytes / from_bytes / write_ovoxel / read_ovoxel / read_header     ``.ovx`` storage
 """
 
-from .errors import (
-    AssetLoadError,
-    AssetNotFoundError,
-    CorruptOVoxelFileError,
-    EmptyMeshError,
-    FaceIndexError,
-    InvalidOVoxelError,
-    MeshInputError,
-    NonFiniteVerticesError,
-    OVoxelError,
-    OVoxelFormatError,
-    TruncatedOVoxelFileError,
-    UnsupportedOVoxelVersionError,
-)
-from .structure import DEFAULT_AABB, OVoxel, linear_keys, morton_decode, morton_encode
-from .convert import mesh_to_ovoxel
-from .mesh import orient_faces, ovoxel_to_mesh, quad_indices
-from .asset import Asset, Material, load_asset, normalize_vertices, y_up_to_z_up, z_up_to_y_up
-from .material import ATTR_LAYOUT, sample_attrs, voxelize_material
-from .storage import from_bytes, read_header, read_ovoxel, to_bytes, write_ovoxel
-from .export import ovoxel_to_glb
+import importlib
 
-__all__ = [
-    "OVoxel",
-    "DEFAULT_AABB",
-    "mesh_to_ovoxel",
-    "ovoxel_to_mesh",
-    "quad_indices",
-    "orient_faces",
-    "morton_encode",
-    "morton_decode",
-    "linear_keys",
-    "Asset",
-    "Material",
-    "load_asset",
-    "normalize_vertices",
-    "y_up_to_z_up",
-    "z_up_to_y_up",
-    "ATTR_LAYOUT",
-    "voxelize_material",
-    "sample_attrs",
-    "ovoxel_to_glb",
-    "to_bytes",
-    "from_bytes",
-    "write_ovoxel",
-    "read_ovoxel",
-    "read_header",
-    "OVoxelError",
-    "InvalidOVoxelError",
-    "MeshInputError",
-    "EmptyMeshError",
-    "NonFiniteVerticesError",
-    "FaceIndexError",
-    "AssetLoadError",
-    "AssetNotFoundError",
-    "OVoxelFormatError",
-    "TruncatedOVoxelFileError",
-    "CorruptOVoxelFileError",
-    "UnsupportedOVoxelVersionError",
-]
+# Each public name loads its submodule on first use (PEP 562) instead of all of them here: a light
+# submodule (the errors, the asset suffix list) must not load torch and numba (data preparation's start-up).
+_SUBMODULE_OF = {
+    **dict.fromkeys(("OVoxelError", "InvalidOVoxelError", "MeshInputError", "EmptyMeshError", "NonFiniteVerticesError",
+                     "FaceIndexError", "AssetLoadError", "AssetNotFoundError", "OVoxelFormatError",
+                     "TruncatedOVoxelFileError", "CorruptOVoxelFileError", "UnsupportedOVoxelVersionError"), "errors"),
+    **dict.fromkeys(("OVoxel", "DEFAULT_AABB", "morton_encode", "morton_decode", "linear_keys"), "structure"),
+    "mesh_to_ovoxel": "convert",
+    **dict.fromkeys(("ovoxel_to_mesh", "quad_indices", "orient_faces"), "mesh"),
+    **dict.fromkeys(("Asset", "Material", "load_asset", "normalize_vertices", "y_up_to_z_up", "z_up_to_y_up"), "asset"),
+    **dict.fromkeys(("ATTR_LAYOUT", "voxelize_material", "sample_attrs"), "material"),
+    **dict.fromkeys(("to_bytes", "from_bytes", "write_ovoxel", "read_ovoxel", "read_header"), "storage"),
+    "ovoxel_to_glb": "export",
+}
+
+__all__ = list(_SUBMODULE_OF)
+
+
+def __getattr__(name: str):
+    try:
+        submodule = _SUBMODULE_OF[name]
+    except KeyError:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+    value = getattr(importlib.import_module(f"{__name__}.{submodule}"), name)
+    globals()[name] = value  # what ``from .submodule import name`` would have bound
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

@@ -33,7 +33,6 @@ from typing import Optional, Union
 
 import numpy as np
 
-from .convert import check_mesh_arrays
 from .errors import AssetLoadError, AssetNotFoundError, EmptyMeshError, FaceIndexError, NonFiniteVerticesError
 
 __all__ = ["Material", "Asset", "check_asset_file", "load_asset", "normalize_vertices", "y_up_to_z_up", "z_up_to_y_up",
@@ -548,6 +547,8 @@ def load_asset(path: Union[str, os.PathLike], *, normalize: bool = True, z_up: O
     or :class:`FaceIndexError` for bad content.
     """
     import trimesh
+
+    from .convert import check_mesh_arrays  # here: the suffix list and frame helpers load without torch and numba
 
     path = check_asset_file(path)
     suffix = path.suffix.lower()

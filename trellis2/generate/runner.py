@@ -1,23 +1,6 @@
-"""``python -m trellis2.generate image=PATH|DIR pipeline=DIR output=DIR [type=1024_cascade seed=0 ...]``, or
-``python -m trellis2.generate mesh=PATH image=PATH pipeline=DIR output=DIR [resolution=1024 seed=0 ...]``.
-
-Composes ``conf/generate.yaml`` (shipped inside the package as ``trellis2/conf``) with Hydra, loads the
-pipeline folder once (:meth:`trellis2.pipelines.ImageTo3DPipeline.from_pretrained`) and generates every
-image: ``<output>/<name>.glb`` (textured PBR), ``<name>.png`` (4 views: shaded and normals) and
-``<name>.json`` (parameters, token counts, timings per stage). An unreadable image or a failed generation
-is reported for that image (``<name>.json`` with ``"status": "failed"`` and the error) and the others
-still run.
-
-With ``mesh=PATH`` it textures that mesh after the one image ``image=PATH`` instead
-(:class:`trellis2.pipelines.TexturingPipeline` over the folder's ``texturing_pipeline.json`` or
-``texturing_pipeline.yaml``): ``<output>/<mesh name>.glb`` keeps the mesh's geometry and UVs with baked PBR
-textures, beside ``<mesh name>.png`` (4 views of the GLB fitted to the unit cube) and ``<mesh name>.json``;
-only the ``tex_slat`` sampler applies.
-
-Exit status: 0 all images done; 1 at least one image failed (texturing: the run failed); 2 bad
-configuration, pipeline or input file (a missing model file names the file and where to put it; a bad mesh
-or image is one line naming the file and the problem).
-"""
+"""The runs of ``python -m trellis2.generate`` (:mod:`trellis2.generate`): :func:`run` takes the composed
+``conf/generate.yaml`` and generates every image (:func:`generate`) or textures a mesh (:func:`texture`),
+writing ``<name>.glb``, ``<name>.png`` and ``<name>.json`` per input; it returns the exit status."""
 
 from __future__ import annotations
 
@@ -29,7 +12,6 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
@@ -41,11 +23,10 @@ from trellis2.pipelines.preprocess import ImageReadError, read_image
 from trellis2.pipelines.preview import render_preview
 from trellis2.registry import UnknownPluginError
 
-__all__ = ["IMAGE_SUFFIXES", "list_images", "generate", "texture", "main"]
+__all__ = ["IMAGE_SUFFIXES", "EXIT_FAILED", "EXIT_CONFIG_ERROR", "list_images", "generate", "texture", "run"]
 
 log = logging.getLogger("trellis2.generate")
 
-CONFIG_DIR = Path(__file__).resolve().parent / "conf"
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff")
 EXIT_FAILED, EXIT_CONFIG_ERROR = 1, 2
 
@@ -195,23 +176,9 @@ def generate(cfg: DictConfig) -> int:
 
 
 def run(cfg: DictConfig) -> int:
+    """:func:`generate` (texturing when ``cfg.mesh`` is set); a configuration error is one line and status 2."""
     try:
         return generate(cfg)
     except OmegaConfBaseException as exc:
         print(f"trellis2.generate: configuration error: {exc}", file=sys.stderr)
         return EXIT_CONFIG_ERROR
-
-
-@hydra.main(version_base="1.3", config_path=str(CONFIG_DIR), config_name="generate")
-def _hydra_main(cfg: DictConfig) -> None:
-    code = run(cfg)
-    if code:
-        sys.exit(code)
-
-
-def main() -> None:
-    _hydra_main()
-
-
-if __name__ == "__main__":
-    main()

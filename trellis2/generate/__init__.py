@@ -1,0 +1,27 @@
+"""``python -m trellis2.generate image=PATH|DIR pipeline=DIR output=DIR [type=1024_cascade seed=0 ...]``, or
+``python -m trellis2.generate mesh=PATH image=PATH pipeline=DIR output=DIR [resolution=1024 seed=0 ...]``.
+
+Composes ``conf/generate.yaml`` (shipped inside the package as ``trellis2/conf``) with Hydra, loads the
+pipeline folder once (:meth:`trellis2.pipelines.ImageTo3DPipeline.from_pretrained`) and generates every
+image: ``<output>/<name>.glb`` (textured PBR), ``<name>.png`` (4 views: shaded and normals) and
+``<name>.json`` (parameters, token counts, timings per stage). An unreadable image or a failed generation
+is reported for that image (``<name>.json`` with ``"status": "failed"`` and the error) and the others
+still run.
+
+With ``mesh=PATH`` it textures that mesh after the one image ``image=PATH`` instead
+(:class:`trellis2.pipelines.TexturingPipeline` over the folder's ``texturing_pipeline.json`` or
+``texturing_pipeline.yaml``): ``<output>/<mesh name>.glb`` keeps the mesh's geometry and UVs with baked PBR
+textures, beside ``<mesh name>.png`` (4 views of the GLB fitted to the unit cube) and ``<mesh name>.json``;
+only the ``tex_slat`` sampler applies.
+
+Exit status: 0 all images done; 1 at least one image failed (texturing: the run failed); 2 bad
+configuration, pipeline or input file (a missing model file names the file and where to put it; a bad mesh
+or image is one line naming the file and the problem).
+"""
+
+from pathlib import Path
+
+__all__ = ["CONFIG_DIR"]
+
+# the Hydra config tree (conf/generate.yaml), shipped inside the package
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "conf"
