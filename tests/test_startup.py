@@ -76,6 +76,18 @@ def test_help_imports_neither_torch_nor_lightning(tmp_path):
     assert not problems, "\n".join(problems) + "\n\n" + table
 
 
+# what the inference and data-preparation command lines run on: none of it may import Lightning
+LIGHTNING_FREE_MODULES = ("trellis2.pipelines", "trellis2.generate.runner", "trellis2.app.adapter",
+                          "trellis2.metrics.evaluate", "trellis2.data.prepare", "trellis2.data.stages",
+                          "trellis2.data.checks", "trellis2.ovoxel.export")
+
+
+def test_inference_and_preparation_modules_import_no_lightning(tmp_path):
+    _, proc, modules = run_command(["-c", "import " + ", ".join(LIGHTNING_FREE_MODULES)], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert not set(LIGHTNING) & modules
+
+
 def _two_meshes(folder: Path) -> Path:
     import trimesh
 

@@ -64,8 +64,6 @@ def timed(fn, device, repeats: int) -> float:
 
 
 def rel(a: torch.Tensor, b: torch.Tensor) -> float:
-    import torch
-
     a, b = a.double(), b.double()
     return float((a - b).norm() / b.norm().clamp(min=1e-30))
 

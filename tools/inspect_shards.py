@@ -151,12 +151,10 @@ def contact_sheet(data_dir: Path, splits, out: Path, max_views: int, tile: int) 
 
 def verify(data_dir: Path, splits) -> int:
     """Decode every member of every sample; returns the number of broken samples."""
+    from trellis2.ovoxel.storage import from_bytes  # here, not at the top: --help answers without loading torch
+
     bad = 0
     n = 0
-    try:
-        from trellis2.ovoxel import from_bytes
-    except ImportError:
-        from_bytes = None
     for shard, s in iter_samples(data_dir, splits):
         n += 1
         try:
@@ -164,7 +162,7 @@ def verify(data_dir: Path, splits) -> int:
             for k, v in s.items():
                 if k.startswith("__"):
                     continue
-                if k.endswith(".ovx") and from_bytes is not None:
+                if k.endswith(".ovx"):
                     from_bytes(v)
                 elif k.endswith((".webp", ".png")):
                     fmt.decode_image(v)

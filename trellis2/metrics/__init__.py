@@ -5,6 +5,8 @@
 * images — :func:`psnr` (capped at 100 dB), LPIPS, normal / material maps from the 4 evaluation views
   (:mod:`trellis2.metrics.render_metrics`);
 * CLIP — :func:`load_clip` (transformers, offline) and :func:`clip_score`;
+* evaluate — :func:`~trellis2.metrics.evaluate.evaluate_reconstructions`, the Table 1 evaluation of a set of
+  reconstructions (``tools/eval_recon.py``);
 * ``torchmetrics`` wrappers registered in ``METRICS`` (``mesh_distance``, ``outer_chamfer``,
   ``normal_maps``, ``material_maps``, ``psnr``, ``lpips``, ``clip_score``) that accumulate over samples and sync across ranks.
 
