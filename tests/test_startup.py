@@ -148,7 +148,7 @@ def test_ctrl_c_during_start_up_exits_130_without_a_traceback(command, tmp_path)
     report = proc.stderr[-3000:]
     assert re.search(r"\|\s+torch\.\S+\s*$", proc.stderr, re.M), f"torch never started loading:\n{report}"
     assert proc.returncode == 130, report
-    assert "Traceback" not in proc.stderr, report
+    assert "Traceback" not in proc.stderr and "interrupted" in proc.stderr, report
 
 
 if __name__ == "__main__":  # the start-up table, best of 3 wall times (without -X importtime)

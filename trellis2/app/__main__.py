@@ -114,4 +114,4 @@ def main(argv: Optional[list[str]] = None) -> int:
 
 
 if __name__ == "__main__":
-    run_main(main)
+    run_main(main, "trellis2.app")

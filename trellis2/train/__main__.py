@@ -6,33 +6,22 @@ interrupted (Ctrl-C) before training starts (during the fit Lightning handles it
 
 from __future__ import annotations
 
-import os
-import signal
 import sys
 from typing import Optional, Sequence
 
-__all__ = ["EXIT_INTERRUPTED", "main"]
+from trellis2.utils.cli import run_main
 
-EXIT_INTERRUPTED = 130  # 128 + SIGINT, what a shell reports for a command stopped by Ctrl-C
-
-
-def _exit_at_once(signum, frame) -> None:
-    """Ctrl-C while Hydra and the training stack load. Exits at once: a KeyboardInterrupt raised inside a
-    half-done import leaves broken modules behind, and the next import would fail with a misleading error."""
-    print("trellis2.train: interrupted", file=sys.stderr, flush=True)
-    os._exit(EXIT_INTERRUPTED)
+__all__ = ["main"]
 
 
 def main(argv: Optional[Sequence[str]] = None) -> None:
-    signal.signal(signal.SIGINT, _exit_at_once)  # until trellis2.train.cli has loaded the training stack
-    # imported after the handler is set, not at the top: Ctrl-C while Hydra loads exits 130 too
-    from trellis2.train.cli import run_command_line
+    def command() -> None:
+        # imported after run_main set its Ctrl-C handler, not at the top: Ctrl-C while Hydra loads exits 130 too
+        from trellis2.train.cli import run_command_line
 
-    try:
         run_command_line(sys.argv[1:] if argv is None else argv)
-    except KeyboardInterrupt:
-        print("trellis2.train: interrupted", file=sys.stderr)
-        sys.exit(EXIT_INTERRUPTED)
+
+    run_main(command, "trellis2.train")
 
 
 if __name__ == "__main__":
