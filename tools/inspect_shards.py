@@ -10,15 +10,13 @@ import argparse
 import collections
 import json
 import math
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import numpy as np
 
-import numpy as np  # noqa: E402
-
-from trellis2.data import format as fmt  # noqa: E402
-from trellis2.data.shards import FailureLog, list_shards, read_manifest  # noqa: E402
+from trellis2.data import format as fmt
+from trellis2.data.shards import FailureLog, list_shards, read_manifest
+from trellis2.cli import run_main
 
 
 def histogram(values, bins: int = 10, width: int = 40) -> list[str]:
@@ -153,12 +151,10 @@ def contact_sheet(data_dir: Path, splits, out: Path, max_views: int, tile: int) 
 
 def verify(data_dir: Path, splits) -> int:
     """Decode every member of every sample; returns the number of broken samples."""
+    from trellis2.ovoxel.storage import from_bytes  # here, not at the top: --help answers without loading torch
+
     bad = 0
     n = 0
-    try:
-        from trellis2.ovoxel import from_bytes
-    except ImportError:
-        from_bytes = None
     for shard, s in iter_samples(data_dir, splits):
         n += 1
         try:
@@ -166,7 +162,7 @@ def verify(data_dir: Path, splits) -> int:
             for k, v in s.items():
                 if k.startswith("__"):
                     continue
-                if k.endswith(".ovx") and from_bytes is not None:
+                if k.endswith(".ovx"):
                     from_bytes(v)
                 elif k.endswith((".webp", ".png")):
                     fmt.decode_image(v)
@@ -201,4 +197,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_main(main)
