@@ -37,6 +37,9 @@ preview_resolution: 512    # side of each of the 8 preview tiles
 threads: null              # torch CPU threads (null: torch's default)
 progress: true
 
+defaults:
+  - _self_
+  - override hydra/job_logging: stdout   # the console handler only (below)
 hydra:
   run:
     dir: .
@@ -44,6 +47,13 @@ hydra:
   job:
     name: generate           # not the entry module's name (__main__)
     chdir: false
+  # console only (stderr, warnings and errors): no generate.log beside the user's files
   job_logging:
+    formatters:
+      simple:
+        format: '[%(levelname)s] %(name)s: %(message)s'
+    handlers:
+      console:
+        stream: ext://sys.stderr
     root:
       level: WARNING

@@ -64,6 +64,11 @@ class Registry(Generic[T]):
         self._items: dict[str, T] = {}
         _REGISTRIES[kind] = self
 
+    @property
+    def builtin_modules(self) -> tuple[str, ...]:
+        """The modules whose import registers the built-in entries (imported on the first lookup)."""
+        return self._builtin_modules
+
     def register(self, name: str, *, override: bool = False) -> Callable[[T], T]:
         """Decorator: ``@REGISTRY.register("name")`` on a class or function."""
         if not isinstance(name, str) or not name:

@@ -15,11 +15,11 @@ from PIL import Image
 PREVIEW = 48
 
 
-def _generate(repo_root, *args, timeout=600):
+def _generate(repo_root, *args, timeout=600, cwd=None):
     env = {**os.environ, "PYTHONPATH": str(repo_root) + os.pathsep + os.environ.get("PYTHONPATH", "")}
     cmd = [sys.executable, "-m", "trellis2.generate", "threads=1", "texture_size=128", "decimation_target=20000",
            f"preview_resolution={PREVIEW}", "progress=false", *args]
-    return subprocess.run(cmd, cwd=repo_root, env=env, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(cmd, cwd=cwd or repo_root, env=env, capture_output=True, text=True, timeout=timeout)
 
 
 def _check_outputs(out, name):
@@ -58,9 +58,10 @@ def test_folder_with_a_corrupt_image_finishes_the_others(tiny_pipeline_dir, tmp_
     (images / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n not really a png")
     out = tmp_path / "out"
     proc = _generate(repo_root, f"image={images}", f"pipeline={tiny_pipeline_dir}", f"output={out}", "type=512",
-                     "seed=5", "samplers.tex_slat.steps=1")
+                     "seed=5", "samplers.tex_slat.steps=1", cwd=tmp_path)
     print(proc.stdout[-500:], proc.stderr[-500:])
     assert proc.returncode == 1  # one failed
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["images", "out"]  # no log file where it was started
     record = _check_outputs(out, "good")
     assert record["seed"] == 5 and record["samplers"]["tex_slat"]["params"]["steps"] == 1
     broken = json.loads((out / "broken.json").read_text())
