@@ -68,12 +68,14 @@ class ReconstructionMetrics(Callback):
         prefix: logged names are ``prefix + key``.
         log_images: log the normal-map grid of the first sample (needs ``normal_maps``).
         at_train_end: also evaluate when training ends.
+        at_train_start: also evaluate before the first step of a run that starts at step 0 (the
+            initial weights: e.g. where a fine-tune starts from); the run summary then holds both.
     """
 
     def __init__(self, every_n_steps: int = 1000, num_samples: int = 8,
                  metrics: Sequence[str] = ("mesh_distance", "outer_chamfer", "normal_maps"),
                  metric_args: Optional[Mapping[str, Mapping[str, Any]]] = None, prefix: str = "eval/",
-                 log_images: bool = True, at_train_end: bool = False):
+                 log_images: bool = True, at_train_end: bool = False, at_train_start: bool = False):
         if every_n_steps < 1 or num_samples < 1:
             raise ValueError("reconstruction_metrics: every_n_steps and num_samples must be >= 1")
         unknown = [m for m in metrics if m not in MESH_METRICS + MATERIAL_METRICS]
@@ -87,6 +89,8 @@ class ReconstructionMetrics(Callback):
         for name, kwargs in (metric_args or {}).items():
             self.metric_args.setdefault(name, {}).update(kwargs)
         self.prefix, self.log_images, self.at_train_end = prefix, bool(log_images), bool(at_train_end)
+        self.at_train_start = bool(at_train_start)
+        self.start_results: dict[str, float] = {}
         self._metrics: Optional[dict[str, Any]] = None
         self._subset: Optional[list[Any]] = None
         self._last_step = -1
@@ -118,9 +122,20 @@ class ReconstructionMetrics(Callback):
         if step > 0 and step % self.every_n_steps == 0 and step != self._last_step:
             self.evaluate(trainer, pl_module)
 
+    def on_train_start(self, trainer, pl_module) -> None:
+        if self.at_train_start and trainer.global_step == 0:
+            self.start_results = self.evaluate(trainer, pl_module)
+
     def on_train_end(self, trainer, pl_module) -> None:
         if self.at_train_end and trainer.global_step != self._last_step:
             self.evaluate(trainer, pl_module)
+
+    def summary(self) -> dict[str, Any]:
+        """For the run summary: the last evaluation and, with ``at_train_start``, the one before training."""
+        out: dict[str, Any] = {"eval": dict(self.last_results)}
+        if self.at_train_start:
+            out["eval_at_start"] = dict(self.start_results)
+        return out
 
     def evaluate(self, trainer, pl_module) -> dict[str, float]:
         """Reconstruct the subset, update, sync and log the metrics; returns the logged values."""

@@ -349,10 +349,13 @@ def sample_training_cameras(
     return cam.to(device=device, dtype=dtype)
 
 
+EVAL_RADIUS = 10.0  # distance of the fixed evaluation views from the origin
+
+
 def eval_cameras(
     resolution: int = 512,
     *,
-    radius: float = 10.0,
+    radius: float = EVAL_RADIUS,
     pitch_deg: float = 30.0,
     fov_deg: float = 6.0,
     yaws_deg: Sequence[float] = EVAL_YAWS_DEG,

@@ -42,6 +42,7 @@ from trellis2.models.scvae import (
     map_official_state_dict,
 )
 from trellis2.models.scvae.losses import binary_accuracy, bce_fp32, kl_divergence, subdivision_losses
+from trellis2.ovoxel import OVoxel, ovoxel_to_mesh
 from trellis2.ovoxel.asset import Asset, Material
 from trellis2.registry import SYSTEMS
 from trellis2.systems.base import TrainingSystem
@@ -415,7 +416,14 @@ class ShapeVAE(SCVAESystem):
         gt = batch.get("meshes")
         out = []
         for i, (ov, (v, f)) in enumerate(zip(ovs, meshes)):
-            item = {"key": keys[i], "ovoxel": ov, "vertices": v, "faces": f}
+            sl = xs.layout[i]
+            # the input O-Voxel's own mesh: what the representation keeps of the truth at this resolution
+            truth = OVoxel(resolution=int(self.resolution), coords=xs.coords[sl, 1:].to(torch.int32),
+                           dual_vertices=vs[sl], flags=fs[sl])
+            rv, rf = ovoxel_to_mesh(truth)
+            item = {"key": keys[i], "ovoxel": ov, "vertices": v, "faces": f,
+                    "structure_iou": float(_coords_iou(ov.coords, truth.coords)),
+                    "roundtrip_vertices": rv, "roundtrip_faces": rf}
             if gt:
                 item["gt_vertices"], item["gt_faces"] = gt[i]["vertices"], gt[i]["faces"]
             out.append(item)
