@@ -17,7 +17,7 @@ of each pair per step; the material flow at a constant learning rate).
 * material: given the asset's true (normalised) shape latents as ``concat_cond``, the generated material
   latent decoded along the asset's true structure reaches a base-colour PSNR of at least 25 dB on the asset's
   voxels (issue 12), on every asset, and within 2 dB of the SC-VAE's own reconstruction. The material SC-VAE
-  is fitted with the tiny generator's learning rate and posterior-mean switch (``trellis2.pipelines.train_tiny``:
+  is fitted with the tiny generator's learning rate and posterior-mean switch (``trellis2.recipes.train_tiny``:
   lr 1e-3, posterior mean decoded in training) for 400 steps with a cosine decay to 0. The generator's own 250
   constant-lr steps end mid-oscillation: asset 0 landed at 24.3 or 26.9 dB depending on float summation order
   alone. See docs/training.md for the measured recipes.
@@ -38,14 +38,14 @@ from trellis2.data.datamodules import OVoxelDecoder, collate_ovoxel, materialize
 from trellis2.data.prepare import PrepareConfig, prepare
 from trellis2.data.shards import list_shards
 from trellis2.data.stream import SkipStats, iter_shard_samples
-from trellis2.data.synthetic import generate
+from trellis2.data.synthetic import write_synthetic_assets
 from trellis2.data.views import ViewSampler
 from trellis2.metrics.geometry import mesh_distance
-from trellis2.models import preset_kwargs
+from trellis2.models.presets import preset_kwargs
 from trellis2.models.scvae import SubdivisionGuide, encode_shape_features
 from trellis2.ovoxel import from_bytes, ovoxel_to_mesh
 from trellis2.data import format as fmt
-from trellis2.pipelines.train_tiny import DEFAULT_LR, SYSTEM_OVERRIDES
+from trellis2.recipes.train_tiny import DEFAULT_LR, SYSTEM_OVERRIDES
 from trellis2.systems.flow import FlowInputs
 from trellis2.systems.scvae import MaterialVAE, ShapeVAE
 from trellis2.systems.slat_flow import MaterialFlowSystem, ShapeFlowSystem, attribute_psnr
@@ -92,7 +92,7 @@ def module_one_thread():
 def data(tmp_path_factory, module_one_thread):
     """Shards of the 4 assets, their O-Voxel batch, meshes and view images, and the tiny random DINOv3."""
     tmp = tmp_path_factory.mktemp("slat_overfit")
-    generate(tmp / "assets", NUM_ASSETS, 0, None)
+    write_synthetic_assets(tmp / "assets", NUM_ASSETS, 0, None)
     prepare(PrepareConfig(inputs=[str(tmp / "assets")], output=str(tmp / "shards"), resolutions=[RES],
                           num_views=NUM_VIEWS, view_size=VIEW_PX, store_mesh=False, val_fraction=0.0, progress=False))
     raws = sorted(iter_shard_samples([str(p) for p in list_shards(tmp / "shards", "train")], SkipStats()),

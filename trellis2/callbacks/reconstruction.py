@@ -37,7 +37,7 @@ from lightning.pytorch.callbacks import Callback
 from trellis2.registry import CALLBACKS
 
 from .image_log import caption, log_image
-from trellis2.ovoxel.distance import mesh_distance
+from trellis2.ovoxel.distance import hausdorff_distance
 from trellis2.render import VoxelAttributes, eval_cameras, render_mesh
 from trellis2.render.camera import EVAL_RADIUS
 
@@ -150,7 +150,7 @@ class Reconstruction(Callback):
     def _distance(self, v, f, gv, gf, resolution: int, prefix: str) -> dict[str, float]:
         if not f.numel():
             return {f"{prefix}_mean_voxels": float("inf")}
-        d = mesh_distance(v.numpy(), f.numpy(), gv.numpy(), gf.numpy(), samples=self.distance_points)
+        d = hausdorff_distance(v.numpy(), f.numpy(), gv.numpy(), gf.numpy(), samples=self.distance_points)
         return {f"{prefix}_mean_voxels": d.mean * resolution, f"{prefix}_max_voxels": d.hausdorff * resolution}
 
     def _material(self, rec, path: Path, resolution: int, label: str):

@@ -28,7 +28,7 @@ from .shards import list_shards, read_manifest
 from .stream import EpochLoader, ShardSource, ShardStream
 from .views import ViewSampler
 from .prepare import PrepareConfig, finished, prepare_whole
-from .synthetic import generate
+from .synthetic import write_synthetic_assets
 
 __all__ = [
     "DatasetSpec",
@@ -169,7 +169,7 @@ def shape_sample(key: str, ov, quantize: Callable) -> dict:
     return {"key": key, "coords": ov.coords.to(torch.int16), "shape_u8": shape}
 
 
-def read_ovoxel(raw: Mapping[str, Any], resolution: int):
+def sample_ovoxel(raw: Mapping[str, Any], resolution: int):
     """The sample's O-Voxel at ``resolution`` (a :class:`~trellis2.ovoxel.OVoxel`), or a named error."""
     name = fmt.ovoxel_field(resolution)
     if name not in raw:
@@ -194,7 +194,7 @@ class OVoxelDecoder:
         self.with_mesh = with_mesh
 
     def __call__(self, raw: Mapping[str, Any]) -> dict:
-        ov = read_ovoxel(raw, self.resolution)
+        ov = sample_ovoxel(raw, self.resolution)
         name = fmt.ovoxel_field(self.resolution)
         coords = ov.coords
         if coords.numel() and (coords.min() < 0 or coords.max() >= self.resolution):
@@ -260,7 +260,7 @@ class LatentDecoder:
     features of ``latent_{concat_latent}.npz`` (the material flow's shape latent; same coords required); ``ss``: dense
     ``ss_{ss}.npy`` tensor; ``cond``: precomputed prompt features ``cond_{cond}.npy`` — per view (V, N, C)
     arrays give the (N, C) features of the chosen view; ``image``: one prompt view, official crop
-    (:func:`trellis2.utils.images.crop_view`: square bbox crop, LANCZOS resize, premultiplied RGB (3, S, S) in
+    (:func:`trellis2.render.crop.crop_view`: square bbox crop, LANCZOS resize, premultiplied RGB (3, S, S) in
     [0, 1]). One view per sample — uniformly random when ``random_view``, else view 0 — shared by ``image``
     and per-view ``cond``; its index is ``view``.
     """
@@ -390,7 +390,7 @@ class ShardDataModule(LightningDataModule):
             return
         opts = dict(self.synthetic)
         assets = out.parent / (out.name + "_assets")
-        generate(assets, int(opts.pop("num", 16)), int(opts.pop("seed", 0)), opts.pop("kinds", None))
+        write_synthetic_assets(assets, int(opts.pop("num", 16)), int(opts.pop("seed", 0)), opts.pop("kinds", None))
         opts.setdefault("resolutions", [getattr(self, "resolution", 64)])
         opts.setdefault("num_views", 0)
         opts.setdefault("val_fraction", 0.125)

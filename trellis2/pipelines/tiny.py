@@ -31,11 +31,11 @@ import transformers
 from safetensors.torch import save_file
 from torch import nn
 
+from trellis2.models.loading import load_model
+from trellis2.models.presets import preset_kwargs
 from trellis2.pipelines.release import (MODEL_KEYS, OFFICIAL_SAMPLER_PARAMS, OFFICIAL_SIGMA_MIN, STAGES,
-                                        TEXTURING_MODEL_KEYS, TEXTURING_STAGES)
-from trellis2.pipelines.spec import build_pipeline_model
+                                        TEXTURING_MODEL_KEYS, TEXTURING_STAGES, release_model_configs)
 from trellis2.sparse import SparseTensor
-from trellis2.utils.presets import preset_kwargs
 
 __all__ = ["SIZES", "TINY_MODEL_CONFIGS", "TINY_SHAPE_ENCODER_CONFIG", "TINY_CONDITIONER", "pipeline_configs",
            "make_tiny_pipeline"]
@@ -56,23 +56,8 @@ def _flow(**extra: Any) -> dict[str, Any]:
 _SC = {"model_channels": [64, 32, 16, 8, 8], "latent_channels": 32, "num_blocks": [1, 1, 1, 1, 0],
        "block_type": ["SparseConvNeXtBlock3d"] * 5, "up_block_type": ["SparseResBlockC2S3d"] * 4}
 
-TINY_MODEL_CONFIGS: dict[str, dict[str, Any]] = {
-    "sparse_structure_flow_model": {"name": "SparseStructureFlowModel", "args": _flow(
-        resolution=16, in_channels=8, out_channels=8)},
-    "sparse_structure_decoder": {"name": "SparseStructureDecoder", "args": {
-        "out_channels": 1, "latent_channels": 8, "num_res_blocks": 1, "num_res_blocks_middle": 1,
-        "channels": [32, 16, 8]}},
-    "shape_slat_flow_model_512": {"name": "ElasticSLatFlowModel", "args": _flow(
-        resolution=32, in_channels=32, out_channels=32)},
-    "shape_slat_flow_model_1024": {"name": "ElasticSLatFlowModel", "args": _flow(
-        resolution=64, in_channels=32, out_channels=32)},
-    "shape_slat_decoder": {"name": "FlexiDualGridVaeDecoder", "args": {"resolution": 256, **_SC}},
-    "tex_slat_flow_model_512": {"name": "ElasticSLatFlowModel", "args": _flow(
-        resolution=32, in_channels=64, out_channels=32)},
-    "tex_slat_flow_model_1024": {"name": "ElasticSLatFlowModel", "args": _flow(
-        resolution=64, in_channels=64, out_channels=32)},
-    "tex_slat_decoder": {"name": "SparseUnetVaeDecoder", "args": {"out_channels": 6, "pred_subdiv": False, **_SC}},
-}
+TINY_MODEL_CONFIGS: dict[str, dict[str, Any]] = release_model_configs(
+    _flow, {"num_res_blocks": 1, "num_res_blocks_middle": 1, "channels": [32, 16, 8]}, _SC)
 
 TINY_SHAPE_ENCODER_CONFIG = {"name": "FlexiDualGridVaeEncoder", "args": {
     "model_channels": _SC["model_channels"][::-1], "latent_channels": 32, "num_blocks": [0, 1, 1, 1, 1],
@@ -171,7 +156,7 @@ def make_tiny_pipeline(out_dir: Union[str, Path], *, seed: int = 0, ss_occupancy
         torch.manual_seed(int(seed))
         for key in MODEL_KEYS:
             cfg = model_configs[key]
-            model = build_pipeline_model(cfg["name"], cfg["args"]).eval()
+            model = load_model(cfg).eval()
             if "flow" in key:
                 _randomize_flow(model, gen)
             else:
@@ -204,7 +189,7 @@ def make_tiny_pipeline(out_dir: Union[str, Path], *, seed: int = 0, ss_occupancy
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(int(seed) + 1)
         cfg = encoder_config
-        encoder = build_pipeline_model(cfg["name"], cfg["args"]).eval()
+        encoder = load_model(cfg).eval()
         _fill_zero_weights(encoder, torch.Generator().manual_seed(int(seed) + 1))
         _save(encoder, cfg, out / "ckpts" / f"shape_slat_encoder_{size}")
     models["shape_slat_encoder"] = f"ckpts/shape_slat_encoder_{size}"

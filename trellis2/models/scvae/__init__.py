@@ -1,11 +1,11 @@
 """SC-VAE: the paper's Sparse Compression VAE (shape and material encoders/decoders).
 
 Registered in :data:`trellis2.registry.MODELS` as ``scvae_encoder``, ``scvae_shape_decoder`` and
-``scvae_material_decoder``; the paper-size, small and tiny configurations are conf/model_preset/scvae_*/{paper,small,tiny}.yaml (:func:`trellis2.models.build.build`).
+``scvae_material_decoder``; the paper-size, small and tiny configurations are conf/model_preset/scvae_*/{paper,small,tiny}.yaml (:func:`trellis2.models.build`).
 """
 
 from ...registry import MODELS
-from .blocks import LayerNorm32, SparseConvNeXtBlock3d, SparseResBlockC2S3d, SparseResBlockS2C3d
+from .blocks import SparseConvNeXtBlock3d, SparseResBlockC2S3d, SparseResBlockS2C3d
 from .decoder import DecoderOutput, MaterialDecoder, SCVAEDecoder, ShapeDecoder, ShapeHeads, VoxelBudgetExceeded
 from .encoder import EncoderOutput, SCVAEEncoder
 from .features import (
@@ -14,7 +14,7 @@ from .features import (
     encode_shape_features,
 )
 from .guide import SubdivisionGuide
-from .official import load_official_weights, map_official_state_dict
+from .official import map_official_state_dict
 
 MODELS.add("scvae_encoder", SCVAEEncoder)
 MODELS.add("scvae_shape_decoder", ShapeDecoder)
@@ -22,7 +22,6 @@ MODELS.add("scvae_material_decoder", MaterialDecoder)
 MODELS.add("scvae_decoder", SCVAEDecoder)
 
 __all__ = [
-    "LayerNorm32",
     "SparseConvNeXtBlock3d",
     "SparseResBlockS2C3d",
     "SparseResBlockC2S3d",
@@ -38,6 +37,5 @@ __all__ = [
     "encode_shape_features",
     "encode_material_features",
     "decode_material_features",
-    "load_official_weights",
     "map_official_state_dict",
 ]

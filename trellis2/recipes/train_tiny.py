@@ -2,13 +2,13 @@
 
 :func:`train_tiny_generator` runs, in one process, the stages users run one by one:
 
-1. **data** — ``num_assets`` synthetic PBR assets (:func:`trellis2.data.synthetic.generate`) prepared into
-   shards at ``resolution``³ with rendered views (:func:`trellis2.data.prepare.prepare`), all in the
+1. **data** — ``num_assets`` synthetic PBR assets (:func:`trellis2.data.synthetic.write_synthetic_assets`)
+   prepared into shards at ``resolution``³ with rendered views (:func:`trellis2.data.prepare.prepare`), all in the
    training split;
 2. **conditioner** — a tiny random DINOv3 ViT saved with ``save_pretrained`` (no download): the one image
    encoder of the three flows and of the pipeline;
 3. **scvae_stage1**, **scvae_material_stage1**, **ss_vae** — the experiments of the same names with their
-   ``debug=fast`` tiny setups, on those shards (``trellis2.train.train``), with the learning rates of
+   ``debug=fast`` tiny setups, on those shards (``trellis2.train.run.train``), with the learning rates of
    :data:`DEFAULT_LR`, decayed to 0 over the run for the experiments of :data:`COSINE_DECAY`, and the system
    settings of :data:`SYSTEM_OVERRIDES` (the material SC-VAE decodes the posterior mean in training);
 4. **encode** — shape and material latents of every asset with the trained encoders and their statistics
@@ -16,7 +16,7 @@
    (:func:`trellis2.data.latents.join_latents`);
 5. **ss_flow**, **shape_flow_512**, **material_flow_512** — the flow experiments (``debug=fast``) on the
    shards / latents, with the frozen VAEs of step 3 and the conditioner of step 2;
-6. **export** — each module's EMA weights (:func:`trellis2.utils.weights.export_checkpoint`) into a pipeline
+6. **export** — each module's EMA weights (:func:`trellis2.models.weights.export_checkpoint`) into a pipeline
    folder in trellis2's own layout (``pipeline.yaml`` + exported modules, :mod:`trellis2.pipelines.spec`);
 7. **generate** — :class:`~trellis2.pipelines.image_to_3d.ImageTo3DPipeline` from that folder (type
    ``512``; the official sampler parameters with :data:`SAMPLER_OVERRIDES`) on rendered view 0 of asset
@@ -47,28 +47,29 @@ import yaml
 from PIL import Image
 from tqdm.auto import tqdm
 
-from trellis2.config import compose_config
+from trellis2.train.config import compose_config
 from trellis2.data import format as fmt
 from trellis2.data.datamodules import OVoxelDecoder, collate_ovoxel, materialize
-from trellis2.data.encode import encode_dataset, load_encoder
+from trellis2.data.encode import encode_dataset
 from trellis2.data.latents import join_latents
 from trellis2.data.prepare import PrepareConfig, prepare
 from trellis2.data.shards import list_shards
 from trellis2.data.stream import SkipStats, iter_shard_samples
-from trellis2.data.synthetic import generate
+from trellis2.data.synthetic import write_synthetic_assets
 from trellis2.data.views import ViewSampler
 from trellis2.metrics import psnr
 from trellis2.metrics.geometry import mesh_distance
 from trellis2.metrics.render_metrics import textured_material_images
-from trellis2.models.scvae import encode_shape_features
+from trellis2.models.loading import load_model
+from trellis2.models.scvae import SCVAEEncoder, encode_shape_features
 from trellis2.models.scvae.mesh import decoded_ovoxels
+from trellis2.models.weights import export_checkpoint
 from trellis2.ovoxel import load_asset, ovoxel_to_mesh
 from trellis2.pipelines.image_to_3d import ImageTo3DPipeline
 from trellis2.pipelines.preview import render_preview
 from trellis2.pipelines.release import OFFICIAL_SAMPLER_PARAMS, STAGES
 from trellis2.render import load_textured_mesh, textured_mesh_from_asset
-from trellis2.train import train
-from trellis2.utils.weights import export_checkpoint, load_exported_model
+from trellis2.train.run import train
 
 __all__ = ["TinyGeneratorConfig", "DEFAULT_STEPS", "DEFAULT_LR", "SYSTEM_OVERRIDES", "SAMPLER_OVERRIDES", "COSINE_DECAY",
            "TRAINING_STAGES", "train_tiny_generator"]
@@ -171,7 +172,7 @@ def _train(experiment: str, run_dir: Path, overrides: Sequence[str], steps: int,
 
 
 def _prepare_data(cfg: TinyGeneratorConfig, out: Path) -> Path:
-    generate(out / "assets", cfg.num_assets, cfg.seed, progress=cfg.progress)
+    write_synthetic_assets(out / "assets", cfg.num_assets, cfg.seed, progress=cfg.progress)
     summary = prepare(PrepareConfig(inputs=[str(out / "assets")], output=str(out / "shards"),
                                     resolutions=[cfg.resolution], num_views=cfg.num_views, view_size=cfg.view_size,
                                     val_fraction=0.0, seed=cfg.seed, progress=cfg.progress))
@@ -191,7 +192,8 @@ def _save_conditioner(cfg: TinyGeneratorConfig, path: Path) -> Path:
 def _encode(cfg: TinyGeneratorConfig, shards: Path, out: Path, shape_ckpt: Path, material_ckpt: Path) -> Path:
     res = cfg.resolution
     for kind, ckpt in (("shape", shape_ckpt), ("material", material_ckpt)):
-        encode_dataset(load_encoder(ckpt), shards, out / f"latents_{kind}", f"{kind}_{res}", res, kind=kind,
+        encoder = load_model(ckpt, export="encoder", expect=SCVAEEncoder)
+        encode_dataset(encoder, shards, out / f"latents_{kind}", f"{kind}_{res}", res, kind=kind,
                        splits=("train",), progress=cfg.progress)
     join_latents(out / "latents_shape", [out / "latents_material"], out / "latents", splits=("train",),
                  progress=cfg.progress)
@@ -266,8 +268,8 @@ def _prompt_image(raw: Mapping[str, Any], size: int) -> Image.Image:
 @torch.no_grad()
 def _reconstruction_mesh(raw: Mapping[str, Any], resolution: int, encoder_ckpt: Path, decoder_path: Path):
     """The shape SC-VAE's reconstruction of one shard sample: posterior mean → exported decoder → mesh."""
-    encoder = load_encoder(encoder_ckpt).eval()
-    decoder = load_exported_model(decoder_path).eval()
+    encoder = load_model(encoder_ckpt, export="encoder", expect=SCVAEEncoder).eval()
+    decoder = load_model(decoder_path).eval()
     x = materialize(collate_ovoxel([OVoxelDecoder(resolution, with_mesh=False)(raw)]))["shape"]
     z = encoder(x.replace(encode_shape_features(x.feats[:, :3], x.feats[:, 3:6] > 0.5)), sample_posterior=False).latent
     dec = decoder(z)
