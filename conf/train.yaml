@@ -29,6 +29,7 @@ init_from: null
 init_from_ema: true      # take the EMA weights of a trellis2 checkpoint when it has them
 float32_matmul_precision: null   # highest | high | medium (TF32 on Ampere+ with `high`)
 print_config: false
+summary_metrics: null     # the metrics the run's last line shows, in order (null: the first train/loss and val ones)
 tags: []
 # Kernels, checked against their registries at start-up (an unknown name lists the known ones) and
 # recorded in the run's config.yaml. Per model: `+sparse.per_model.decoder=triton` (export names).

@@ -17,6 +17,6 @@ render:
   normal_facing: away          # official: face normals flipped away from the viewer
   r_min: 2.0                   # camera radius range: 1/r² ~ U(1/r_max², 1/r_min²)
   r_max: 100.0
-  lpips_pretrained: true       # VGG16 trunk from disk (trellis2.render.load_lpips); false: random trunk (smoke runs)
+  lpips_pretrained: true       # VGG16 trunk from disk (trellis2.render.load_lpips); false: random trunk (smoke runs); auto: random when missing
   lpips_path: null
   rasterizer: torch

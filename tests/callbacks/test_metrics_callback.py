@@ -135,3 +135,26 @@ def test_material_reconstructions_feed_material_maps():
     # only red is off by 0.1 on the covered pixels: PSNR = 10·log10(1 / (0.01 · coverage / 3))
     assert 20 < res["eval/base_color_psnr"] < 40
     assert trainer.callback_metrics["eval/base_color_psnr"] == pytest.approx(res["eval/base_color_psnr"])
+
+
+class LearningSphereSystem(SphereSystem):
+    """Its reconstructions' error shrinks with each optimizer step: ``delta = 0.05 / (1 + step)``."""
+
+    def reconstruct(self, batch, max_samples):
+        self.delta = 0.05 / (1 + self.trainer.global_step)
+        return super().reconstruct(batch, max_samples)
+
+
+def test_at_train_start_measures_the_initial_weights_for_the_summary(tmp_path):
+    cb = ReconstructionMetrics(every_n_steps=100, num_samples=2, metrics=["mesh_distance"],
+                               metric_args={"mesh_distance": {"n_points": 5_000}}, at_train_start=True,
+                               at_train_end=True, log_images=False)
+    system = LearningSphereSystem(0.0)
+    trainer = pl.Trainer(max_steps=3, accelerator="cpu", logger=False, callbacks=[cb], limit_val_batches=0,
+                         enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False)
+    trainer.fit(system, datamodule=SphereData())
+    summary = cb.summary()
+    before, after = summary["eval_at_start"]["eval/md"], summary["eval"]["eval/md"]
+    assert before == pytest.approx(0.05**2 * 1e6, rel=0.05)   # step 0
+    assert after == pytest.approx(0.0125**2 * 1e6, rel=0.05)  # step 3
+    assert system.reconstructed_keys == [["0.3", "0.35"]] * 2  # once before, once at the end

@@ -74,3 +74,12 @@ def test_step_progress_bar_counts_steps_out_of_max_steps(monkeypatch):
     assert (bar.train_progress_bar.n, bar.train_progress_bar.total) == (13, 40)
     assert bar.train_progress_bar.desc == "step (epoch 14)"
     assert "-" not in bar.train_progress_bar.desc
+
+
+def test_summary_line_shows_the_chosen_metrics_before_and_after_and_names_the_picture():
+    summary = {"status": "finished", "global_step": 100, "max_steps": 100, "output_dir": "/runs/a",
+               "metrics": {"train/loss": 0.5, "eval/normal_psnr": 21.25, "val/structure_iou": 0.93},
+               "eval_at_start": {"eval/normal_psnr": 17.5}, "reconstruction_image": "/runs/a/overview.png"}
+    line = summary_line(summary, keys=["eval/normal_psnr", "val/structure_iou", "val/missing"])
+    assert line == ("finished at step 100/100 | eval/normal_psnr=17.5→21.25 val/structure_iou=0.93"
+                    " | picture /runs/a/overview.png | /runs/a")

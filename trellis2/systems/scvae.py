@@ -27,7 +27,7 @@ import dataclasses
 import logging
 import warnings
 from pathlib import Path
-from typing import Any, Mapping, Optional
+from typing import Any, Mapping, Optional, Union
 
 import numpy as np
 import torch
@@ -48,7 +48,7 @@ from trellis2.ovoxel.asset import Asset, Material
 from trellis2.registry import SYSTEMS
 from trellis2.systems.base import TrainingSystem
 from trellis2.models.scvae.mesh import decoded_ovoxels, ovoxel_meshes
-from trellis2.render import (VoxelAttributes, get_rasterizer, load_lpips, lpips_loss, render_mesh,
+from trellis2.render import (LPIPSWeightsMissing, VoxelAttributes, get_rasterizer, load_lpips, lpips_loss, render_mesh,
                              sample_training_cameras, ssim, textured_mesh_from_asset)
 from trellis2.models.loading import load_model
 from trellis2.models.weights import LoadReport, load_state_dict_tolerant, read_state_dict
@@ -190,9 +190,19 @@ class SCVAESystem(TrainingSystem):
         return False
 
     # --- helpers ----------------------------------------------------------------------------------
-    def _lpips(self, pretrained: bool, path: Optional[str]) -> nn.Module:
+    def _lpips(self, pretrained: Union[bool, str], path: Optional[str]) -> nn.Module:
+        """The LPIPS network of the render losses; ``pretrained="auto"``: the VGG16 trunk when its weights
+        are on disk, else a random trunk, with a warning (a CPU demo where the weights cannot be fetched)."""
         if not self._lpips_holder:
-            self._lpips_holder.append(load_lpips(pretrained=pretrained, backbone_path=path))
+            if pretrained == "auto":
+                try:
+                    model = load_lpips(pretrained=True, backbone_path=path)
+                except LPIPSWeightsMissing as exc:
+                    warnings.warn(f"LPIPS loss with a random VGG16 trunk: {exc}", RuntimeWarning, stacklevel=2)
+                    model = load_lpips(pretrained=False)
+            else:
+                model = load_lpips(pretrained=bool(pretrained), backbone_path=path)
+            self._lpips_holder.append(model)
         model = self._lpips_holder[0]
         if next(model.parameters()).device != self.device:
             model.to(self.device)

@@ -127,7 +127,7 @@ def _check_data_paths(data: Mapping[str, Any]) -> None:
 
 def _check_lpips_weights(system: Mapping[str, Any]) -> None:
     render = system.get("render")
-    if not isinstance(render, Mapping) or not render.get("lpips") or not render.get("lpips_pretrained"):
+    if not isinstance(render, Mapping) or not render.get("lpips") or render.get("lpips_pretrained") in (None, False, "auto"):
         return
     tried = lpips_weight_paths(render.get("lpips_path"))
     if not any(path.is_file() for path in tried):
@@ -135,7 +135,7 @@ def _check_lpips_weights(system: Mapping[str, Any]) -> None:
             "system.render.lpips_pretrained=true: the LPIPS loss needs the VGG16 trunk weights "
             f"({tried[-1].name}), not found at: {', '.join(str(p) for p in tried)}. Put the file at one of "
             "these paths or set system.render.lpips_path=FILE; for a smoke run without them set "
-            "system.render.lpips_pretrained=false (random trunk)"
+            "system.render.lpips_pretrained=false (random trunk) or auto (random where the weights are missing)"
         )
 
 

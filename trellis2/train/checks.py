@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
 from trellis2.train.config import (CONFIG_DIR, CONFIG_NAME, EXIT_CONFIG_ERROR, ConfigError, compose_config,
                                    normalize_overrides)
@@ -88,8 +89,12 @@ def precheck(overrides: Sequence[str]) -> Optional[str]:
     try:
         cfg = compose_config([v for v in values if not v.startswith("hydra.")], output_dir=os.devnull)
         check_top_level_keys(cfg)
+        cfg.get("init_from")  # resolved here: a recipe that starts from an earlier run names it at once
     except ConfigError as exc:
         return str(exc)
+    except OmegaConfBaseException as exc:  # a resolver's ConfigError arrives wrapped (as the context)
+        inner = exc.__cause__ or exc.__context__
+        return str(inner if isinstance(inner, ConfigError) else exc)
     return None
 
 

@@ -9,6 +9,7 @@ trellis2.train`` composes the command line once before the training stack loads
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import os
 from pathlib import Path
@@ -73,6 +74,28 @@ def _run_id() -> str:
     return _process_run_id
 
 
+def latest_checkpoint(runs: Any, experiment: Any) -> str:
+    """``last.ckpt`` of the newest finished run under ``runs`` (``<runs>/<run id>/summary.json`` with
+    status ``finished``): where a follow-up experiment starts (``init_from``). None there is a
+    configuration error naming the command that makes one."""
+    root = Path(str(runs))
+    found = []
+    for summary_file in root.glob("*/summary.json"):
+        try:
+            status = json.loads(summary_file.read_text()).get("status")
+        except (OSError, ValueError):
+            continue
+        checkpoint = summary_file.parent / "checkpoints" / "last.ckpt"
+        if status == "finished" and checkpoint.exists():
+            found.append((summary_file.stat().st_mtime, str(checkpoint)))
+    if not found:
+        raise ConfigError(
+            f"init_from: no finished `{experiment}` run under {root}; run `python -m trellis2.train "
+            f"+experiment={experiment}` first (with the same paths.log_dir), or pass init_from=PATH"
+        )
+    return max(found)[1]
+
+
 _RESOLVERS = {
     "trellis2.run_id": _run_id,
     "trellis2.rank_zero": lambda value: value if env_is_rank_zero() else None,
@@ -81,6 +104,7 @@ _RESOLVERS = {
     "trellis2.devices_per_node": lambda default="auto": env_devices_per_node(default=default),
     "trellis2.amp_device": amp_device,
     "trellis2.stable_id": _stable_id,
+    "trellis2.latest_checkpoint": latest_checkpoint,
     # one value of a model preset file (conf/model_preset/<name>/<preset>.yaml), e.g. for a debug setup
     "trellis2.model_preset": lambda name, preset, key: preset_kwargs(str(name), str(preset))[str(key)],
 }

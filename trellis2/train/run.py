@@ -278,15 +278,23 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     return summary
 
 
-def summary_line(summary: Mapping[str, Any], limit: int = 6) -> str:
-    """One line: status, steps, the final train/val metrics, the run directory."""
+def summary_line(summary: Mapping[str, Any], limit: int = 6, keys: Optional[Sequence[str]] = None) -> str:
+    """One line: status, steps, the final metrics, the reconstruction picture, the run directory.
+
+    ``keys``: the metrics to show, in order (an experiment's ``summary_metrics``); a key the
+    evaluation before training also measured (``eval_at_start``) shows as ``before → after``. Default:
+    the first ``limit`` train/loss and val metrics."""
     metrics = summary.get("metrics") or {}
-    keys = [k for k in sorted(metrics) if k.startswith(("train/loss", "val/"))][:limit]
-    shown = " ".join(f"{k}={metrics[k]:.4g}" for k in keys)
+    before = summary.get("eval_at_start") or {}
+    if keys is None:
+        keys = [k for k in sorted(metrics) if k.startswith(("train/loss", "val/"))][:limit]
+    shown = " ".join(f"{k}={before[k]:.4g}→{metrics[k]:.4g}" if k in before else f"{k}={metrics[k]:.4g}"
+                     for k in keys if k in metrics)
     steps = f"step {summary['global_step']}"
     if summary.get("max_steps", -1) > 0:
         steps += f"/{summary['max_steps']}"
-    return f"{summary['status']} at {steps}" + (f" | {shown}" if shown else "") + f" | {summary['output_dir']}"
+    picture = f" | picture {summary['reconstruction_image']}" if summary.get("reconstruction_image") else ""
+    return f"{summary['status']} at {steps}" + (f" | {shown}" if shown else "") + picture + f" | {summary['output_dir']}"
 
 
 def run(cfg: DictConfig) -> int:
@@ -297,7 +305,8 @@ def run(cfg: DictConfig) -> int:
         print(f"trellis2.train: configuration error: {exc}", file=sys.stderr)
         return EXIT_CONFIG_ERROR
     if env_is_rank_zero():
-        print(f"trellis2.train: {summary_line(summary)}", file=sys.stderr, flush=True)
+        keys = to_plain(cfg.get("summary_metrics"))
+        print(f"trellis2.train: {summary_line(summary, keys=keys)}", file=sys.stderr, flush=True)
     if summary["status"] == "preempted":
         print(
             f"trellis2.train: preempted at step {summary['global_step']} (checkpoint {summary['last_checkpoint']}); "
