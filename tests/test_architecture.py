@@ -15,7 +15,7 @@ PACKAGE_ROOT = Path(__file__).resolve().parent.parent / "trellis2"
 
 # docs/architecture.md: a module may import only from its own layer or lower ones.
 LAYERS = {
-    "registry": 0,
+    "registry": 0, "cli": 0,
     "ovoxel": 1, "sparse": 1, "render": 1, "metrics": 1,
     "models": 2, "flow": 2,
     "data": 3, "systems": 3, "callbacks": 3,

@@ -33,7 +33,6 @@ from typing import Optional, Union
 
 import numpy as np
 
-from .convert import check_mesh_arrays
 from .errors import (AssetLoadError, AssetNotFoundError, CorruptAssetError, EmptyMeshError, FaceIndexError,
                      MissingResourceError, NonFiniteVerticesError, UnsupportedFormatError)
 
@@ -557,6 +556,8 @@ def load_asset(path: Union[str, os.PathLike], *, normalize: bool = True, z_up: O
     or :class:`FaceIndexError` for bad content.
     """
     import trimesh
+
+    from .convert import check_mesh_arrays  # here: the suffix list and frame helpers load without torch and numba
 
     path = check_asset_file(path)
     suffix = path.suffix.lower()
