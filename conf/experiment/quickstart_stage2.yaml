@@ -23,9 +23,12 @@ data:
   val_split: train             # as the quickstart: the picture shows the assets it fits
 system:
   optimizer:
-    lr: 5.0e-4
+    lr: 2.0e-3                 # a short run: 200× the paper's stage-2 rate, decayed to 0
+  scheduler:
+    name: warmup_cosine
+    total_steps: ${trainer.max_steps}
   render:
-    resolution: 256            # of the training renders (the paper's 1024² is GPU work)
+    resolution: 128            # of the training renders (the paper's 1024² is GPU work)
     lpips_pretrained: auto     # the VGG16 trunk where its weights are on disk, else a random one (warned)
 model:
   decoder:

@@ -26,6 +26,7 @@ from typing import Any, Mapping, Optional, Sequence
 import numpy as np
 import torch
 from lightning.pytorch.callbacks import Callback
+from lightning.pytorch.utilities.model_helpers import is_overridden
 
 from trellis2.registry import CALLBACKS, METRICS
 
@@ -45,6 +46,20 @@ DEFAULT_METRIC_ARGS: dict[str, dict[str, Any]] = {
 }
 MESH_METRICS = ("mesh_distance", "outer_chamfer", "normal_maps")
 MATERIAL_METRICS = ("material_maps",)
+
+
+def _as_in_a_step(trainer, pl_module, batch: Any) -> Any:
+    """A loader batch as a step receives it: Lightning's three transfer hooks, each the data module's where
+    it overrides the hook (e.g. the O-Voxel data module materialising sparse tensors on the device)."""
+    datamodule = getattr(trainer, "datamodule", None)
+
+    def hook(name: str):
+        owner = datamodule if datamodule is not None and is_overridden(name, datamodule) else pl_module
+        return getattr(owner, name)
+
+    batch = hook("on_before_batch_transfer")(batch, 0)
+    batch = hook("transfer_batch_to_device")(batch, pl_module.device, 0)
+    return hook("on_after_batch_transfer")(batch, 0)
 
 
 def _batch_size(batch: Any) -> int:
@@ -159,7 +174,7 @@ class ReconstructionMetrics(Callback):
             for batch in self._subset:
                 if remaining <= 0:
                     break
-                batch = pl_module.transfer_batch_to_device(batch, pl_module.device, 0)
+                batch = _as_in_a_step(trainer, pl_module, batch)
                 with torch.no_grad():
                     recs = pl_module.reconstruct(batch, remaining)
                 remaining -= max(len(recs), 1)
