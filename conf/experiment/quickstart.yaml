@@ -32,13 +32,13 @@ model:
   decoder:
     resolution: ${data.resolution}   # the decoder's voxel grid
 trainer:
-  max_steps: 400
-  val_check_interval: 200
+  max_steps: 250
+  val_check_interval: 125
   limit_val_batches: 4
   log_every_n_steps: 5
 callbacks:
   model_checkpoint:
-    every_n_train_steps: 200
+    every_n_train_steps: 125
   ema:
     decay: 0.99
   grad_clip:
