@@ -33,7 +33,7 @@ model:
     resolution: ${data.resolution}   # the decoder's voxel grid
 trainer:
   max_steps: 250
-  val_check_interval: 125
+  val_check_interval: ${trainer.max_steps}   # once, at the end: the minutes go to training
   limit_val_batches: 4
   log_every_n_steps: 5
 callbacks:

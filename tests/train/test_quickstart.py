@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
+from trellis2.callbacks.image_log import CAPTION_HEIGHT
 from trellis2.train.config import compose_config
 from trellis2.train.run import summary_line, train
 
@@ -30,5 +31,5 @@ def test_quickstart_reaches_its_structure_iou_at_the_default_seed(tmp_path):
     assert 0 < metrics["val/roundtrip_distance_voxels"] < metrics["val/recon_distance_voxels"] < 0.5, line
     picture = Path(summary["reconstruction_image"])
     assert picture.is_file() and f"picture {picture}" in line
-    width, height = Image.open(picture).size
-    assert width == 4 * 256 and height >= 2 * 256  # 4 views; the reconstruction above the truth
+    # 4 views a row; per sample the reconstruction above the truth, each row captioned; 2 samples
+    assert Image.open(picture).size == (4 * 256, 2 * 2 * (256 + CAPTION_HEIGHT))

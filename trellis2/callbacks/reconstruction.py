@@ -1,7 +1,8 @@
 """Validation reconstructions of the SC-VAE: a few held-out samples → meshes / GLBs / images.
 
-After each validation run (rank 0 only) the callback takes the first validation batch, asks the system
-for inference reconstructions (``system.reconstruct(batch, num_samples)``: the shape VAE decodes with
+After each validation run (rank 0 only) the callback takes the first validation batches holding
+``num_samples`` samples, asks the system for inference reconstructions of them
+(``system.reconstruct(batch, n)``: the shape VAE decodes with
 its own predicted structure and flags; the material VAE decodes its materials on the input structure),
 and writes, under ``<output dir>/<dirname>/step<global step>/``:
 
@@ -67,19 +68,20 @@ class Reconstruction(Callback):
         self.image_size = int(image_size)
         self.every_n_validations = int(every_n_validations)
         self.distance_points = int(distance_points)
-        self._batch: Optional[dict] = None
+        self._batches: list[tuple[dict, int]] = []  # (validation batch, samples to take from it)
         self._validations = 0
         self.last_metrics: list[dict[str, Any]] = []
         self.last_dir: Optional[Path] = None
         self.last_image: Optional[Path] = None
 
     def on_validation_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0):
-        if self._batch is None and isinstance(batch, dict) and not batch.get("is_padding"):
-            self._batch = batch
+        wanted = self.num_samples - sum(n for _, n in self._batches)
+        if wanted > 0 and isinstance(batch, dict) and not batch.get("is_padding"):
+            self._batches.append((batch, min(wanted, _batch_size(batch))))
 
     def on_validation_epoch_end(self, trainer, pl_module):
-        batch, self._batch = self._batch, None
-        if trainer.sanity_checking or batch is None:
+        batches, self._batches = self._batches, []
+        if trainer.sanity_checking or not batches:
             return
         self._validations += 1
         if (self._validations - 1) % self.every_n_validations or not trainer.is_global_zero:
@@ -89,7 +91,7 @@ class Reconstruction(Callback):
         was_training = pl_module.training
         pl_module.eval()
         try:
-            recs = pl_module.reconstruct(batch, self.num_samples)
+            recs = [rec for batch, n in batches for rec in pl_module.reconstruct(batch, n)]
         finally:
             pl_module.train(was_training)
         out_dir = Path(trainer.default_root_dir) / self.dirname / f"step{trainer.global_step:08d}"
@@ -213,6 +215,11 @@ def _save_png(image: np.ndarray, path: Path) -> None:
     from PIL import Image
 
     Image.fromarray(image).save(path)
+
+
+def _batch_size(batch: dict) -> int:
+    keys = batch.get("keys")
+    return len(keys) if keys is not None else 1
 
 
 def _safe_name(key: Any) -> str:
