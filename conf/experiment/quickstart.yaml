@@ -32,13 +32,13 @@ model:
   decoder:
     resolution: ${data.resolution}   # the decoder's voxel grid
 trainer:
-  max_steps: 220
+  max_steps: 300
   val_check_interval: ${trainer.max_steps}   # once, at the end: the minutes go to training
   limit_val_batches: 4
   log_every_n_steps: 5
 callbacks:
   model_checkpoint:
-    every_n_train_steps: 110
+    every_n_train_steps: 150
   ema:
     decay: 0.99
   grad_clip:
