@@ -196,9 +196,9 @@ def _describe(m: dict[str, Any]) -> str:
     if "structure_iou" in m:
         parts.append(f"IoU {m['structure_iou']:.3f}")
     if "distance_mean_voxels" in m:
-        text = f"dist {m['distance_mean_voxels']:.2f} vox"
+        text = f"dist {m['distance_mean_voxels']:.3g} vox"
         if "roundtrip_distance_mean_voxels" in m:
-            text += f" (round trip {m['roundtrip_distance_mean_voxels']:.2f})"
+            text += f" (round trip {m['roundtrip_distance_mean_voxels']:.2g})"
         parts.append(text)
     parts.append(f"{m['faces']} faces")
     return ", ".join(parts)
