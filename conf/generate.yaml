@@ -1,8 +1,11 @@
 # python -m trellis2.generate image=PATH|DIR pipeline=DIR output=DIR [key=value ...]
-# Image → textured 3D: writes <name>.glb, <name>.png (4 views, shaded and normals) and <name>.json per image.
+# Image → textured 3D: writes <name>.glb, <name>.png (4 views, shaded and normals), <name>_input.png (the
+# preprocessed conditioning image) and <name>.json per image; <name> is the file's stem, <stem>_<suffix> for
+# images sharing a stem (x.png, x.webp → x_png, x_webp). Outputs never overwrite an input: such a run is refused.
 # python -m trellis2.generate mesh=PATH image=PATH pipeline=DIR output=DIR [key=value ...]
 # Mesh + image → the mesh with baked PBR textures (texturing_pipeline.json|yaml of the folder): <mesh name>.glb,
-# .png and .json.
+# .png, _input.png and .json.
+# Every setting is checked before any model loads (a bad one: one line naming it, exit status 2).
 # `null` means: the pipeline folder's own value (pipeline.json / pipeline.yaml), else the code's default
 # (the official release values, trellis2/pipelines/release.py).
 image: ???                 # an image file or a folder of images (png, jpg, jpeg, webp, bmp, tif, tiff)

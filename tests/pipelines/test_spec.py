@@ -4,6 +4,7 @@ trellis2's own layout and mixes, and the errors for missing model files."""
 from __future__ import annotations
 
 import json
+import os
 import shutil
 
 import pytest
@@ -98,6 +99,15 @@ def test_tiny_official_layout_loads(tiny_pipeline_dir, tiny_pipeline):
     a = tiny_pipeline.models["shape_slat_flow_model_512"].out_layer.weight
     b = tiny_pipeline.models["shape_slat_flow_model_1024"].out_layer.weight
     assert not torch.equal(a, b)
+
+
+def test_tiny_pipeline_files_get_the_umask_mode(tiny_pipeline_dir):
+    umask = os.umask(0)
+    os.umask(umask)
+    weights = sorted(tiny_pipeline_dir.rglob("*.safetensors"))
+    assert len(weights) >= len(MODEL_KEYS)
+    for path in [*weights, *tiny_pipeline_dir.rglob("*.json")]:  # safetensors itself writes owner-only 0600 files
+        assert path.stat().st_mode & 0o777 == 0o666 & ~umask, (path, oct(path.stat().st_mode))
 
 
 def _copy(src, dst):

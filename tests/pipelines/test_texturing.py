@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from PIL import Image
 
 from trellis2.models import load_model
 from trellis2.ovoxel import (AssetLoadError, AssetNotFoundError, EmptyMeshError, NonFiniteVerticesError, load_asset,
@@ -238,24 +239,37 @@ def test_cli_textures_a_mesh_and_reports_bad_inputs_in_one_line(tiny_pipeline_di
     from trellis2.generate.runner import run
 
     make_image().save(tmp_path / "a.png")
-    common = [f"image={tmp_path / 'a.png'}", f"pipeline={tiny_pipeline_dir}", f"output={tmp_path / 'out'}",
-              "threads=1", "progress=false", f"texture_size={TEXTURE}", "preview_resolution=32"]
+    common = [f"pipeline={tiny_pipeline_dir}", "threads=1", "progress=false", f"texture_size={TEXTURE}",
+              "preview_resolution=32"]
     src = shared_meshes / "BoxTextured.glb"
-    assert run(_compose(f"mesh={src}", "seed=2", "samplers.tex_slat.steps=1", *common)) == 0
+    assert run(_compose(f"mesh={src}", "seed=2", "samplers.tex_slat.steps=1", f"image={tmp_path / 'a.png'}",
+                        f"output={tmp_path / 'out'}", *common)) == 0
     record = json.loads((tmp_path / "out" / "BoxTextured.json").read_text())
     assert record["status"] == "ok" and record["seed"] == 2 and record["resolution"] == 64
     assert record["samplers"]["tex_slat"]["params"]["steps"] == 1
     assert {"voxelize", "shape_encode", "material", "material_decode", "bake", "glb", "preview"} <= set(record["timings_s"])
+    assert record["outputs"]["input"] == "BoxTextured_input.png"
+    assert Image.open(tmp_path / "out" / "BoxTextured_input.png").mode == "RGB"
     out = trimesh.load(tmp_path / "out" / "BoxTextured.glb", force="mesh", process=False)
     np.testing.assert_array_equal(out.vertices, trimesh.load(src, force="mesh", process=False).vertices)
     capsys.readouterr()
     (tmp_path / "broken.glb").write_bytes(b"broken")
-    for override, needle in [(f"mesh={tmp_path / 'broken.glb'}", "broken.glb"),
-                             (f"mesh={tmp_path / 'missing.obj'}", "missing.obj"),
-                             (f"mesh={src} resolution=100", "resolution")]:
-        assert run(_compose(*override.split(), *common)) == 2
+    (tmp_path / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n not really a png")
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "BoxTextured.glb").write_bytes(src.read_bytes())
+    image, output, broken = f"image={tmp_path / 'a.png'}", f"output={tmp_path / 'out'}", str(tmp_path / "broken.png")
+    for overrides, needle in [([f"mesh={tmp_path / 'broken.glb'}", image, output], "broken.glb"),
+                              ([f"mesh={tmp_path / 'missing.obj'}", image, output], "missing.obj"),
+                              ([f"mesh={src}", "resolution=100", image, output], "resolution"),
+                              ([f"mesh={src}", f"image={broken}", output], broken),
+                              ([f"mesh={mine / 'BoxTextured.glb'}", image, f"output={mine}"], "overwrite the input")]:
+        assert run(_compose(*overrides, *common)) == 2
         err = capsys.readouterr().err.strip()
         assert needle in err and len(err.splitlines()) == 1, err
+        assert err.count(broken) <= 1, err  # a path is named once
+    assert (mine / "BoxTextured.glb").read_bytes() == src.read_bytes()
+    assert sorted(p.name for p in mine.iterdir()) == ["BoxTextured.glb"]
 
 
 def test_part_texture_sizes_follow_the_parts_surfaces(tmp_path):

@@ -10,6 +10,7 @@ from omegaconf import DictConfig
 
 import trellis2.generate
 from trellis2.generate import CONFIG_DIR
+from trellis2.generate.options import EXIT_CONFIG_ERROR, OptionError, check_command_line
 from trellis2.cli import run_main
 
 
@@ -30,11 +31,17 @@ def _hydra_main(cfg: DictConfig) -> None:
         sys.exit(code)
 
 
-def main() -> None:
-    if any(arg in ("-h", "--help") for arg in sys.argv[1:]):
+def main() -> int:
+    if any(arg in ("-h", "--help", "--hydra-help") for arg in sys.argv[1:]):
         print(help_text())
-        return
+        return 0
+    try:
+        check_command_line(sys.argv[1:], CONFIG_DIR / "generate.yaml")
+    except OptionError as exc:
+        print(f"trellis2.generate: {exc}", file=sys.stderr)
+        return EXIT_CONFIG_ERROR
     _hydra_main()
+    return 0
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """The runs of ``python -m trellis2.generate`` (:mod:`trellis2.generate`): :func:`run` takes the composed
 ``conf/generate.yaml`` and generates every image (:func:`generate`) or textures a mesh (:func:`texture`),
-writing ``<name>.glb``, ``<name>.png`` and ``<name>.json`` per input; it returns the exit status."""
+writing ``<name>.glb``, ``<name>.png``, ``<name>_input.png`` and ``<name>.json`` per input; it returns the
+exit status. The settings and the output names are checked first (:mod:`trellis2.generate.options`)."""
 
 from __future__ import annotations
 
@@ -9,13 +10,17 @@ import logging
 import sys
 import time
 import traceback
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator, Optional
 
 import torch
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
+from transformers.utils import logging as transformers_logging
 
+from trellis2.generate.options import (EXIT_CONFIG_ERROR, EXIT_FAILED, OptionError, check_inputs_kept,
+                                       check_options, output_names)
 from trellis2.ovoxel import AssetLoadError, MeshInputError
 from trellis2.pipelines import (PIPELINE_TYPES, ImageTo3DPipeline, PipelineConfigError, TexturingPipeline,
                                 load_texturing_mesh, read_pipeline_spec, read_texturing_spec)
@@ -28,14 +33,36 @@ __all__ = ["IMAGE_SUFFIXES", "EXIT_FAILED", "EXIT_CONFIG_ERROR", "list_images", 
 log = logging.getLogger("trellis2.generate")
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff")
-EXIT_FAILED, EXIT_CONFIG_ERROR = 1, 2
+
+
+def _error_line(exc: Exception, path: Optional[Path] = None) -> str:
+    """``trellis2.generate: [PATH: ]Type: message``, naming ``path`` once (not when the message does)."""
+    where = "" if path is None or str(path) in str(exc) else f"{path}: "
+    return f"trellis2.generate: {where}{type(exc).__name__}: {exc}"
 
 
 def _record_failure(record: dict, path: Path, exc: Exception) -> None:
     """Mark one input's record failed; the error goes to its json and as one line to stderr."""
     record.update({"status": "failed", "error": f"{type(exc).__name__}: {exc}"})
     log.debug("%s failed:\n%s", path, traceback.format_exc())
-    print(f"trellis2.generate: {path}: {type(exc).__name__}: {exc}", file=sys.stderr)
+    print(_error_line(exc, path), file=sys.stderr)
+
+
+@contextmanager
+def _loading_bars(enabled: bool) -> Iterator[None]:
+    """The Hugging Face libraries' own progress bars (``Loading weights``) on or off while models load."""
+    was = transformers_logging.is_progress_bar_enabled()
+    (transformers_logging.enable_progress_bar if enabled else transformers_logging.disable_progress_bar)()
+    try:
+        yield
+    finally:
+        (transformers_logging.enable_progress_bar if was else transformers_logging.disable_progress_bar)()
+
+
+def _save_inputs(result: Any, out_dir: Path, name: str, record: dict) -> None:
+    """The preprocessed conditioning image as ``<name>_input.png``."""
+    result.image.save(out_dir / f"{name}_input.png")
+    record["outputs"]["input"] = f"{name}_input.png"
 
 
 def _write_record(record: dict, json_path: Path, path: Path, t0: float) -> None:
@@ -76,6 +103,10 @@ def _remover(cfg: DictConfig) -> Any:
 _CONFIG_ERRORS = (FileNotFoundError, PipelineConfigError, UnknownPluginError, ImportError, ValueError, KeyError)
 
 
+def _cuda_devices() -> int:
+    return torch.cuda.device_count() if torch.cuda.is_available() else 0
+
+
 def texture(cfg: DictConfig) -> int:
     """Texture ``cfg.mesh`` after ``cfg.image``; returns the exit status."""
     try:
@@ -84,6 +115,8 @@ def texture(cfg: DictConfig) -> int:
         image_path, mesh_path = Path(str(cfg.image)), Path(str(cfg.mesh))
         if image_path.is_dir():
             raise ValueError(f"image: texturing takes one image file, got the folder {image_path}")
+        out_dir, name = Path(str(cfg.output)), mesh_path.stem
+        check_inputs_kept(out_dir, [name], [image_path, mesh_path])
         image = read_image(image_path)
         mesh = load_texturing_mesh(mesh_path)
         samplers = _sampler_overrides(cfg)
@@ -93,15 +126,14 @@ def texture(cfg: DictConfig) -> int:
         spec = read_texturing_spec(str(cfg.pipeline))
         spec.samplers["tex_slat"] = spec.samplers["tex_slat"].with_overrides(samplers.get("tex_slat"),
                                                                             where="samplers.tex_slat")
-        pipe = TexturingPipeline.from_spec(spec, device=_device(str(cfg.device)), background_remover=_remover(cfg),
-                                           low_vram=cfg.low_vram, precision=str(cfg.precision),
-                                           resolution=cfg.resolution)
+        with _loading_bars(bool(cfg.progress)):
+            pipe = TexturingPipeline.from_spec(spec, device=_device(str(cfg.device)),
+                                               background_remover=_remover(cfg), low_vram=cfg.low_vram,
+                                               precision=str(cfg.precision), resolution=cfg.resolution)
     except (ImageReadError, AssetLoadError, MeshInputError, *_CONFIG_ERRORS) as exc:
-        print(f"trellis2.generate: {type(exc).__name__}: {exc}", file=sys.stderr)
+        print(_error_line(exc), file=sys.stderr)
         return EXIT_CONFIG_ERROR
-    out_dir = Path(str(cfg.output))
     out_dir.mkdir(parents=True, exist_ok=True)
-    name = mesh_path.stem
     record: dict[str, Any] = {"mesh": str(mesh_path), "image": str(image_path), "pipeline": str(cfg.pipeline)}
     t0 = time.perf_counter()
     try:
@@ -111,6 +143,7 @@ def texture(cfg: DictConfig) -> int:
         pipe.export_glb(result, glb, progress=bool(cfg.progress))
         record.update(result.info)
         record["outputs"] = {"glb": glb.name}
+        _save_inputs(result, out_dir, name, record)
         if cfg.preview:
             t1 = time.perf_counter()
             render_preview(glb, out_dir / f"{name}.png", int(cfg.preview_resolution), normalize=True,
@@ -126,6 +159,11 @@ def texture(cfg: DictConfig) -> int:
 
 def generate(cfg: DictConfig) -> int:
     """Run the configured generation (texturing when ``cfg.mesh`` is set); returns the exit status."""
+    try:
+        check_options(cfg, cuda_devices=_cuda_devices())
+    except OptionError as exc:
+        print(f"trellis2.generate: {exc}", file=sys.stderr)
+        return EXIT_CONFIG_ERROR
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg.threads))
     if cfg.get("mesh") is not None:
@@ -137,42 +175,46 @@ def generate(cfg: DictConfig) -> int:
         images = list_images(Path(str(cfg.image)))
         if not images:
             raise FileNotFoundError(f"image: no image files ({', '.join(IMAGE_SUFFIXES)}) in {cfg.image}")
+        out_dir, names = Path(str(cfg.output)), output_names(images)
+        check_inputs_kept(out_dir, names, images)
         spec = read_pipeline_spec(str(cfg.pipeline))
         for stage, params in _sampler_overrides(cfg).items():
             spec.samplers[stage] = spec.samplers[stage].with_overrides(params, where=f"samplers.{stage}")
-        pipe = ImageTo3DPipeline.from_spec(
-            spec, device=_device(str(cfg.device)), background_remover=_remover(cfg), low_vram=cfg.low_vram,
-            precision=str(cfg.precision),
-            **_drop_none({"max_num_tokens": cfg.max_num_tokens, "ss_fallback_topk": cfg.ss_fallback_topk}))
+        with _loading_bars(bool(cfg.progress)):
+            pipe = ImageTo3DPipeline.from_spec(
+                spec, device=_device(str(cfg.device)), background_remover=_remover(cfg), low_vram=cfg.low_vram,
+                precision=str(cfg.precision),
+                **_drop_none({"max_num_tokens": cfg.max_num_tokens, "ss_fallback_topk": cfg.ss_fallback_topk}))
     except _CONFIG_ERRORS as exc:
-        print(f"trellis2.generate: {type(exc).__name__}: {exc}", file=sys.stderr)
+        print(_error_line(exc), file=sys.stderr)
         return EXIT_CONFIG_ERROR
-    out_dir = Path(str(cfg.output))
     out_dir.mkdir(parents=True, exist_ok=True)
     export = _drop_none({"decimation_target": cfg.decimation_target, "texture_size": cfg.texture_size})
-    failed = 0
-    for path in images:
+    failed = unreadable = 0
+    for path, name in zip(images, names):
         record: dict[str, Any] = {"image": str(path), "pipeline": str(cfg.pipeline)}
         t0 = time.perf_counter()
         try:
             result = pipe.run(path, pipeline_type=ptype, seed=int(cfg.seed), progress=bool(cfg.progress))
-            glb = out_dir / f"{path.stem}.glb"
+            glb = out_dir / f"{name}.glb"
             pipe.export_glb(result, glb, progress=bool(cfg.progress), **export)
             record.update(result.info)
             record["outputs"] = {"glb": glb.name}
+            _save_inputs(result, out_dir, name, record)
             if cfg.preview:
                 t1 = time.perf_counter()
-                render_preview(glb, out_dir / f"{path.stem}.png", int(cfg.preview_resolution))
+                render_preview(glb, out_dir / f"{name}.png", int(cfg.preview_resolution))
                 record["timings_s"]["preview"] = round(time.perf_counter() - t1, 4)
-                record["outputs"]["preview"] = f"{path.stem}.png"
+                record["outputs"]["preview"] = f"{name}.png"
             record["status"] = "ok"
         except Exception as exc:  # noqa: BLE001 - one image's failure is reported, the others still run
             failed += 1
+            unreadable += isinstance(exc, ImageReadError)
             _record_failure(record, path, exc)
-        _write_record(record, out_dir / f"{path.stem}.json", path, t0)
+        _write_record(record, out_dir / f"{name}.json", path, t0)
     if failed:
         print(f"trellis2.generate: {failed} of {len(images)} image(s) failed", file=sys.stderr)
-    return EXIT_FAILED if failed else 0
+    return EXIT_CONFIG_ERROR if unreadable else EXIT_FAILED if failed else 0
 
 
 def run(cfg: DictConfig) -> int:

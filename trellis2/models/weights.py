@@ -23,6 +23,7 @@ import torch
 
 __all__ = [
     "ema_info",
+    "normal_permissions",
     "few_ema_updates_warning",
     "EXPORT_FORMAT",
     "CHECKPOINT_META_KEY",
@@ -256,7 +257,7 @@ def module_state_from_checkpoint(
     return state, "raw"
 
 
-def _normal_permissions(path: Path) -> None:
+def normal_permissions(path: Path) -> None:
     """safetensors creates its files owner-only (0600); give them the mode any other file gets (0666
     less the process umask), so exported weights can be shared like the JSON next to them."""
     umask = os.umask(0)
@@ -304,7 +305,7 @@ def export_checkpoint(
         state = {k: v.contiguous() for k, v in state.items()}
         weights_path = out_dir / f"{name}.safetensors"
         save_file(state, str(weights_path), metadata={"format": EXPORT_FORMAT, "weights": kind})
-        _normal_permissions(weights_path)
+        normal_permissions(weights_path)
         config = {
             "format": EXPORT_FORMAT,
             "model": entry["model"],

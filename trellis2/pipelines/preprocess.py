@@ -4,6 +4,7 @@ premultiply by alpha (black background)."""
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Union
 
@@ -13,9 +14,13 @@ from PIL import Image, UnidentifiedImageError
 from trellis2.render.crop import EmptyViewError, alpha_bbox, square_crop_box
 from trellis2.pipelines.background import BackgroundRemover
 
-__all__ = ["ImageReadError", "ALPHA_THRESHOLD", "read_image", "has_real_alpha", "preprocess_image"]
+__all__ = ["ImageReadError", "ALPHA_THRESHOLD", "MIN_IMAGE_SIDE", "read_image", "has_real_alpha",
+           "preprocess_image"]
+
+log = logging.getLogger(__name__)
 
 ALPHA_THRESHOLD = 0.8  # of 255: the inference crop (training uses alpha > 0)
+MIN_IMAGE_SIDE = 64  # px: smaller images are warned about (the conditioner sees the crop at 512 px and more)
 
 
 class ImageReadError(ValueError):
@@ -23,16 +28,22 @@ class ImageReadError(ValueError):
 
 
 def read_image(path: Union[str, Path]) -> Image.Image:
-    """Open an image file fully (so a truncated file fails here, naming the file)."""
+    """Open an image file fully (so a truncated file fails here, naming the file); an image with a side
+    under :data:`MIN_IMAGE_SIDE` pixels is read with a warning (it gives a poor result)."""
     path = Path(path)
     if not path.is_file():
         raise ImageReadError(f"image not found: {path}")
     try:
         with Image.open(path) as img:
             img.load()
-            return img.copy()
+            image = img.copy()
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as exc:
-        raise ImageReadError(f"{path}: not a readable image ({type(exc).__name__}: {exc})") from exc
+        detail = str(exc).replace(repr(str(path)), "").replace(str(path), "").strip(" :")  # the path once
+        raise ImageReadError(f"{path}: not a readable image ({type(exc).__name__}: {detail})") from exc
+    if min(image.size) < MIN_IMAGE_SIDE:
+        log.warning("%s: a tiny image (%d×%d px, under %d px a side): the object's crop is enlarged many times "
+                    "for the conditioner, expect a poor result", path, *image.size, MIN_IMAGE_SIDE)
+    return image
 
 
 def has_real_alpha(image: Image.Image) -> bool:

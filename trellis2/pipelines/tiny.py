@@ -33,6 +33,7 @@ from torch import nn
 
 from trellis2.models.loading import load_model
 from trellis2.models.presets import preset_kwargs
+from trellis2.models.weights import normal_permissions
 from trellis2.pipelines.release import (MODEL_KEYS, OFFICIAL_SAMPLER_PARAMS, OFFICIAL_SIGMA_MIN, STAGES,
                                         TEXTURING_MODEL_KEYS, TEXTURING_STAGES, release_model_configs)
 from trellis2.sparse import SparseTensor
@@ -133,6 +134,7 @@ def _save(model: nn.Module, config: dict, base: Path) -> None:
     base.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.contiguous() for k, v in model.state_dict().items() if not v.is_complex()}
     save_file(state, str(base.with_suffix(".safetensors")))
+    normal_permissions(base.with_suffix(".safetensors"))
     base.with_suffix(".json").write_text(json.dumps(config, indent=2) + "\n")
 
 
@@ -170,6 +172,8 @@ def make_tiny_pipeline(out_dir: Union[str, Path], *, seed: int = 0, ss_occupancy
             models[key] = name
         vit = transformers.DINOv3ViTModel(transformers.DINOv3ViTConfig(**vit_config)).eval()
     vit.save_pretrained(str(out / "ckpts" / f"dinov3_{size}"))
+    for weights in (out / "ckpts" / f"dinov3_{size}").glob("*.safetensors"):
+        normal_permissions(weights)
     norm = {k: {"mean": (torch.randn(32, generator=gen) * 0.1).tolist(),
                 "std": (0.75 + 0.5 * torch.rand(32, generator=gen)).tolist()} for k in ("shape", "tex")}
     args = {
