@@ -4,6 +4,7 @@ trellis2's own layout and mixes, and the errors for missing model files."""
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
 
@@ -22,8 +23,8 @@ from trellis2.models.weights import EXPORT_FORMAT
 from trellis2.pipelines import (MODEL_KEYS, PAPER_MODEL_CONFIGS, ImageTo3DPipeline, ModelFileNotFoundError,
                                 paper_pipeline_args, read_pipeline_spec)
 from trellis2.pipelines.background import BiRefNetRemover, build_background_remover
-from trellis2.pipelines.release import OFFICIAL_SAMPLER_PARAMS
-from trellis2.pipelines.spec import paper_models_on_meta, spec_from_args
+from trellis2.pipelines.release import OFFICIAL_SAMPLER_PARAMS, RELEASE_PIPELINE_KEYS
+from trellis2.pipelines.spec import paper_models_on_meta, read_texturing_spec, spec_from_args
 from trellis2.pipelines.tiny import TINY_MODEL_CONFIGS, pipeline_configs
 
 # official-state-dicts.json entry per model; the 1024 flows share the 512 architecture
@@ -113,6 +114,48 @@ def test_tiny_pipeline_files_get_the_umask_mode(tiny_pipeline_dir):
 def _copy(src, dst):
     shutil.copytree(src, dst)
     return dst
+
+
+def _warnings(caplog):
+    return [r.getMessage() for r in caplog.records
+            if r.levelno == logging.WARNING and r.name == "trellis2.pipelines.spec"]
+
+
+def test_unknown_pipeline_keys_warn_naming_the_closest_known_one(tiny_pipeline_dir, tmp_path, caplog):
+    assert set(paper_pipeline_args()) <= set(RELEASE_PIPELINE_KEYS)
+    root = tmp_path / "typos"
+    root.mkdir()
+    args = json.loads((tiny_pipeline_dir / "pipeline.json").read_text())["args"]
+    args["shape_slat_samplr"] = args.pop("shape_slat_sampler") | {"params": {"steps": 1}}
+    args["defualt_pipeline_type"] = args.pop("default_pipeline_type")
+    args["tex_slat_sampler"]["parmas"] = args["tex_slat_sampler"].pop("params")
+    (root / "pipeline.json").write_text(json.dumps({"name": "Trellis2ImageTo3DPipeline", "args": args}))
+    with caplog.at_level(logging.WARNING, logger="trellis2.pipelines.spec"):
+        spec = read_pipeline_spec(root)
+    assert spec.samplers["shape_slat"].params["steps"] == OFFICIAL_SAMPLER_PARAMS["shape_slat"]["steps"]  # ignored
+    found = _warnings(caplog)
+    assert len(found) == 3, found
+    for key, close in (("shape_slat_samplr", "shape_slat_sampler"), ("defualt_pipeline_type", "default_pipeline_type"),
+                       ("parmas", "params")):
+        assert any(f"unknown key {key!r}" in m and f"did you mean {close!r}" in m and "pipeline.json" in m
+                   for m in found), (key, found)
+
+
+def test_release_keys_a_pipeline_does_not_use_are_known(tiny_pipeline_dir, tmp_path, caplog):
+    root = _copy(tiny_pipeline_dir, tmp_path / "release")
+    full = json.loads((root / "pipeline.json").read_text())["args"]
+    tex = json.loads((root / "texturing_pipeline.json").read_text())
+    # the release's blocks that texturing does not use: the pipeline type and the two other samplers
+    unused = ("default_pipeline_type", "sparse_structure_sampler", "shape_slat_sampler")
+    tex["args"].update({k: full[k] for k in unused})
+    (root / "texturing_pipeline.json").write_text(json.dumps(tex))
+    (root / "pipeline.yaml").write_text(yaml.safe_dump({"name": "Trellis2ImageTo3DPipeline", **full}))
+    with caplog.at_level(logging.WARNING, logger="trellis2.pipelines.spec"):
+        read_pipeline_spec(tiny_pipeline_dir)
+        read_texturing_spec(tiny_pipeline_dir)
+        read_texturing_spec(root)
+        assert read_pipeline_spec(root).source.endswith("pipeline.yaml")  # args at the top level, with a name
+    assert _warnings(caplog) == []
 
 
 def test_own_layout_and_mixes(tiny_pipeline_dir, tmp_path):

@@ -5,6 +5,8 @@
   ``params`` (Euler with a guidance interval, σ = 1e-5). These are the pipeline's defaults: a pipeline
   file's own ``params`` replace them, per-call overrides replace those.
 * :data:`PIPELINE_TYPES`, :data:`DEFAULT_PIPELINE_TYPE`, :data:`MAX_NUM_TOKENS` (the 1536 cascade cap).
+* :data:`RELEASE_PIPELINE_KEYS` — the ``args`` keys of the released pipeline files (a pipeline file's key
+  outside them and trellis2's own is reported as unknown).
 * :data:`PAPER_MODEL_CONFIGS` — each released checkpoint's ``ckpts/<x>.json`` (``{name, args}``), so a
   paper-size pipeline can be built (e.g. on the meta device) without the weights. The two ``*_1024`` flows
   share the architecture of the ``*_512`` ones (only their weights differ). :func:`release_model_configs`
@@ -29,6 +31,7 @@ __all__ = [
     "DEFAULT_PIPELINE_TYPE",
     "MAX_NUM_TOKENS",
     "CASCADE_STEP",
+    "RELEASE_PIPELINE_KEYS",
     "PAPER_MODEL_FILES",
     "PAPER_MODEL_CONFIGS",
     "release_model_configs",
@@ -85,6 +88,13 @@ OFFICIAL_SAMPLER_PARAMS: dict[str, dict[str, Any]] = {
     "tex_slat": {"steps": 12, "guidance_strength": 1.0, "guidance_rescale": 0.0,
                  "guidance_interval": [0.6, 0.9], "rescale_t": 3.0},
 }
+
+RELEASE_PIPELINE_KEYS = ("models", *(f"{s}_sampler" for s in STAGES), "shape_slat_normalization",
+                         "tex_slat_normalization", "image_cond_model", "rembg_model", "default_pipeline_type",
+                         "low_vram")
+"""The ``args`` keys of the released ``pipeline.json`` (and of ``texturing_pipeline.json``, which shares its
+blocks): known to both readers, also where one does not use a key (texturing samples ``tex_slat`` only and
+has no pipeline type)."""
 
 PIPELINE_TYPES = ("512", "1024", "1024_cascade", "1536_cascade")
 DEFAULT_PIPELINE_TYPE = "1024_cascade"

@@ -21,14 +21,21 @@ Texturing (mesh + image → PBR textures) reads ``texturing_pipeline.yaml`` or t
 ``texturing_pipeline.json`` of the same folder (:func:`read_texturing_spec`): the same keys, with the models of
 :data:`~trellis2.pipelines.release.TEXTURING_MODEL_KEYS`, the one ``tex_slat_sampler`` block and an optional
 ``resolution`` (the O-Voxel resolution of the given mesh; 1024 when absent, as the release).
+
+A key that is neither one of the release's (:data:`~trellis2.pipelines.release.RELEASE_PIPELINE_KEYS`, known
+to both readers) nor trellis2's own (``resolution``, ``name``) is ignored with a warning naming it and the
+closest known key (a misspelled ``shape_slat_samplr`` would otherwise silently keep the default sampler); so
+is an unknown key of a sampler block.
 """
 
 from __future__ import annotations
 
+import difflib
 import json
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Optional, Union
+from typing import Any, Iterable, Mapping, Optional, Sequence, Union
 
 import torch
 from omegaconf import OmegaConf
@@ -40,8 +47,8 @@ from trellis2.models.conditioners import ImageConditioner, build_conditioner
 from trellis2.models.loading import load_model
 from trellis2.pipelines.background import BackgroundRemover, ModelFileNotFoundError, build_background_remover
 from trellis2.pipelines.release import (DEFAULT_PIPELINE_TYPE, MODEL_KEYS, OFFICIAL_SAMPLER_NAMES,
-                                        OFFICIAL_SAMPLER_PARAMS, OFFICIAL_SIGMA_MIN, PIPELINE_TYPES, STAGES,
-                                        TEXTURING_MODEL_KEYS, TEXTURING_STAGES)
+                                        OFFICIAL_SAMPLER_PARAMS, OFFICIAL_SIGMA_MIN, PIPELINE_TYPES,
+                                        RELEASE_PIPELINE_KEYS, STAGES, TEXTURING_MODEL_KEYS, TEXTURING_STAGES)
 from trellis2.registry import FLOW_SAMPLERS
 
 __all__ = ["PipelineConfigError", "SamplerSpec", "PipelineSpec", "read_pipeline_spec", "read_texturing_spec",
@@ -52,6 +59,20 @@ TEXTURING_FILES = ("texturing_pipeline.yaml", "texturing_pipeline.json")
 _CONDITIONER_NAMES = {"DinoV3FeatureExtractor": "dinov3", "DinoV2FeatureExtractor": "dinov2"}
 _REMOVER_NAMES = {"BiRefNet": "birefnet"}
 _SAMPLER_PARAM_KEYS = {"steps", "guidance_strength", "guidance_rescale", "guidance_interval", "rescale_t"}
+_OWN_KEYS = ("resolution", "name")  # texturing's O-Voxel resolution; the class name of args at the top level
+_SAMPLER_BLOCK_KEYS = ("name", "args", "params")
+
+log = logging.getLogger(__name__)
+
+
+def _warn_unknown(keys: Iterable[Any], known: Sequence[str], where: str) -> None:
+    """One warning per key outside ``known``, naming the closest known one."""
+    for key in keys:
+        if key in known:
+            continue
+        close = difflib.get_close_matches(str(key), list(known), n=1)
+        hint = f"did you mean {close[0]!r}?" if close else f"known: {', '.join(sorted(known))}"
+        log.warning("%s: unknown key %r ignored (%s)", where, key, hint)
 
 
 class PipelineConfigError(ValueError):
@@ -173,6 +194,7 @@ def _sampler(args: Mapping[str, Any], stage: str, source: str) -> SamplerSpec:
     block = args.get(f"{stage}_sampler") or {}
     if not isinstance(block, Mapping):
         raise PipelineConfigError(f"{source}: {stage}_sampler must be a mapping")
+    _warn_unknown(block, _SAMPLER_BLOCK_KEYS, f"{source}: {stage}_sampler")
     name = str(block.get("name", "euler"))
     sigma_min = float((block.get("args") or {}).get("sigma_min", OFFICIAL_SIGMA_MIN))
     params = dict(block.get("params") or {})
@@ -206,6 +228,7 @@ def spec_from_args(args: Mapping[str, Any], root: Optional[Path] = None, source:
     ptype = str(args.get("default_pipeline_type", DEFAULT_PIPELINE_TYPE))
     if ptype not in PIPELINE_TYPES:
         raise PipelineConfigError(f"{source}: default_pipeline_type {ptype!r} is not one of {list(PIPELINE_TYPES)}")
+    _warn_unknown(args, (*RELEASE_PIPELINE_KEYS, *_OWN_KEYS), source)
     known = {"models", "default_pipeline_type", "low_vram", "image_cond_model", "rembg_model",
              "shape_slat_normalization", "tex_slat_normalization", *(f"{s}_sampler" for s in stages)}
     return PipelineSpec(
