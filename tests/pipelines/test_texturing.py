@@ -234,6 +234,13 @@ def _compose(*overrides):
         return compose(config_name="generate", overrides=list(overrides))
 
 
+def _tiles(sheet_path, side):
+    """The 2 × 4 tiles of a preview sheet, as (8, side, side, 3) uint8."""
+    sheet = np.asarray(Image.open(sheet_path).convert("RGB"))
+    assert sheet.shape == (2 * side, 4 * side, 3)
+    return sheet.reshape(2, side, 4, side, 3).transpose(0, 2, 1, 3, 4).reshape(8, side, side, 3)
+
+
 def test_cli_textures_a_mesh_and_reports_bad_inputs_in_one_line(tiny_pipeline_dir, shared_meshes, tmp_path, capsys,
                                                                make_image, one_torch_thread):
     from trellis2.generate.runner import run
@@ -252,6 +259,11 @@ def test_cli_textures_a_mesh_and_reports_bad_inputs_in_one_line(tiny_pipeline_di
     assert Image.open(tmp_path / "out" / "BoxTextured_input.png").mode == "RGB"
     out = trimesh.load(tmp_path / "out" / "BoxTextured.glb", force="mesh", process=False)
     np.testing.assert_array_equal(out.vertices, trimesh.load(src, force="mesh", process=False).vertices)
+    # the preview frames the whole (unit-cube) box in every tile: each tile's border is background only
+    tiles = _tiles(tmp_path / "out" / "BoxTextured.png", 32)
+    ring = np.concatenate([tiles[:, 0], tiles[:, -1], tiles[:, :, 0], tiles[:, :, -1]], axis=1)
+    assert (ring >= 250).all(), f"the object touches a tile edge in tiles {sorted(set(np.nonzero(ring < 250)[0]))}"
+    assert ((tiles < 250).any(axis=-1).mean(axis=(1, 2)) > 0.1).all()  # and it is there, not a speck
     capsys.readouterr()
     (tmp_path / "broken.glb").write_bytes(b"broken")
     (tmp_path / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n not really a png")

@@ -9,6 +9,7 @@ from scipy import stats
 from trellis2.render import (
     Camera,
     eval_cameras,
+    framed_eval_cameras,
     look_at_extrinsics,
     sample_training_cameras,
     sphere_cameras,
@@ -82,6 +83,28 @@ def test_eval_cameras_poses():
     assert torch.allclose(torch.rad2deg(cams.fov_x), torch.full((4,), 6.0, dtype=torch.float64))
     uv, _ = cams.project(torch.zeros(4, 1, 3, dtype=torch.float64))
     assert torch.allclose(uv[:, 0], torch.full((4, 2), 256.0, dtype=torch.float64), atol=1e-9)
+
+
+@pytest.mark.parametrize("lo, hi", [((-0.5, -0.5, -0.5), (0.5, 0.5, 0.5)), ((2.0, -3.0, 0.5), (2.4, -1.0, 4.0)),
+                                    ((-30.0, -30.0, 0.0), (30.0, 30.0, 12.0))])
+def test_framed_eval_cameras_keep_the_whole_box_inside_every_view(lo, hi):
+    lo, hi = torch.tensor(lo, dtype=torch.float64), torch.tensor(hi, dtype=torch.float64)
+    corners = torch.stack([torch.where(torch.tensor([(i >> k) & 1 for k in range(3)]).bool(), hi, lo)
+                           for i in range(8)])
+    cams = framed_eval_cameras(corners, 64, dtype=torch.float64)
+    fixed = eval_cameras(64, dtype=torch.float64)
+    uv, depth = cams.project(corners.expand(4, 8, 3))
+    assert bool((uv > 0).all() and (uv < 64).all()), uv  # no corner outside a tile
+    assert bool((depth > cams.near.reshape(-1, 1)).all() and (depth < cams.far.reshape(-1, 1)).all())
+    spread = (uv.amax(dim=1) - uv.amin(dim=1)).amax(dim=-1)
+    assert bool((spread > 0.5 * 64).all()), spread  # and the box fills a good part of each view
+    # the evaluation directions and field of view, aimed at the box's centre
+    centre = (lo + hi) / 2
+    assert torch.allclose(torch.nn.functional.normalize(cams.position - centre, dim=-1),
+                          torch.nn.functional.normalize(fixed.position, dim=-1), atol=1e-9)
+    assert torch.allclose(cams.fov_x, fixed.fov_x)
+    centre_uv, _ = cams.project(centre.expand(4, 1, 3))
+    assert torch.allclose(centre_uv[:, 0], torch.full((4, 2), 32.0, dtype=torch.float64), atol=1e-6)
 
 
 @pytest.mark.parametrize("method", ["hammersley", "fibonacci"])

@@ -6,7 +6,8 @@ intrinsics, pixel centres at +0.5). Maps from :func:`render_mesh` are channel-fi
 Pieces
 ------
 * cameras and samplers: :class:`Camera`, :func:`sample_training_cameras` (official SC-VAE cameras),
-  :func:`eval_cameras` (4 fixed views), :func:`sphere_cameras` (Hammersley / Fibonacci views);
+  :func:`eval_cameras` (4 fixed views; :func:`framed_eval_cameras` aims them at an object's bounds),
+  :func:`sphere_cameras` (Hammersley / Fibonacci views);
 * rasterization behind the ``RASTERIZERS`` registry (``torch`` default, ``nvdiffrast`` when importable):
   :func:`rasterize`, :func:`interpolate`, :func:`antialias`; :func:`render_mesh` for mask / depth /
   normal / attribute maps, :class:`VoxelAttributes` for per-voxel attributes;
@@ -45,6 +46,7 @@ from .camera import (
     EVAL_YAWS_DEG,
     Camera,
     eval_cameras,
+    framed_eval_cameras,
     intrinsics_from_fov,
     look_at_extrinsics,
     sample_training_cameras,
@@ -80,6 +82,7 @@ __all__ = [
     "EVAL_YAWS_DEG",
     "Camera",
     "eval_cameras",
+    "framed_eval_cameras",
     "intrinsics_from_fov",
     "look_at_extrinsics",
     "sample_training_cameras",

@@ -31,6 +31,7 @@ __all__ = [
     "intrinsics_from_fov",
     "sample_training_cameras",
     "eval_cameras",
+    "framed_eval_cameras",
     "sphere_directions",
     "sphere_cameras",
     "EVAL_YAWS_DEG",
@@ -369,10 +370,42 @@ def eval_cameras(
     Yaw/pitch follow the official convention: ``eye = r·(sin(yaw)·cos(pitch), cos(yaw)·cos(pitch), sin(pitch))``,
     looking at the origin with up +z.
     """
+    eye = radius * _eval_directions(yaws_deg, pitch_deg)
+    cam = Camera.from_look_at(eye, fov=math.radians(fov_deg), width=resolution, near=near, far=far)
+    return cam.to(device=device, dtype=dtype)
+
+
+def _eval_directions(yaws_deg: Sequence[float], pitch_deg: float) -> Tensor:
+    """Unit (B, 3) float64 directions from the target to the evaluation cameras (the official convention)."""
     yaw = torch.tensor([math.radians(y) for y in yaws_deg], dtype=torch.float64)
     pitch = torch.full_like(yaw, math.radians(pitch_deg))
-    eye = radius * torch.stack([torch.sin(yaw) * torch.cos(pitch), torch.cos(yaw) * torch.cos(pitch), torch.sin(pitch)], dim=-1)
-    cam = Camera.from_look_at(eye, fov=math.radians(fov_deg), width=resolution, near=near, far=far)
+    return torch.stack([torch.sin(yaw) * torch.cos(pitch), torch.cos(yaw) * torch.cos(pitch), torch.sin(pitch)], dim=-1)
+
+
+def framed_eval_cameras(
+    points: Tensor,
+    resolution: int = 512,
+    *,
+    margin: float = 1.1,
+    pitch_deg: float = 30.0,
+    fov_deg: float = 6.0,
+    yaws_deg: Sequence[float] = EVAL_YAWS_DEG,
+    device=None,
+    dtype: torch.dtype = torch.float32,
+) -> Camera:
+    """The evaluation views (the yaws, pitch and FoV of :func:`eval_cameras`) framed on ``points`` (N, 3):
+    each looks at the centre of their bounding box from the distance at which their bounding sphere about
+    that centre, ``margin`` times larger, just fits the field of view. The whole object is then inside every
+    view, whatever its size and position (the fixed views cut the corners of a unit-cube object)."""
+    p = torch.as_tensor(points).detach().reshape(-1, 3).to(device="cpu", dtype=torch.float64)
+    if p.shape[0] == 0:
+        raise ValueError("framed_eval_cameras: no points to frame")
+    centre = (p.min(dim=0).values + p.max(dim=0).values) / 2.0
+    reach = max(float((p - centre).norm(dim=-1).max()), 1e-6) * float(margin)
+    distance = reach / math.sin(math.radians(fov_deg) / 2.0)
+    eye = centre + distance * _eval_directions(yaws_deg, pitch_deg)
+    cam = Camera.from_look_at(eye, centre, fov=math.radians(fov_deg), width=resolution, near=distance - reach,
+                              far=distance + reach)
     return cam.to(device=device, dtype=dtype)
 
 
