@@ -59,14 +59,16 @@ def _wait_ready(proc: subprocess.Popen, url: str, log: Path, timeout: float) -> 
 
 
 @contextlib.contextmanager
-def demo_process(pipeline_dir: Path, work: Path, *extra: str) -> Iterator[DemoProcess]:
-    """``python -m trellis2.app`` on a free 127.0.0.1 port; stopped with SIGTERM (then killed) at exit."""
+def demo_process(pipeline_dir: Path, work: Path, *extra: str, env: dict | None = None) -> Iterator[DemoProcess]:
+    """``python -m trellis2.app`` on a free 127.0.0.1 port (``env``: more environment variables); stopped with
+    SIGTERM (then killed) at exit."""
     port = free_port()
     url = f"http://{HOST}:{port}/"
     sessions_dir = work / "sessions"
     log = work / "demo.log"
     env = dict(os.environ, GRADIO_ANALYTICS_ENABLED="False", HF_HUB_OFFLINE="1", NO_PROXY="127.0.0.1,localhost",
-               PYTHONPATH=os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
+               PYTHONPATH=os.pathsep.join([str(REPO_ROOT), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep),
+               **(env or {}))
     cmd = [sys.executable, "-m", "trellis2.app", "--pipeline", str(pipeline_dir), "--host", HOST, "--port",
            str(port), "--threads", "1", "--sessions-dir", str(sessions_dir), *extra]
     with open(log, "wb") as out:

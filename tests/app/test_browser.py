@@ -1,5 +1,6 @@
 """The page in a real browser: headless Chromium (the system's ``chromium``, driven by playwright) uploads a
-prompt image, clicks Generate and the viewer shows the model. Every request that does not go to the
+prompt image, clicks Generate and the viewer shows the model; a corrupt upload then shows one line naming
+the file and clears the viewer. Every request that does not go to the
 loopback server is refused and recorded: the page must work without the internet.
 
 Set ``TRELLIS2_DEMO_SCREENSHOT=docs/images/demo.png`` to keep the screenshot (the README's picture).
@@ -100,6 +101,16 @@ def test_upload_generate_and_see_the_model(solid_pipeline_dir, prompt_image, chr
             time.sleep(2.0)  # let the viewer settle before the picture
             shot = tmp_path / "demo.png"
             page.screenshot(path=str(shot), full_page=True)
+            # a file that is not an image: one line naming it, and the earlier model leaves the viewer
+            broken = tmp_path / "broken.png"
+            broken.write_bytes(b"\x89PNG\r\n\x1a\n not really a png")
+            clear = page.locator("#input-image").get_by_label("Clear")
+            if clear.count():
+                clear.first.click()
+            page.locator("#input-image input[type=file]").set_input_files(str(broken))
+            page.get_by_text("broken.png: not a readable image").first.wait_for(timeout=60_000)
+            page.wait_for_selector("#download[disabled]", timeout=60_000)
+            page.locator("#viewer canvas").wait_for(state="detached", timeout=60_000)
         finally:
             browser.close()
     print(f"demo answered after {demo.start_s:.1f} s; model covers {fraction:.1%} of the viewer")

@@ -83,6 +83,30 @@ def test_generate_through_gradio_client(demo_pipeline_dir, tmp_path):
     assert not demo.sessions_dir.exists()  # every session's files go with the server
 
 
+@pytest.mark.timeout(600)
+def test_gradio_files_go_with_the_server_and_a_corrupt_upload_is_one_line(demo_pipeline_dir, tmp_path):
+    cache = tmp_path / "gradio-temp"
+    image, broken = tmp_path / "disc.png", tmp_path / "broken.png"
+    disc_rgba().save(image)
+    broken.write_bytes(b"\x89PNG\r\n\x1a\n not really a png")
+    with demo_process(demo_pipeline_dir, tmp_path, env={"GRADIO_TEMP_DIR": str(cache)}) as demo:
+        client = _client(demo.url, tmp_path, "c")
+        api = client.view_api(print_info=False, return_format="dict")
+        params = api["named_endpoints"]["/generate"]["parameters"]
+        size = next(p for p in params if p["parameter_name"] == "texture_size")
+        assert size["type"]["type"] == "integer" and 1024 in size["type"]["enum"], size
+        client.predict(image=gradio_client.handle_file(str(image)), api_name="/preprocess")
+        assert any(p.is_file() for p in cache.rglob("*"))  # the upload and the result, for the client
+        with pytest.raises(Exception) as err:
+            client.predict(image=gradio_client.handle_file(str(broken)), api_name="/preprocess")
+        message = str(err.value).strip()
+        assert "broken.png: not a readable image" in message and "\n" not in message, message
+        assert "cannot identify" not in message  # not PIL's words with gradio's cache path
+        proc = demo.proc
+    assert proc.returncode == 0, demo.output()
+    assert not [p for p in cache.rglob("*") if p.is_file()]  # SIGTERM: gradio's files went with the server
+
+
 def test_bad_pipeline_folder_exits_2_naming_it(tmp_path):
     missing = tmp_path / "no_such_pipeline"
     r = subprocess.run([sys.executable, "-m", "trellis2.app", "--pipeline", str(missing), "--port", "1"],

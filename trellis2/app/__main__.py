@@ -6,7 +6,9 @@ names another folder, ``--no-texturing`` skips it) and serves the page on ``host
 are parsed (the page's defaults come from them); the models load after that, once, and a request that needs
 them waits for them (``models loaded`` is printed when they are in). Loopback by default; nothing is fetched
 from the internet (gradio's analytics and version check are off and its fonts are served locally). Every
-session's files are removed when the server stops (Ctrl-C or SIGTERM).
+session's files are removed when the server stops (Ctrl-C or SIGTERM), and so are the files gradio keeps
+for the page and for ``gradio_client`` calls (uploads, results): gradio's cache is a fresh folder of this
+server (inside ``$GRADIO_TEMP_DIR`` when that is set, else in the system's temporary folder).
 
 Exit status: 0 after a clean stop; 2 for a bad pipeline folder, a missing model file or a bad option (the
 message names it), before the page is served or, for a failure found while loading, right after.
@@ -16,8 +18,10 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import signal
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Optional
@@ -59,9 +63,32 @@ def _config_error(exc: BaseException) -> int:
     return EXIT_CONFIG_ERROR
 
 
+def _gradio_cache() -> Path:
+    """A fresh folder for gradio's file cache (``GRADIO_TEMP_DIR``, read when gradio is imported), inside the
+    one the user set, if any: what it holds goes with the server."""
+    parent = os.environ.get("GRADIO_TEMP_DIR") or None
+    if parent is not None:
+        os.makedirs(parent, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix="trellis2-demo-gradio-", dir=parent))
+
+
 def main(argv: Optional[list[str]] = None) -> int:
     args = parse_args(argv)
     os.environ["GRADIO_ANALYTICS_ENABLED"] = "False"
+    cache = _gradio_cache()
+    previous = os.environ.get("GRADIO_TEMP_DIR")
+    os.environ["GRADIO_TEMP_DIR"] = str(cache)
+    try:
+        return _serve(args)
+    finally:
+        shutil.rmtree(cache, ignore_errors=True)
+        if previous is None:
+            os.environ.pop("GRADIO_TEMP_DIR", None)
+        else:
+            os.environ["GRADIO_TEMP_DIR"] = previous
+
+
+def _serve(args: argparse.Namespace) -> int:
     # after the arguments: --help and a bad option answer without loading torch, the pipelines and gradio
     import torch
 

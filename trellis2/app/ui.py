@@ -6,12 +6,16 @@ The API endpoints (also what :mod:`gradio_client` calls): ``/preprocess`` (image
 :data:`~trellis2.pipelines.release.STAGES` and control of :data:`~trellis2.app.adapter.SAMPLER_CONTROLS`;
 returns the seed used, the GLB shown in the viewer, the GLB to download, the conditioning image and the
 run's info) and, when a texturing pipeline is loaded, ``/texture`` (``mesh``, ``image``, ``seed``,
-``randomize_seed``, ``texture_size`` and ``tex_slat__<control>``; the same five outputs).
+``randomize_seed``, ``texture_size`` and ``tex_slat__<control>``; the same five outputs). ``texture_size`` is
+an integer (one of :data:`~trellis2.app.adapter.TEXTURE_SIZES`; its decimal string is taken too).
+
+An upload that is not a readable image is one line naming the file; uploading an image clears the previous
+result (viewer, download, run info), so a model is never shown beside an image it was not made from.
 """
 
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any, Optional, Sequence
 
 from PIL import Image
 
@@ -28,7 +32,7 @@ try:
 except ImportError as exc:  # the [app] extra
     raise ImportError("the demo needs gradio: pip install -e '.[app]'") from exc
 
-__all__ = ["build_demo", "control_name", "CACHE_CLEANUP"]
+__all__ = ["build_demo", "control_name", "CACHE_CLEANUP", "image_input", "size_dropdown"]
 
 CACHE_CLEANUP = (900, 3600)  # gradio's own file cache: every 15 min, drop files older than an hour
 
@@ -41,6 +45,47 @@ _CONTROL_LABELS = {"steps": "Steps", "guidance_strength": "Guidance strength",
                    "guidance_rescale": "Guidance rescale", "rescale_t": "Rescale t"}
 _USER_ERRORS = (GenerationError, ImageReadError, TexturingUnavailableError, PipelinesLoadingError, AssetLoadError,
                 MeshInputError, ValueError)
+
+
+def image_input(**kwargs: Any) -> "gr.Image":
+    """``gr.Image(**kwargs)`` whose unreadable upload is one line naming the file (gradio's own message is
+    PIL's, with the path of gradio's cache). The instance's methods are wrapped, not subclassed: gradio writes
+    a ``.pyi`` stub beside the module of every component subclass."""
+    image = gr.Image(**kwargs)
+    preprocess = image.preprocess
+
+    def readable(payload: Any) -> Any:
+        try:
+            return preprocess(payload)
+        except gr.Error:
+            raise
+        except (OSError, ValueError, SyntaxError) as exc:  # PIL's UnidentifiedImageError is an OSError
+            name = getattr(payload, "orig_name", None) or "the upload"
+            raise gr.Error(f"{name}: not a readable image (upload a PNG, JPEG or WebP file)") from exc
+
+    image.preprocess = readable
+    return image
+
+
+def size_dropdown(sizes: Sequence[int], **kwargs: Any) -> "gr.Dropdown":
+    """``gr.Dropdown`` of integer sizes, advertised as integers to API clients (``view_api``), which may also
+    send a size as its decimal string (wrapped as :func:`image_input`)."""
+    dropdown = gr.Dropdown(list(sizes), **kwargs)
+    preprocess = dropdown.preprocess
+
+    def as_int(payload: Any) -> Any:
+        if isinstance(payload, str) and payload.strip().isdigit():
+            payload = int(payload)
+        return preprocess(payload)
+
+    dropdown.api_info = lambda: {"type": "integer", "enum": [value for _, value in dropdown.choices]}
+    dropdown.preprocess = as_int
+    return dropdown
+
+
+def _cleared_result() -> tuple:
+    """The viewer, download button and run info of no result."""
+    return None, gr.DownloadButton(value=None, interactive=False), None
 
 
 def control_name(stage: str, control: str) -> str:
@@ -136,7 +181,7 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
             with gr.Tab("Image to 3D", id="image-to-3d"):
                 with gr.Row():
                     with gr.Column(scale=1):
-                        image = gr.Image(label="Image", type="pil", image_mode=None, sources=["upload", "clipboard"],
+                        image = image_input(label="Image", type="pil", image_mode=None, sources=["upload", "clipboard"],
                                          height=300, elem_id="input-image")
                         cond = gr.Image(label="Preprocessed (what the model sees)", type="pil", interactive=False,
                                         height=200, elem_id="preprocessed")
@@ -150,7 +195,7 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
                         with gr.Accordion("Export settings", open=False):
                             decimation = gr.Number(value=d.decimation_target, label="Decimation target (faces)",
                                                    precision=0, minimum=1)
-                            tex_size = gr.Dropdown(list(TEXTURE_SIZES), value=d.texture_size, label="Texture size")
+                            tex_size = size_dropdown(TEXTURE_SIZES, value=d.texture_size, label="Texture size")
                         run = gr.Button("Generate", variant="primary", elem_id="generate")
                     with gr.Column(scale=1):
                         viewer = gr.Model3D(label="3D model", height=480, clear_color=(0.92, 0.92, 0.92, 1.0),
@@ -159,6 +204,7 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
                         with gr.Accordion("Run info (parameters, token counts, timings)", open=False):
                             info = gr.JSON(label="Run info", elem_id="info")
                 image.upload(preprocess, inputs=[image], outputs=[cond], api_name="preprocess")
+                image.upload(_cleared_result, outputs=[viewer, download, info], api_visibility="private")
                 image.clear(lambda: None, outputs=[cond], api_visibility="private")
                 run.click(generate, inputs=[image, seed, randomize, ptype, decimation, tex_size],
                           inputs_kwargs=controls, outputs=[seed, viewer, download, cond, info],
@@ -173,7 +219,7 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
                             t_mesh = gr.File(label=f"Mesh ({', '.join(SUPPORTED_SUFFIXES)})",
                                              file_types=list(SUPPORTED_SUFFIXES), type="filepath",
                                              elem_id="texturing-mesh")
-                            t_image = gr.Image(label="Image", type="pil", image_mode=None,
+                            t_image = image_input(label="Image", type="pil", image_mode=None,
                                                sources=["upload", "clipboard"], height=300, elem_id="texturing-image")
                             t_cond = gr.Image(label="Preprocessed (what the model sees)", type="pil",
                                               interactive=False, height=200)
@@ -182,7 +228,7 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
                                 t_randomize = gr.Checkbox(value=False, label="Randomize seed")
                             with gr.Accordion("Sampler settings", open=False):
                                 t_controls = _sampler_controls(TEXTURING_STAGES, td.samplers)
-                            t_size = gr.Dropdown(list(TEXTURE_SIZES), value=td.texture_size, label="Texture size")
+                            t_size = size_dropdown(TEXTURE_SIZES, value=td.texture_size, label="Texture size")
                             t_run = gr.Button("Texture", variant="primary", elem_id="texture")
                         with gr.Column(scale=1):
                             t_viewer = gr.Model3D(label="Textured model", height=480,
@@ -192,6 +238,8 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
                             with gr.Accordion("Run info", open=False):
                                 t_info = gr.JSON(label="Run info")
                     t_image.upload(preprocess, inputs=[t_image], outputs=[t_cond], api_visibility="private")
+                    for upload in (t_image.upload, t_mesh.upload):
+                        upload(_cleared_result, outputs=[t_viewer, t_download, t_info], api_visibility="private")
                     t_run.click(texture, inputs=[t_mesh, t_image, t_seed, t_randomize, t_size], inputs_kwargs=t_controls,
                                 outputs=[t_seed, t_viewer, t_download, t_cond, t_info], api_name="texture",
                                 concurrency_id="pipeline", concurrency_limit=1)
