@@ -22,7 +22,8 @@ from trellis2.flow.path import (
     velocity_target,
     x0_from_velocity,
 )
-from trellis2.flow.samplers import EulerSampler, FlowSampler, HeunSampler, SampleOutput, build_flow_sampler, time_grid
+from trellis2.flow.samplers import (DEFAULT_MULTI_MODE, MULTI_MODES, EulerSampler, FlowSampler, HeunSampler,
+                                    SampleOutput, build_flow_sampler, time_grid)
 from trellis2.flow.state import DENSE_OPS, SPARSE_OPS, DenseOps, SparseOps, StateOps, ops_for
 from trellis2.flow.timesteps import LogitNormalTimesteps, TimestepSampler, UniformTimesteps, build_timestep_sampler
 
@@ -32,7 +33,8 @@ __all__ = [
     "StateOps", "DenseOps", "SparseOps", "DENSE_OPS", "SPARSE_OPS", "ops_for",
     "TimestepSampler", "UniformTimesteps", "LogitNormalTimesteps", "build_timestep_sampler",
     "DEFAULT_P_UNCOND", "NullCondition", "null_condition_like", "cfg_dropout", "batch_cat",
-    "FlowSampler", "EulerSampler", "HeunSampler", "SampleOutput", "time_grid", "build_flow_sampler",
+    "FlowSampler", "EulerSampler", "HeunSampler", "SampleOutput", "time_grid", "build_flow_sampler", "MULTI_MODES",
+    "DEFAULT_MULTI_MODE",
     "DEFAULT_NUM_BINS", "timestep_bin_sums", "timestep_bins", "BinAccumulator",
     "LatentNormalization",
 ]

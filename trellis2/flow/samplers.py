@@ -28,6 +28,19 @@ Semantics (as the official ``FlowEulerGuidanceIntervalSampler``):
 
 ``heun`` is the second-order variant: an Euler predictor to ``t_prev`` and the trapezoidal corrector
 ``x ← x − (t − t_prev)·(v(x, t) + v(x̃, t_prev)) / 2`` on every step (2 velocity evaluations per step).
+
+Several conditions for the same samples (e.g. N views of one object): ``cond`` is a list of N conditions,
+each for the whole batch, and ``multi_mode`` says how they are used (:data:`MULTI_MODES`):
+
+* ``stochastic`` (the default): step ``k`` of this call conditions on ``cond[k mod N]`` (both evaluations of
+  a Heun step), with the usual guidance on that condition: as many conditional passes as with one condition.
+  The step counter belongs to the call, so every ``sample`` starts again from ``cond[0]``;
+* ``multidiffusion``: the conditional velocity is the mean of the N per-condition velocities, computed as one
+  forward of N·B samples (the state and every tensor input of ``model_kwargs`` repeated N times); the
+  unconditional velocity, where guidance is active, is one forward of B samples of its own (the N-fold batch
+  is already the large one); guidance, rescale and the guidance interval apply to the mean.
+
+A list of one condition is the same as that condition alone.
 """
 
 from __future__ import annotations
@@ -45,9 +58,14 @@ from trellis2.flow.state import SPARSE_OPS, StateOps, ops_for
 from trellis2.registry import FLOW_SAMPLERS
 from trellis2.sparse import SparseTensor
 
-__all__ = ["FlowSampler", "EulerSampler", "HeunSampler", "SampleOutput", "time_grid", "build_flow_sampler"]
+__all__ = ["FlowSampler", "EulerSampler", "HeunSampler", "SampleOutput", "time_grid", "build_flow_sampler",
+           "MULTI_MODES", "DEFAULT_MULTI_MODE"]
 
 ModelFn = Callable[..., Any]
+
+MULTI_MODES = ("stochastic", "multidiffusion")
+"""How a list of conditions is used (see the module docstring)."""
+DEFAULT_MULTI_MODE = "stochastic"
 
 
 def time_grid(steps: int, rescale_t: float = 1.0) -> list[float]:
@@ -87,8 +105,11 @@ class _Context:
     kwargs: Mapping[str, Any]
     ops: StateOps
     guidance: _Guidance
+    views: Optional[Any] = None  # multidiffusion: the N conditions concatenated along the batch
+    num_views: int = 1
     calls: int = 0
     doubled_kwargs: Optional[dict[str, Any]] = field(default=None)
+    repeated_kwargs: Optional[dict[str, Any]] = field(default=None)
 
 
 def _duplicate_input(v: Any) -> Any:
@@ -100,6 +121,32 @@ def _duplicate_input(v: Any) -> Any:
     if isinstance(v, Mapping):
         return {k: _duplicate_input(x) for k, x in v.items()}
     return v
+
+
+def _repeat_input(v: Any, n: int) -> Any:
+    """A model input for the n·B-sample multidiffusion forward: tensors, SparseTensors and dicts repeated."""
+    if isinstance(v, SparseTensor):
+        return SPARSE_OPS.repeat(v, n)
+    if isinstance(v, torch.Tensor):
+        return torch.cat([v] * n, 0)
+    if isinstance(v, Mapping):
+        return {k: _repeat_input(x, n) for k, x in v.items()}
+    return v
+
+
+def _cat_conditions(conds: Sequence[Any]) -> Any:
+    """N conditions (tensors or dicts of tensors, equal batch sizes) concatenated along the batch."""
+    first = conds[0]
+    if isinstance(first, torch.Tensor):
+        if any(not isinstance(c, torch.Tensor) or c.shape != first.shape for c in conds):
+            raise ValueError(f"multidiffusion needs conditions of one shape, got "
+                             f"{[tuple(c.shape) if isinstance(c, torch.Tensor) else type(c).__name__ for c in conds]}")
+        return torch.cat([c.to(first.dtype) for c in conds], 0)
+    if isinstance(first, Mapping):
+        if any(not isinstance(c, Mapping) or set(c) != set(first) for c in conds):
+            raise ValueError("multidiffusion needs condition dicts with the same keys")
+        return {k: _cat_conditions([c[k] for c in conds]) for k in first}
+    raise TypeError(f"multidiffusion batches tensor or dict conditions, got {type(first).__name__}")
 
 
 class FlowSampler:
@@ -115,11 +162,24 @@ class FlowSampler:
         ctx.calls += 1
         return ctx.model_fn(x, model_time(t, ctx.ops.batch_size(x), ctx.ops.device(x)), cond, **kwargs)
 
+    def _conditional(self, ctx: _Context, x: Any, t: float) -> Any:
+        """The conditional velocity: on ``ctx.cond``, or the mean over the multidiffusion views."""
+        if ctx.views is None:
+            return self._call(ctx, x, t, ctx.cond, ctx.kwargs)
+        n = ctx.num_views
+        if ctx.repeated_kwargs is None:
+            ctx.repeated_kwargs = {k: _repeat_input(v, n) for k, v in ctx.kwargs.items()}
+        parts = ctx.ops.chunks(self._call(ctx, ctx.ops.repeat(x, n), t, ctx.views, ctx.repeated_kwargs), x, n)
+        total = parts[0]
+        for p in parts[1:]:
+            total = total + p
+        return total * (1.0 / n)  # exact for n = 2 copies of one velocity: (v + v) · 0.5 = v
+
     def velocity(self, ctx: _Context, x: Any, t: float) -> Any:
         """The (guided) velocity at ``(x, t)``."""
         g = ctx.guidance
         if not g.active(t):
-            return self._call(ctx, x, t, ctx.cond, ctx.kwargs)
+            return self._conditional(ctx, x, t)
         if ctx.neg_cond is None:
             raise ValueError(
                 f"guidance_strength={g.strength} at t={t:.4f} needs neg_cond (the unconditional input, e.g. "
@@ -127,7 +187,10 @@ class FlowSampler:
             )
         if g.strength == 0.0:
             return self._call(ctx, x, t, ctx.neg_cond, ctx.kwargs)
-        if g.batched:
+        if ctx.views is not None:
+            v_pos = self._conditional(ctx, x, t)
+            v_neg = self._call(ctx, x, t, ctx.neg_cond, ctx.kwargs)
+        elif g.batched:
             if ctx.doubled_kwargs is None:
                 ctx.doubled_kwargs = {k: _duplicate_input(v) for k, v in ctx.kwargs.items()}
             out = self._call(ctx, ctx.ops.duplicate(x), t, batch_cat(ctx.cond, ctx.neg_cond), ctx.doubled_kwargs)
@@ -167,8 +230,15 @@ class FlowSampler:
         ops: Optional[StateOps] = None,
         progress: bool = False,
         return_x0: bool = False,
+        multi_mode: str = DEFAULT_MULTI_MODE,
     ) -> SampleOutput:
-        """Integrate from ``noise`` (t = 1) to t = 0. See the module docstring for the parameters."""
+        """Integrate from ``noise`` (t = 1) to t = 0. See the module docstring for the parameters; ``cond``
+        may be a list of conditions (used as ``multi_mode`` says)."""
+        if multi_mode not in MULTI_MODES:
+            raise ValueError(f"multi_mode must be one of {list(MULTI_MODES)}, got {multi_mode!r}")
+        views = list(cond) if isinstance(cond, (list, tuple)) else [cond]
+        if not views:
+            raise ValueError("cond: an empty list of conditions")
         lo, hi = (float(v) for v in guidance_interval)
         if lo > hi:
             raise ValueError(f"guidance_interval must be [lo, hi] with lo <= hi, got {list(guidance_interval)}")
@@ -176,11 +246,16 @@ class FlowSampler:
             raise ValueError(f"guidance_rescale must be in [0, 1], got {guidance_rescale}")
         guidance = _Guidance(float(guidance_strength), float(guidance_rescale), (lo, hi), bool(batched_cfg))
         grid = time_grid(steps, rescale_t)
-        ctx = _Context(model_fn, cond, neg_cond, dict(model_kwargs or {}), ops or ops_for(noise), guidance)
+        ctx = _Context(model_fn, views[0], neg_cond, dict(model_kwargs or {}), ops or ops_for(noise), guidance)
+        round_robin = len(views) > 1 and multi_mode == "stochastic"
+        if len(views) > 1 and multi_mode == "multidiffusion":
+            ctx.cond, ctx.views, ctx.num_views = None, _cat_conditions(views), len(views)
         x = noise
         x0_preds: Optional[list[Any]] = [] if return_x0 else None
         pairs = list(zip(grid[:-1], grid[1:]))
-        for t, t_prev in tqdm(pairs, desc=f"{type(self).__name__}", disable=not progress, leave=False):
+        for k, (t, t_prev) in enumerate(tqdm(pairs, desc=f"{type(self).__name__}", disable=not progress, leave=False)):
+            if round_robin:  # k counts this call's steps: every call starts from the first condition
+                ctx.cond = views[k % len(views)]
             x_next, v = self.step(ctx, x, t, t_prev)
             if x0_preds is not None:
                 x0_preds.append(x0_from_velocity(x, t, v, self.sigma_min))

@@ -43,6 +43,15 @@ class StateOps:
         """Split a 2B-sample model output (input :meth:`duplicate` of ``like``) into two B-sample states."""
         raise NotImplementedError
 
+    def repeat(self, x: Any, n: int) -> Any:
+        """``n`` copies of ``x`` one after the other along the batch (n·B samples): one forward for ``n``
+        conditions (multi-image ``multidiffusion``)."""
+        raise NotImplementedError
+
+    def chunks(self, out: Any, like: Any, n: int) -> list[Any]:
+        """Split an n·B-sample model output (input :meth:`repeat` of ``like``) into ``n`` B-sample states."""
+        raise NotImplementedError
+
     def per_sample_std(self, x: Any) -> torch.Tensor:
         """(B,) std over all entries of each sample (the CFG-rescale statistic)."""
         raise NotImplementedError
@@ -81,6 +90,15 @@ class DenseOps(StateOps):
         if out.shape[0] != 2 * b:
             raise ValueError(f"batched model output has {out.shape[0]} samples, expected {2 * b}")
         return out[:b], out[b:]
+
+    def repeat(self, x: torch.Tensor, n: int) -> torch.Tensor:
+        return torch.cat([x] * int(n), 0)
+
+    def chunks(self, out: torch.Tensor, like: torch.Tensor, n: int) -> list[torch.Tensor]:
+        b = like.shape[0]
+        if out.shape[0] != n * b:
+            raise ValueError(f"batched model output has {out.shape[0]} samples, expected {n * b}")
+        return list(out.split(b, 0))
 
     def per_sample_std(self, x: torch.Tensor) -> torch.Tensor:
         return x.reshape(x.shape[0], -1).std(dim=1)
@@ -123,6 +141,18 @@ class SparseOps(StateOps):
             raise ValueError(f"batched model output has {out.num_voxels} voxels, expected {2 * n}")
         return like.replace(out.feats[:n]), like.replace(out.feats[n:])
 
+    def repeat(self, x: SparseTensor, n: int) -> SparseTensor:
+        # as duplicate: one n-fold structure per structure, shared by every step and input on those voxels
+        n = int(n)
+        repeated = x.structure.memoize(("flow.batch_repeated", n), lambda s: _repeated_structure(s, n))
+        return SparseTensor(torch.cat([x.feats] * n, 0), structure=repeated)
+
+    def chunks(self, out: SparseTensor, like: SparseTensor, n: int) -> list[SparseTensor]:
+        m = like.num_voxels
+        if out.num_voxels != n * m:
+            raise ValueError(f"batched model output has {out.num_voxels} voxels, expected {n * m}")
+        return [like.replace(f) for f in out.feats.split(m, 0)]
+
     def _per_sample_sums(self, x: SparseTensor, values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B,) sums of the per-row ``values`` and (B,) entry counts (rows × channels)."""
         flat = values.reshape(values.shape[0], -1)
@@ -146,8 +176,12 @@ class SparseOps(StateOps):
 
 
 def _doubled_structure(structure):
+    return _repeated_structure(structure, 2)
+
+
+def _repeated_structure(structure, n: int):
     empty = SparseTensor(torch.zeros(structure.num_voxels, 0, device=structure.device), structure=structure)
-    return sparse_cat([empty, empty], dim=0).structure
+    return sparse_cat([empty] * n, dim=0).structure
 
 
 def _randn(shape, like: torch.Tensor, generator: Optional[torch.Generator]) -> torch.Tensor:
