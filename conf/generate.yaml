@@ -3,9 +3,12 @@
 # python -m trellis2.generate mesh=PATH image=PATH pipeline=DIR output=DIR [key=value ...]
 # Mesh + image → the mesh with baked PBR textures (texturing_pipeline.json|yaml of the folder): <mesh name>.glb,
 # .png and .json.
+# Several views of one object: image=[a.png,b.png] (outputs named after a.png), or image=DIR
+# multi_image.per_folder=true (each subfolder of DIR is one object, its images the views; outputs named after it).
 # `null` means: the pipeline folder's own value (pipeline.json / pipeline.yaml), else the code's default
 # (the official release values, trellis2/pipelines/release.py).
-image: ???                 # an image file or a folder of images (png, jpg, jpeg, webp, bmp, tif, tiff)
+image: ???                 # an image file, a folder of images (png, jpg, jpeg, webp, bmp, tif, tiff), or a list
+                           # [a.png,b.png] of views of one object (texturing: a file or such a list)
 mesh: null                 # texturing: the mesh file to texture after `image` (glb, gltf, obj, ply, stl, off)
 pipeline: ???              # a pipeline folder: official layout (pipeline.json + ckpts/) or trellis2's own
 output: outputs/generate   # the output folder
@@ -28,6 +31,13 @@ samplers:                  # per-stage overrides of the sampler (null: the pipel
     rescale_t: null
   shape_slat: *sampler
   tex_slat: *sampler
+multi_image:               # how several views of one object condition each flow stage
+  mode: null               # every stage: stochastic (one view per sampler step, in turn) | multidiffusion (the
+                           # mean of the views' velocities, one batched pass); null: stochastic
+  sparse_structure: null   # per-stage mode (null: `mode`); texturing: tex_slat only
+  shape_slat: null
+  tex_slat: null
+  per_folder: false        # image=DIR: each subfolder is one object, its images the views
 max_num_tokens: null       # the 1536 cascade's token cap (null: 49152)
 ss_fallback_topk: null     # occupancy cells kept when none is > 0 (null: 64)
 decimation_target: null    # GLB face budget (null: 1,000,000; texturing keeps the mesh's faces)

@@ -14,6 +14,12 @@ With ``mesh=PATH`` it textures that mesh after the one image ``image=PATH`` inst
 textures, beside ``<mesh name>.png`` (4 views of the GLB fitted to the unit cube) and ``<mesh name>.json``;
 only the ``tex_slat`` sampler applies.
 
+Several views of one object: ``image=[a.png,b.png]`` (one object, outputs named after ``a.png``), or
+``image=DIR multi_image.per_folder=true`` (each subfolder of ``DIR`` is one object, its images the views,
+outputs named after the subfolder); texturing takes such a list too. ``multi_image.mode=stochastic`` (the
+default: one view per sampler step, in turn) or ``multidiffusion`` (the mean of the views' velocities) applies
+to every stage, ``multi_image.sparse_structure=...`` / ``shape_slat`` / ``tex_slat`` to one.
+
 Exit status: 0 all images done; 1 at least one image failed (texturing: the run failed); 2 bad
 configuration, pipeline or input file (a missing model file names the file and where to put it; a bad mesh
 or image is one line naming the file and the problem).

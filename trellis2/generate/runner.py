@@ -1,6 +1,9 @@
 """The runs of ``python -m trellis2.generate`` (:mod:`trellis2.generate`): :func:`run` takes the composed
 ``conf/generate.yaml`` and generates every image (:func:`generate`) or textures a mesh (:func:`texture`),
-writing ``<name>.glb``, ``<name>.png`` and ``<name>.json`` per input; it returns the exit status."""
+writing ``<name>.glb``, ``<name>.png`` and ``<name>.json`` per input; it returns the exit status.
+
+An input may be several views of one object (:func:`list_objects`): ``image=[a.png,b.png]`` (named after
+the first) or, with ``multi_image.per_folder=true``, every subfolder of ``image=DIR`` (named after it)."""
 
 from __future__ import annotations
 
@@ -21,9 +24,12 @@ from trellis2.pipelines import (PIPELINE_TYPES, ImageTo3DPipeline, PipelineConfi
                                 load_texturing_mesh, read_pipeline_spec, read_texturing_spec)
 from trellis2.pipelines.preprocess import ImageReadError, read_image
 from trellis2.pipelines.preview import render_preview
+from trellis2.pipelines.release import STAGES, TEXTURING_STAGES
+from trellis2.pipelines.stages import multi_image_modes
 from trellis2.registry import UnknownPluginError
 
-__all__ = ["IMAGE_SUFFIXES", "EXIT_FAILED", "EXIT_CONFIG_ERROR", "list_images", "generate", "texture", "run"]
+__all__ = ["IMAGE_SUFFIXES", "EXIT_FAILED", "EXIT_CONFIG_ERROR", "list_images", "list_objects", "generate", "texture",
+           "run"]
 
 log = logging.getLogger("trellis2.generate")
 
@@ -54,6 +60,45 @@ def list_images(path: Path) -> list[Path]:
     raise FileNotFoundError(f"image: {path} is neither a file nor a folder")
 
 
+def list_objects(image: Any, per_folder: bool = False) -> list[tuple[Path, list[Path]]]:
+    """``(name path, views)`` per object to generate: each image of ``list_images(image)`` alone; a list of
+    image files as the views of one object (named after the first); with ``per_folder``, each subfolder of
+    the folder ``image`` holding images, its images (sorted by name) the views (subfolders without images
+    and images beside them are not inputs)."""
+    if isinstance(image, (list, tuple)):
+        if per_folder:
+            raise ValueError("multi_image.per_folder: takes image=DIR (its subfolders are the objects), not a list")
+        views = [Path(str(p)) for p in image]
+        if not views:
+            raise ValueError("image: an empty list")
+        for p in views:
+            if not p.is_file():
+                raise FileNotFoundError(f"image: {p} is not a file (a list holds the image files of one object)")
+        return [(views[0], views)]
+    path = Path(str(image))
+    if not per_folder:
+        return [(p, [p]) for p in list_images(path)]
+    if not path.is_dir():
+        raise FileNotFoundError(f"image: multi_image.per_folder takes a folder of subfolders, got {path}")
+    objects = [(d, list_images(d)) for d in sorted(p for p in path.iterdir() if p.is_dir())]
+    return [(d, views) for d, views in objects if views]
+
+
+def _image_arg(cfg: DictConfig) -> Any:
+    return OmegaConf.to_container(cfg.image, resolve=True) if OmegaConf.is_list(cfg.image) else cfg.image
+
+
+def _multi_image(cfg: DictConfig) -> dict:
+    """The ``multi_image`` modes of the config (``per_folder`` is about the inputs, not the stages)."""
+    block = OmegaConf.to_container(cfg.multi_image, resolve=True)
+    block.pop("per_folder", None)
+    return block
+
+
+def _views_record(views: list[Path]) -> Any:
+    return str(views[0]) if len(views) == 1 else [str(p) for p in views]
+
+
 def _device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -81,10 +126,19 @@ def texture(cfg: DictConfig) -> int:
     try:
         if cfg.type is not None:
             raise ValueError("type: applies to image-to-3D only; texturing takes resolution=")
-        image_path, mesh_path = Path(str(cfg.image)), Path(str(cfg.mesh))
-        if image_path.is_dir():
-            raise ValueError(f"image: texturing takes one image file, got the folder {image_path}")
-        image = read_image(image_path)
+        if cfg.multi_image.per_folder:
+            raise ValueError("multi_image.per_folder: image-to-3D only; texturing takes image=[a.png,b.png]")
+        image_arg, mesh_path = _image_arg(cfg), Path(str(cfg.mesh))
+        views = [Path(str(p)) for p in image_arg] if isinstance(image_arg, list) else [Path(str(image_arg))]
+        for image_path in views:
+            if image_path.is_dir():
+                raise ValueError(f"image: texturing takes image files, got the folder {image_path}")
+        images = [read_image(p) for p in views]
+        multi_image = _multi_image(cfg)
+        other = sorted(k for k, v in multi_image.items() if v is not None and k not in ("mode", "tex_slat"))
+        if other:
+            raise ValueError(f"multi_image.{other[0]}: texturing samples tex_slat only")
+        multi_image = multi_image_modes({k: multi_image.get(k) for k in ("mode", "tex_slat")}, TEXTURING_STAGES)
         mesh = load_texturing_mesh(mesh_path)
         samplers = _sampler_overrides(cfg)
         other = sorted(k for k, v in samplers.items() if v and k != "tex_slat")
@@ -102,10 +156,10 @@ def texture(cfg: DictConfig) -> int:
     out_dir = Path(str(cfg.output))
     out_dir.mkdir(parents=True, exist_ok=True)
     name = mesh_path.stem
-    record: dict[str, Any] = {"mesh": str(mesh_path), "image": str(image_path), "pipeline": str(cfg.pipeline)}
+    record: dict[str, Any] = {"mesh": str(mesh_path), "image": _views_record(views), "pipeline": str(cfg.pipeline)}
     t0 = time.perf_counter()
     try:
-        result = pipe.run(mesh, image, seed=int(cfg.seed), progress=bool(cfg.progress),
+        result = pipe.run(mesh, images, seed=int(cfg.seed), progress=bool(cfg.progress), multi_image=multi_image,
                           **_drop_none({"texture_size": cfg.texture_size}))
         glb = out_dir / f"{name}.glb"
         pipe.export_glb(result, glb, progress=bool(cfg.progress))
@@ -134,9 +188,11 @@ def generate(cfg: DictConfig) -> int:
         ptype = None if cfg.type is None else str(cfg.type)
         if ptype is not None and ptype not in PIPELINE_TYPES:
             raise ValueError(f"type: {ptype!r} is not one of {list(PIPELINE_TYPES)}")
-        images = list_images(Path(str(cfg.image)))
-        if not images:
-            raise FileNotFoundError(f"image: no image files ({', '.join(IMAGE_SUFFIXES)}) in {cfg.image}")
+        objects = list_objects(_image_arg(cfg), bool(cfg.multi_image.per_folder))
+        if not objects:
+            where = "any subfolder of " if cfg.multi_image.per_folder else ""
+            raise FileNotFoundError(f"image: no image files ({', '.join(IMAGE_SUFFIXES)}) in {where}{cfg.image}")
+        multi_image = multi_image_modes(_multi_image(cfg), STAGES)
         spec = read_pipeline_spec(str(cfg.pipeline))
         for stage, params in _sampler_overrides(cfg).items():
             spec.samplers[stage] = spec.samplers[stage].with_overrides(params, where=f"samplers.{stage}")
@@ -151,11 +207,12 @@ def generate(cfg: DictConfig) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     export = _drop_none({"decimation_target": cfg.decimation_target, "texture_size": cfg.texture_size})
     failed = 0
-    for path in images:
-        record: dict[str, Any] = {"image": str(path), "pipeline": str(cfg.pipeline)}
+    for path, views in objects:
+        record: dict[str, Any] = {"image": _views_record(views), "pipeline": str(cfg.pipeline)}
         t0 = time.perf_counter()
         try:
-            result = pipe.run(path, pipeline_type=ptype, seed=int(cfg.seed), progress=bool(cfg.progress))
+            result = pipe.run(views, pipeline_type=ptype, seed=int(cfg.seed), progress=bool(cfg.progress),
+                              multi_image=multi_image)
             glb = out_dir / f"{path.stem}.glb"
             pipe.export_glb(result, glb, progress=bool(cfg.progress), **export)
             record.update(result.info)
@@ -171,7 +228,7 @@ def generate(cfg: DictConfig) -> int:
             _record_failure(record, path, exc)
         _write_record(record, out_dir / f"{path.stem}.json", path, t0)
     if failed:
-        print(f"trellis2.generate: {failed} of {len(images)} image(s) failed", file=sys.stderr)
+        print(f"trellis2.generate: {failed} of {len(objects)} image(s) failed", file=sys.stderr)
     return EXIT_FAILED if failed else 0
 
 

@@ -25,6 +25,11 @@ Stages (the official ``Trellis2ImageTo3DPipeline.run``):
    :meth:`ImageTo3DPipeline.export_glb` simplifies to a face budget and bakes PBR textures
    (:func:`trellis2.ovoxel.ovoxel_to_glb`).
 
+Several images of one object (``run([a, b, ...])``) condition every flow stage together: each is
+preprocessed and encoded alone, and each stage combines them as its multi-image mode says
+(``multi_image=``: ``stochastic``, the default, one image per sampler step in turn; or ``multidiffusion``, the
+mean of the per-image velocities; see :mod:`trellis2.flow.samplers`). One image is the single-image run.
+
 Every noise tensor is drawn from one CPU generator seeded with ``seed``, so a run is reproducible. With
 ``low_vram`` on CUDA each model is moved to the GPU for its own stage only. Each stage shows a tqdm bar
 and is timed (``info["timings_s"]``).
@@ -35,7 +40,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Optional, Union
+from typing import Any, Mapping, Optional, Sequence, Union
 
 import torch
 import torch.nn.functional as F
@@ -50,7 +55,7 @@ from trellis2.pipelines.background import BackgroundRemover
 from trellis2.pipelines.mesh import DEFAULT_MAX_HOLE_PERIMETER, fill_holes
 from trellis2.pipelines.release import CASCADE_STEP, MAX_NUM_TOKENS, MODEL_KEYS, PIPELINE_TYPES, STAGES
 from trellis2.pipelines.spec import PipelineSpec, SamplerSpec, load_pipeline_models, read_pipeline_spec
-from trellis2.pipelines.stages import FlowStages, GenerationError, StageClock
+from trellis2.pipelines.stages import FlowStages, GenerationError, ImageInput, StageClock, multi_image_modes
 from trellis2.sparse import SparseTensor
 
 __all__ = ["GenerationError", "GenerationResult", "ImageTo3DPipeline", "requantize_coords", "DEFAULT_SS_FALLBACK_TOPK"]
@@ -61,13 +66,15 @@ DEFAULT_SS_FALLBACK_TOPK = 64
 @dataclass
 class GenerationResult:
     """``ovoxel``: the textured O-Voxel; ``vertices``/``faces``: its hole-filled mesh (world units, Z-up);
-    ``image``: the preprocessed conditioning image; ``info``: types, seed, samplers, token counts, timings."""
+    ``image``: the preprocessed conditioning image (the first, of several views); ``info``: types, seed,
+    samplers, multi-image modes, token counts, timings; ``views``: every preprocessed conditioning image."""
 
     ovoxel: OVoxel
     vertices: torch.Tensor
     faces: torch.Tensor
     image: Image.Image
     info: dict = field(default_factory=dict)
+    views: list[Image.Image] = field(default_factory=list)
 
 
 def requantize_coords(coords: torch.Tensor, fine_resolution: int, grid: int) -> torch.Tensor:
@@ -141,13 +148,17 @@ class ImageTo3DPipeline(FlowStages):
 
     # -- the run -------------------------------------------------------------------------------------
     @torch.no_grad()
-    def run(self, image: Union[Image.Image, str, Path], *, pipeline_type: Optional[str] = None, seed: int = 0,
-            sampler_params: Optional[Mapping[str, Mapping[str, Any]]] = None, preprocess: bool = True,
-            max_num_tokens: Optional[int] = None, progress: bool = True) -> GenerationResult:
-        """Generate the textured O-Voxel of ``image`` (a PIL image or a file path).
+    def run(self, image: Union[ImageInput, Sequence[ImageInput]], *, pipeline_type: Optional[str] = None,
+            seed: int = 0, sampler_params: Optional[Mapping[str, Mapping[str, Any]]] = None, preprocess: bool = True,
+            max_num_tokens: Optional[int] = None, progress: bool = True,
+            multi_image: Union[None, str, Mapping[str, Optional[str]]] = None) -> GenerationResult:
+        """Generate the textured O-Voxel of ``image`` (a PIL image or a file path), or of one object from a
+        list of its views.
 
         ``sampler_params``: per-stage overrides ``{stage: {steps, guidance_strength, ...}}`` of the pipeline's
-        samplers; ``preprocess=False`` takes ``image`` as the finished conditioning image.
+        samplers; ``preprocess=False`` takes ``image`` as the finished conditioning image; ``multi_image``: how
+        several views condition the stages, one mode for all (``stochastic`` or ``multidiffusion``) or
+        ``{"mode": ..., <stage>: ...}`` (see :func:`~trellis2.pipelines.stages.multi_image_modes`).
         """
         ptype = pipeline_type or self.default_pipeline_type
         if ptype not in PIPELINE_TYPES:
@@ -157,6 +168,7 @@ class ImageTo3DPipeline(FlowStages):
         if unknown:
             raise ValueError(f"sampler_params: unknown stage(s) {unknown}; known: {list(STAGES)}")
         specs = {s: self.sampler_for(s, sampler_params.get(s)) for s in STAGES}
+        modes = multi_image_modes(multi_image, STAGES)
         cap = self.max_num_tokens if max_num_tokens is None else int(max_num_tokens)
         clock = StageClock(self.device, progress)
         tokens: dict[str, int] = {}
@@ -165,14 +177,14 @@ class ImageTo3DPipeline(FlowStages):
         cascade = ptype.endswith("_cascade")
 
         with clock.stage("preprocess"):
-            cond_image = self._prepare_image(image, preprocess)
+            views = self._prepare_images(image, preprocess)
         with clock.stage("condition", total=2):
             size = self.conditioner.image_size
-            cond_512 = self._condition(cond_image, size)
-            cond_1024 = self._condition(cond_image, 2 * size) if ptype != "512" else None
-        tokens["cond_512"] = int(cond_512.shape[1])
+            cond_512 = self._condition(views, size)
+            cond_1024 = self._condition(views, 2 * size) if ptype != "512" else None
+        tokens["cond_512"] = int(cond_512[0].shape[1])
         if cond_1024 is not None:
-            tokens["cond_1024"] = int(cond_1024.shape[1])
+            tokens["cond_1024"] = int(cond_1024[0].shape[1])
 
         # sparse structure
         flow = self.models["sparse_structure_flow_model"]
@@ -181,7 +193,7 @@ class ImageTo3DPipeline(FlowStages):
             R = flow.resolution
             noise = self._noise(gen, 1, flow.in_channels, R, R, R)
             with self._on_device(flow):
-                z = self._sample(spec, flow, noise, cond_512, bar)
+                z = self._sample(spec, flow, noise, cond_512, bar, modes["sparse_structure"])
             with self._on_device(self.models["sparse_structure_decoder"]) as dec, self._autocast():
                 logits = dec(z).float()[0, 0]
             bar.update(1)
@@ -202,7 +214,7 @@ class ImageTo3DPipeline(FlowStages):
         # shape at the SS grid
         key = "shape_slat_flow_model_1024" if ptype == "1024" else "shape_slat_flow_model_512"
         cond = cond_1024 if ptype == "1024" else cond_512
-        slat = self._shape_flow(key, coords, cond, specs["shape_slat"], gen, clock, "shape")
+        slat = self._shape_flow(key, coords, cond, specs["shape_slat"], modes["shape_slat"], gen, clock, "shape")
 
         decoder = self.models["shape_slat_decoder"]
         levels = decoder.num_levels
@@ -226,8 +238,8 @@ class ImageTo3DPipeline(FlowStages):
                     target -= CASCADE_STEP
             tokens["cascade_tokens"] = int(q.shape[0])
             fallbacks["cascade_lowered"] = [{"resolution": r, "tokens": n} for r, n in lowered]
-            slat = self._shape_flow("shape_slat_flow_model_1024", q, cond_1024, specs["shape_slat"], gen, clock,
-                                    "shape_cascade")
+            slat = self._shape_flow("shape_slat_flow_model_1024", q, cond_1024, specs["shape_slat"],
+                                    modes["shape_slat"], gen, clock, "shape_cascade")
             resolution = g * 2 ** levels
 
         with clock.stage("shape_decode"), self._on_device(decoder), self._autocast():
@@ -240,8 +252,8 @@ class ImageTo3DPipeline(FlowStages):
         # material
         key = "tex_slat_flow_model_512" if ptype == "512" else "tex_slat_flow_model_1024"
         ov.attrs = self._material(self.models[key], self.models["tex_slat_decoder"], slat,
-                                  cond_512 if ptype == "512" else cond_1024, specs["tex_slat"], gen, clock, guide,
-                                  out.out.coords)
+                                  cond_512 if ptype == "512" else cond_1024, specs["tex_slat"], modes["tex_slat"],
+                                  gen, clock, guide, out.out.coords)
 
         with clock.stage("mesh"):
             ov = ov.cpu()
@@ -253,20 +265,20 @@ class ImageTo3DPipeline(FlowStages):
             "pipeline_type": ptype, "seed": int(seed), "resolution": int(resolution),
             "samplers": {s: {"name": sp.name, "sigma_min": sp.sigma_min, "params": dict(sp.params)}
                          for s, sp in specs.items()},
-            "max_num_tokens": cap, "tokens": tokens, "fallbacks": fallbacks,
+            "views": len(views), "multi_image": modes, "max_num_tokens": cap, "tokens": tokens, "fallbacks": fallbacks,
             "mesh": {"vertices": int(verts.shape[0]), "faces": int(faces.shape[0]), "holes_filled": holes},
             "timings_s": clock.timings, "device": str(self.device), "precision": self.precision,
         }
-        return GenerationResult(ov, verts, faces, cond_image, info)
+        return GenerationResult(ov, verts, faces, views[0], info, views)
 
-    def _shape_flow(self, key: str, coords: torch.Tensor, cond: torch.Tensor, spec: SamplerSpec,
-                    gen: torch.Generator, clock: StageClock, stage: str) -> SparseTensor:
+    def _shape_flow(self, key: str, coords: torch.Tensor, cond: list[torch.Tensor], spec: SamplerSpec,
+                    multi_mode: str, gen: torch.Generator, clock: StageClock, stage: str) -> SparseTensor:
         flow = self.models[key]
         with clock.stage(stage, total=int(spec.params["steps"])) as bar:
             c = torch.cat([torch.zeros_like(coords[:, :1]), coords], 1).to(self.device)
             noise = SparseTensor(self._noise(gen, coords.shape[0], flow.in_channels), c)
             with self._on_device(flow):
-                slat = self._sample(spec, flow, noise, cond, bar)
+                slat = self._sample(spec, flow, noise, cond, bar, multi_mode)
             return self.normalization["shape"].denormalize(slat)
 
     # -- export --------------------------------------------------------------------------------------

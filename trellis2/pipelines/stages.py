@@ -1,14 +1,18 @@
 """Stages shared by the generation pipelines (image → 3D and mesh texturing): per-stage timing and progress,
 model placement (``low_vram``), autocast, flow sampling, latent (de)normalisation, image conditioning and the
 material stage (texture flow with the normalised shape latent as ``concat_cond``, then the guided material
-decoder)."""
+decoder).
+
+Several images of one object condition every flow stage together: each image is preprocessed and encoded on
+its own, and the stage's sampler combines the conditions as its multi-image mode says
+(:func:`multi_image_modes`; ``stochastic`` or ``multidiffusion``, see :mod:`trellis2.flow.samplers`)."""
 
 from __future__ import annotations
 
 import contextlib
 import time
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Optional, Union
+from typing import Any, Iterator, Mapping, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -17,6 +21,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from trellis2.flow.normalization import LatentNormalization
+from trellis2.flow.samplers import DEFAULT_MULTI_MODE, MULTI_MODES
 from trellis2.models.conditioners import ImageConditioner
 from trellis2.models.scvae import SubdivisionGuide, decode_material_features
 from trellis2.pipelines.background import BackgroundRemover
@@ -24,7 +29,26 @@ from trellis2.pipelines.preprocess import preprocess_image, read_image
 from trellis2.pipelines.spec import SamplerSpec
 from trellis2.sparse import SparseTensor
 
-__all__ = ["GenerationError", "StageClock", "FlowStages"]
+__all__ = ["GenerationError", "StageClock", "FlowStages", "multi_image_modes", "ImageInput"]
+
+ImageInput = Union[Image.Image, str, Path]
+
+
+def multi_image_modes(value: Union[None, str, Mapping[str, Optional[str]]], stages: Sequence[str]) -> dict[str, str]:
+    """The multi-image mode of each of ``stages``. ``value``: None (the default, ``stochastic``, everywhere), a
+    mode for every stage, or a mapping ``{"mode": for every stage, <stage>: for that one}`` whose None values
+    fall back to ``mode``, then to the default."""
+    if value is None or isinstance(value, str):
+        value = {"mode": value}
+    unknown = sorted(set(value) - {"mode", *stages})
+    if unknown:
+        raise ValueError(f"multi_image: unknown key(s) {unknown}; known: mode, {', '.join(stages)}")
+    default = value.get("mode") or DEFAULT_MULTI_MODE
+    modes = {s: value.get(s) or default for s in stages}
+    for key, mode in {"mode": default, **modes}.items():
+        if mode not in MULTI_MODES:
+            raise ValueError(f"multi_image.{key}: {mode!r} is not one of {list(MULTI_MODES)}")
+    return modes
 
 
 class GenerationError(RuntimeError):
@@ -101,8 +125,9 @@ class FlowStages:
     def sampler_for(self, stage: str, overrides: Optional[Mapping[str, Any]] = None) -> SamplerSpec:
         return self.samplers[stage].with_overrides(overrides, where=f"{stage} sampler override")
 
-    def _sample(self, spec: SamplerSpec, model: nn.Module, noise: Any, cond: torch.Tensor, bar: tqdm,
-                **model_kwargs: Any) -> Any:
+    def _sample(self, spec: SamplerSpec, model: nn.Module, noise: Any, cond: list[torch.Tensor], bar: tqdm,
+                multi_mode: str, **model_kwargs: Any) -> Any:
+        """Sample one stage conditioned on the images' tokens ``cond`` (one tensor per image)."""
         last = {"t": None}
 
         def model_fn(x, t, c, **kw):
@@ -115,27 +140,39 @@ class FlowStages:
                 out = model(x, t, c, **kw)
             return out.float() if isinstance(out, torch.Tensor) else out.replace(out.feats.float())
 
-        out = spec.build().sample(model_fn, noise, cond, torch.zeros_like(cond), model_kwargs=model_kwargs,
-                                  **spec.params)
+        out = spec.build().sample(model_fn, noise, list(cond), torch.zeros_like(cond[0]), model_kwargs=model_kwargs,
+                                  multi_mode=multi_mode, **spec.params)
         return out.samples
 
-    def _prepare_image(self, image: Union[Image.Image, str, Path], preprocess: bool) -> Image.Image:
-        """The conditioning image: read (a path), alpha kept or background removed, cropped, premultiplied."""
-        if isinstance(image, (str, Path)):
-            image = read_image(image)
-        return preprocess_image(image, self.background_remover) if preprocess else image.convert("RGB")
+    def _prepare_images(self, image: Union[ImageInput, Sequence[ImageInput]], preprocess: bool) -> list[Image.Image]:
+        """The conditioning images of one image or a list of views of one object: each read (a path), alpha
+        kept or background removed, cropped, premultiplied."""
+        images = list(image) if isinstance(image, (list, tuple)) else [image]
+        if not images:
+            raise ValueError("image: an empty list of images")
+        out = []
+        for im in images:
+            if isinstance(im, (str, Path)):
+                im = read_image(im)
+            out.append(preprocess_image(im, self.background_remover) if preprocess else im.convert("RGB"))
+        return out
 
-    def _condition(self, image: Image.Image, size: int) -> torch.Tensor:
-        img = image.convert("RGB").resize((size, size), Image.Resampling.LANCZOS)
-        x = torch.from_numpy(np.asarray(img, dtype=np.float32) / 255.0).permute(2, 0, 1)[None]
+    def _condition(self, images: Sequence[Image.Image], size: int) -> list[torch.Tensor]:
+        """The conditioner's tokens (1, L, C) of each image at ``size`` (one forward per image, so one image
+        gives the same tokens alone as among others)."""
+        conds = []
         with self._on_device(self.conditioner):
-            return self.conditioner(x.to(self.device)).float()
+            for image in images:
+                img = image.convert("RGB").resize((size, size), Image.Resampling.LANCZOS)
+                x = torch.from_numpy(np.asarray(img, dtype=np.float32) / 255.0).permute(2, 0, 1)[None]
+                conds.append(self.conditioner(x.to(self.device)).float())
+        return conds
 
     def _noise(self, gen: torch.Generator, *shape: int) -> torch.Tensor:
         return torch.randn(*shape, generator=gen).to(self.device)
 
-    def _material(self, flow: nn.Module, decoder: nn.Module, shape_slat: SparseTensor, cond: torch.Tensor,
-                  spec: SamplerSpec, gen: torch.Generator, clock: StageClock, guide: SubdivisionGuide,
+    def _material(self, flow: nn.Module, decoder: nn.Module, shape_slat: SparseTensor, cond: list[torch.Tensor],
+                  spec: SamplerSpec, multi_mode: str, gen: torch.Generator, clock: StageClock, guide: SubdivisionGuide,
                   coords: torch.Tensor) -> dict[str, torch.Tensor]:
         """Stages ``material`` and ``material_decode``: the texture flow from noise with the shape latent
         ``shape_slat`` (denormalised) *normalised* as ``concat_cond``, its output denormalised; the material
@@ -145,7 +182,7 @@ class FlowStages:
             noise = shape_slat.replace(self._noise(gen, shape_slat.num_voxels, flow.out_channels))
             shape_cond = self.normalization["shape"].normalize(shape_slat)
             with self._on_device(flow):
-                tex = self._sample(spec, flow, noise, cond, bar, concat_cond=shape_cond)
+                tex = self._sample(spec, flow, noise, cond, bar, multi_mode, concat_cond=shape_cond)
             tex = self.normalization["tex"].denormalize(tex)
         with clock.stage("material_decode"), self._on_device(decoder) as tdec, self._autocast():
             tout = tdec(tex, guide=guide)

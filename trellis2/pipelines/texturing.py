@@ -11,7 +11,9 @@ Stages (the official ``Trellis2TexturingPipeline``):
    key lowers it, e.g. for the tiny pipeline) with the official weights (face 1, boundary 0.2,
    regularisation 1e-2: :func:`trellis2.ovoxel.mesh_to_ovoxel`'s defaults).
 3. **preprocess**, **condition** — the image as in image-to-3D; image tokens at the conditioner's size for
-   ``resolution ≤ 512`` (the 512 texture flow), at twice that otherwise (the 1024 texture flow).
+   ``resolution ≤ 512`` (the 512 texture flow), at twice that otherwise (the 1024 texture flow). Several
+   views of the object (``run(mesh, [a, b, ...])``) condition the texture flow together as its multi-image
+   mode says (``multi_image=``: ``stochastic`` or ``multidiffusion``, as in image-to-3D).
 4. **shape_encode** — the shape SC-VAE encoder (``shape_slat_encoder``, the release's
    ``shape_enc_next_dc_f16c32_fp16``) on the dual vertices and flags: the shape latent (posterior mean).
 5. **material**, **material_decode** — the texture flow with the normalised shape latent as ``concat_cond``
@@ -38,7 +40,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Optional, Union
+from typing import Any, Mapping, Optional, Sequence, Union
 
 import numpy as np
 import torch
@@ -57,7 +59,7 @@ from trellis2.pipelines.background import BackgroundRemover
 from trellis2.pipelines.release import TEXTURING_MODEL_KEYS, TEXTURING_RESOLUTION, TEXTURING_STAGES
 from trellis2.pipelines.spec import (PipelineConfigError, PipelineSpec, SamplerSpec, load_pipeline_models,
                                      read_texturing_spec)
-from trellis2.pipelines.stages import FlowStages, GenerationError, StageClock
+from trellis2.pipelines.stages import FlowStages, GenerationError, ImageInput, StageClock, multi_image_modes
 from trellis2.sparse import SparseTensor
 
 __all__ = ["MeshPart", "TexturingMesh", "TexturedPart", "TexturingResult", "TexturingPipeline",
@@ -199,13 +201,15 @@ class TexturedPart:
 class TexturingResult:
     """``parts``: the textured parts (see :class:`TexturedPart`); ``ovoxel``: the mesh's O-Voxel with the
     generated PBR attributes (normalised Z-up world); ``mesh``: the loaded input; ``image``: the conditioning
-    image; ``info``: seed, sampler, resolution, token counts, timings."""
+    image (the first, of several views); ``info``: seed, sampler, multi-image mode, resolution, token counts,
+    timings; ``views``: every conditioning image."""
 
     parts: list[TexturedPart]
     ovoxel: OVoxel
     mesh: TexturingMesh
     image: Image.Image
     info: dict = field(default_factory=dict)
+    views: list[Image.Image] = field(default_factory=list)
 
 
 def _tile_local(uv_corners: np.ndarray) -> np.ndarray:
@@ -330,11 +334,13 @@ class TexturingPipeline(FlowStages):
 
     # -- the run -------------------------------------------------------------------------------------
     @torch.no_grad()
-    def run(self, mesh: Union[TexturingMesh, str, Path], image: Union[Image.Image, str, Path], *, seed: int = 0,
-            sampler_params: Optional[Mapping[str, Mapping[str, Any]]] = None, texture_size: int = DEFAULT_TEXTURE_SIZE,
-            resolution: Optional[int] = None, preprocess: bool = True, z_up: Optional[bool] = None,
-            progress: bool = True) -> TexturingResult:
-        """Texture ``mesh`` (a file path or a loaded :class:`TexturingMesh`) after ``image``.
+    def run(self, mesh: Union[TexturingMesh, str, Path], image: Union[ImageInput, Sequence[ImageInput]], *,
+            seed: int = 0, sampler_params: Optional[Mapping[str, Mapping[str, Any]]] = None,
+            texture_size: int = DEFAULT_TEXTURE_SIZE, resolution: Optional[int] = None, preprocess: bool = True,
+            z_up: Optional[bool] = None, progress: bool = True,
+            multi_image: Union[None, str, Mapping[str, Optional[str]]] = None) -> TexturingResult:
+        """Texture ``mesh`` (a file path or a loaded :class:`TexturingMesh`) after ``image`` (one image or a
+        list of views of the object; ``multi_image``: their mode, or ``{"mode"|"tex_slat": ...}``).
 
         ``sampler_params``: overrides of the sampler, ``{"tex_slat": {steps, guidance_strength, ...}}``;
         ``texture_size``: side of the baked textures (a power of two ≥ 8) of the part with the largest surface,
@@ -346,6 +352,7 @@ class TexturingPipeline(FlowStages):
         if unknown:
             raise ValueError(f"sampler_params: unknown stage(s) {unknown}; known: {list(TEXTURING_STAGES)}")
         spec = self.sampler_for("tex_slat", sampler_params.get("tex_slat"))
+        modes = multi_image_modes(multi_image, TEXTURING_STAGES)
         texture_size = int(texture_size)
         if texture_size < 8 or texture_size & (texture_size - 1):
             raise ValueError(f"texture_size must be a power of two >= 8, got {texture_size}")
@@ -362,10 +369,10 @@ class TexturingPipeline(FlowStages):
             if ov.num_voxels == 0:
                 raise GenerationError(f"{mesh.source}: the mesh gives no voxels at {res}³")
         with clock.stage("preprocess"):
-            cond_image = self._prepare_image(image, preprocess)
+            views = self._prepare_images(image, preprocess)
         with clock.stage("condition"):
             size = self.conditioner.image_size * (1 if res <= 512 else 2)
-            cond = self._condition(cond_image, size)
+            cond = self._condition(views, size)
 
         with clock.stage("shape_encode"), self._on_device(self.models["shape_slat_encoder"]) as enc, \
                 self._autocast():
@@ -375,21 +382,22 @@ class TexturingPipeline(FlowStages):
             slat = encoded.latent.replace(encoded.latent.feats.float())
             guide = SubdivisionGuide.from_encoder(encoded)
         key = "tex_slat_flow_model_512" if res <= 512 else "tex_slat_flow_model_1024"
-        ov.attrs = self._material(self.models[key], self.models["tex_slat_decoder"], slat, cond, spec, gen, clock,
-                                  guide, x.coords)
+        ov.attrs = self._material(self.models[key], self.models["tex_slat_decoder"], slat, cond, spec,
+                                  modes["tex_slat"], gen, clock, guide, x.coords)
 
         with clock.stage("bake"):
             parts = bake_mesh(mesh, ov, texture_size, progress=progress)
         info = {
             "seed": int(seed), "resolution": int(res), "texture_size": texture_size,
             "samplers": {"tex_slat": {"name": spec.name, "sigma_min": spec.sigma_min, "params": dict(spec.params)}},
-            "tokens": {"cond": int(cond.shape[1]), "voxels": ov.num_voxels, "shape_tokens": slat.num_voxels},
+            "views": len(views), "multi_image": modes,
+            "tokens": {"cond": int(cond[0].shape[1]), "voxels": ov.num_voxels, "shape_tokens": slat.num_voxels},
             "mesh": {"source": mesh.source, "parts": len(parts), "faces": mesh.num_faces,
                      "uv_sources": [p.uv_source for p in parts], "texel_coverage": [round(p.coverage, 4) for p in parts],
                      "converted_from_y_up": mesh.converted_from_y_up},
             "timings_s": clock.timings, "device": str(self.device), "precision": self.precision,
         }
-        return TexturingResult(parts, ov, mesh, cond_image, info)
+        return TexturingResult(parts, ov, mesh, views[0], info, views)
 
     # -- export --------------------------------------------------------------------------------------
     def export_glb(self, result: TexturingResult, path: Union[str, Path], *, progress: bool = True) -> dict:
