@@ -97,6 +97,20 @@ def test_stochastic_counter_restarts_at_every_call():
     assert torch.equal(first, second)
 
 
+def test_stochastic_warns_when_some_conditions_get_no_step(caplog):
+    model = CondNet().double()
+    noise, conds, neg = _inputs(3)
+    rec = Recorder(model, conds, neg)
+    with caplog.at_level("WARNING", logger="trellis2.flow.samplers"):
+        EulerSampler().sample(rec, noise, conds, neg, steps=2)
+    assert rec.calls == [[0], [1]] and "3 conditions over 2 steps" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="trellis2.flow.samplers"):
+        EulerSampler().sample(model, noise, conds, neg, steps=3)
+        EulerSampler().sample(model, noise, conds, neg, steps=2, multi_mode="multidiffusion")
+    assert caplog.text == ""
+
+
 def test_multidiffusion_is_one_n_fold_conditional_call_plus_one_unconditional_per_guided_step():
     model = CondNet().double()
     b = 2

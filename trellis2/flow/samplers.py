@@ -34,7 +34,8 @@ each for the whole batch, and ``multi_mode`` says how they are used (:data:`MULT
 
 * ``stochastic`` (the default): step ``k`` of this call conditions on ``cond[k mod N]`` (both evaluations of
   a Heun step), with the usual guidance on that condition: as many conditional passes as with one condition.
-  The step counter belongs to the call, so every ``sample`` starts again from ``cond[0]``;
+  The step counter belongs to the call, so every ``sample`` starts again from ``cond[0]``; with more
+  conditions than steps the last ones are never used (a warning says so);
 * ``multidiffusion``: the conditional velocity is the mean of the N per-condition velocities, computed as one
   forward of N·B samples (the state and every tensor input of ``model_kwargs`` repeated N times); the
   unconditional velocity, where guidance is active, is one forward of B samples of its own (the N-fold batch
@@ -45,6 +46,7 @@ A list of one condition is the same as that condition alone.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping, Optional, Sequence
 
@@ -60,6 +62,8 @@ from trellis2.sparse import SparseTensor
 
 __all__ = ["FlowSampler", "EulerSampler", "HeunSampler", "SampleOutput", "time_grid", "build_flow_sampler",
            "MULTI_MODES", "DEFAULT_MULTI_MODE"]
+
+log = logging.getLogger(__name__)
 
 ModelFn = Callable[..., Any]
 
@@ -248,6 +252,9 @@ class FlowSampler:
         grid = time_grid(steps, rescale_t)
         ctx = _Context(model_fn, views[0], neg_cond, dict(model_kwargs or {}), ops or ops_for(noise), guidance)
         round_robin = len(views) > 1 and multi_mode == "stochastic"
+        if round_robin and len(views) > len(grid) - 1:
+            log.warning("stochastic multi-condition sampling: %d conditions over %d steps, conditions %d to %d are "
+                        "never used", len(views), len(grid) - 1, len(grid) - 1, len(views) - 1)
         if len(views) > 1 and multi_mode == "multidiffusion":
             ctx.cond, ctx.views, ctx.num_views = None, _cat_conditions(views), len(views)
         x = noise
