@@ -12,6 +12,7 @@ defaults:
   - logger: csv
   - callbacks: default
   - paths: default
+  - finetune: none      # none | full | lora (conf/finetune/): what of the model trains
   - experiment: null     # `+experiment=NAME` (or `experiment=NAME`): a recipe, # @package _global_
   - debug: null          # fast | overfit | profile: a preset applied after the experiment
   # the experiment's own part of a debug preset: conf/debug_setup/<preset>/<experiment>.yaml (optional);

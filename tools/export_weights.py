@@ -6,6 +6,10 @@ weights by default) and ``NAME.json`` (the model config, rebuildable through the
 
 Load with ``trellis2.models.load_model("exported/model.safetensors")`` or fine-tune
 from it with ``init_from='{model: exported/model.safetensors}'``.
+
+A checkpoint of a ``finetune=lora`` run holds adapters only: it exports as ``OUT_DIR/adapters/<module>/``
+(``adapter_config.json`` + ``adapter_model.safetensors``, PEFT's format, fp32; ``--dtype`` does not apply), the
+files the run writes at its end; ``tools/merge_lora.py`` merges them into the base weights.
 """
 
 from __future__ import annotations
@@ -31,11 +35,16 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch  # after the arguments: --help answers without loading torch and the library
 
+    from trellis2.models.adapters import export_adapters, is_adapter_checkpoint
     from trellis2.models.weights import export_checkpoint
 
     dtype = getattr(torch, DTYPES[args.dtype]) if args.dtype else None
     try:
-        written = export_checkpoint(args.checkpoint, args.out_dir, use_ema=not args.raw, modules=args.modules, dtype=dtype)
+        if is_adapter_checkpoint(args.checkpoint):
+            written = export_adapters(args.checkpoint, args.out_dir, use_ema=not args.raw, modules=args.modules)
+        else:
+            written = export_checkpoint(args.checkpoint, args.out_dir, use_ema=not args.raw, modules=args.modules,
+                                        dtype=dtype)
     except (FileNotFoundError, KeyError, ValueError) as exc:
         print(f"export_weights: {exc}", file=sys.stderr)
         return 2

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -33,3 +35,19 @@ def start_with_hooks(args: list[str], *, cwd: Path, env: dict[str, str] | None =
     return subprocess.Popen(
         [sys.executable, "-c", code, *args], cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
     )
+
+
+def sigterm_at(args: list[str], run_dir: Path, step: int, tmp_path: Path) -> str:
+    """Start a run, SIGTERM it once it reached ``step``; returns its output (exit status 143 asserted)."""
+    marker = tmp_path / f"reached-{run_dir.name}"
+    wait = f"+callbacks.wait={{name:test_wait_for_signal,step:{step},marker:{marker}}}"
+    proc = start_with_hooks([*args, wait, f"hydra.run.dir={run_dir}"], cwd=tmp_path)
+    deadline = time.monotonic() + 600
+    while not marker.exists():
+        assert proc.poll() is None, proc.communicate()[0][-3000:]
+        assert time.monotonic() < deadline, "the run never reached the pause step"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    out = proc.communicate(timeout=600)[0]
+    assert proc.returncode == 143, out[-3000:]
+    return out

@@ -6,6 +6,8 @@
   exactly: every resumed step's loss, and the final weights, EMA and AdamW moments, equal the
   uninterrupted run's to 1e-6 (the full file's optimizer state is gathered so that ``exp_avg``
   survives on a CPU, and the data loader goes on with the next epoch);
+- with LoRA adapters (frozen and trainable parameters in each FSDP unit) the loss equals DDP's too, and the
+  checkpoints hold the same adapters;
 - full and sharded FSDP checkpoints load into a single-process model and export to safetensors with
   the model's own key names (no FSDP wrapper segments).
 """
@@ -115,6 +117,25 @@ def test_fsdp_loss_equals_ddp_loss_over_six_steps(runs):
         torch.testing.assert_close(b["state_dict"][key], value, rtol=0, atol=1e-5, msg=key)
     for key, value in a[EMA_STATE_KEY].items():
         torch.testing.assert_close(b[EMA_STATE_KEY][key], value, rtol=0, atol=1e-5, msg=key)
+
+
+@pytest.mark.slow
+def test_fsdp_loss_equals_ddp_loss_with_lora(tmp_path):
+    """LoRA under FSDP: each DiT block (one FSDP unit) holds frozen base and trainable adapter parameters."""
+    lora = ("finetune=lora", "finetune.rank=4", "finetune.targets=[attention,mlp]")
+    ddp, fsdp = _train(tmp_path, "ddp_lora", "ddp", *lora), _train(tmp_path, "fsdp_lora", "fsdp", *lora)
+    ddp_losses, fsdp_losses = _losses(ddp), _losses(fsdp)
+    assert len(ddp_losses) == 6 and sorted(ddp_losses) == sorted(fsdp_losses)
+    for step in ddp_losses:
+        assert abs(ddp_losses[step] - fsdp_losses[step]) <= 1e-5, (step, ddp_losses[step], fsdp_losses[step])
+    a, b = read_checkpoint(ddp / "checkpoints" / FINAL), read_checkpoint(fsdp / "checkpoints" / FINAL)
+    assert sorted(a["state_dict"]) == sorted(b["state_dict"]) and all(".lora_" in k for k in a["state_dict"])
+    for part in ("state_dict", EMA_STATE_KEY):
+        for key, value in a[part].items():
+            torch.testing.assert_close(b[part][key], value, rtol=0, atol=1e-5, msg=f"{part} {key}")
+    assert any(a["state_dict"][k].abs().max() > 0 for k in a["state_dict"] if ".lora_B." in k)  # they trained
+    for run_dir in (ddp, fsdp):
+        assert (run_dir / "adapters" / "model" / "adapter_model.safetensors").is_file()
 
 
 def _moments_by_name(checkpoint: dict) -> dict[str, dict[str, torch.Tensor]]:

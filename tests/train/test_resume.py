@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from spine_helpers import start_with_hooks
+from spine_helpers import sigterm_at, start_with_hooks
 from trellis2.train.build import build
 from trellis2.train.config import compose_config
 from trellis2.train.run import run
@@ -111,22 +111,6 @@ def test_sigterm_then_resume_matches_an_uninterrupted_run(tmp_path):
     assert got_losses == want_losses
 
 
-def _sigterm_at(args: list[str], run_dir: Path, step: int, tmp_path: Path) -> str:
-    """Start a run, SIGTERM it once it reached ``step``; returns its output (exit status 143 asserted)."""
-    marker = tmp_path / f"reached-{run_dir.name}"
-    wait = f"+callbacks.wait={{name:test_wait_for_signal,step:{step},marker:{marker}}}"
-    proc = start_with_hooks([*args, wait, f"hydra.run.dir={run_dir}"], cwd=tmp_path)
-    deadline = time.monotonic() + 600
-    while not marker.exists():
-        assert proc.poll() is None, proc.communicate()[0][-3000:]
-        assert time.monotonic() < deadline, "the run never reached the pause step"
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGTERM)
-    out = proc.communicate(timeout=600)[0]
-    assert proc.returncode == 143, out[-3000:]
-    return out
-
-
 def _assert_same_final_state(got_dir: Path, want_dir: Path) -> None:
     got = torch.load(got_dir / "checkpoints" / "last.ckpt", weights_only=True)
     want = torch.load(want_dir / "checkpoints" / "last.ckpt", weights_only=True)
@@ -160,7 +144,7 @@ def test_resume_is_exact_for_shard_experiments(experiment, tmp_path):
     interrupted, reference = tmp_path / "interrupted", tmp_path / "reference"
     ref_proc = start_with_hooks([*args, f"hydra.run.dir={reference}"], cwd=tmp_path)
     assert ref_proc.wait(timeout=600) == 0, ref_proc.communicate()[0][-3000:]
-    _sigterm_at(args, interrupted, 2, tmp_path)  # stops at step 3 of 2-batch epochs: the middle of epoch 1
+    sigterm_at(args, interrupted, 2, tmp_path)  # stops at step 3 of 2-batch epochs: the middle of epoch 1
     assert json.loads((interrupted / "summary.json").read_text())["global_step"] == 3
     rerun = start_with_hooks([*args, f"hydra.run.dir={interrupted}"], cwd=tmp_path)
     out = rerun.communicate(timeout=600)[0]

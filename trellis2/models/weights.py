@@ -28,6 +28,7 @@ __all__ = [
     "CHECKPOINT_META_KEY",
     "SHARDED_META_FILE",
     "EMA_STATE_KEY",
+    "ADAPTERS_META_KEY",
     "LoadReport",
     "TORCH_SUFFIXES",
     "read_state_dict",
@@ -37,11 +38,15 @@ __all__ = [
     "load_state_dict_tolerant",
     "module_state_from_checkpoint",
     "export_checkpoint",
+    "normal_permissions",
 ]
 
 EXPORT_FORMAT = "trellis2.weights/1"
 CHECKPOINT_META_KEY = "trellis2"  # checkpoint["trellis2"] = {"exports": {name: {"prefix", "model"}}, ...}
 EMA_STATE_KEY = "ema_state_dict"  # checkpoint["ema_state_dict"] = {system state-dict key: averaged tensor}
+# checkpoint["trellis2"]["adapters"] = {export name: {...}}: a `finetune=lora` checkpoint, which holds the LoRA
+# adapters only (trellis2.models.adapters), not the base weights
+ADAPTERS_META_KEY = "adapters"
 
 TORCH_SUFFIXES = (".pt", ".pth", ".bin", ".ckpt")
 
@@ -239,8 +244,12 @@ def module_state_from_checkpoint(
 ) -> tuple[dict[str, torch.Tensor], str]:
     """State dict of one submodule (keys under ``prefix``) from a Lightning checkpoint, EMA overlaid.
 
-    Returns ``(state, "ema" | "raw")``; EMA is used when asked for and present.
+    Returns ``(state, "ema" | "raw")``; EMA is used when asked for and present. A checkpoint of a
+    ``finetune=lora`` run holds no base weights: ``ValueError``.
     """
+    if (checkpoint.get(CHECKPOINT_META_KEY) or {}).get(ADAPTERS_META_KEY):
+        raise ValueError("the checkpoint holds LoRA adapters only, not the base weights: export them with "
+                         "tools/export_weights.py, or merge them into the base with tools/merge_lora.py")
     state = {k[len(prefix) :]: v for k, v in checkpoint["state_dict"].items() if k.startswith(prefix)}
     if not state:
         raise KeyError(f"the checkpoint has no tensors under {prefix!r}")
@@ -256,7 +265,7 @@ def module_state_from_checkpoint(
     return state, "raw"
 
 
-def _normal_permissions(path: Path) -> None:
+def normal_permissions(path: Path) -> None:
     """safetensors creates its files owner-only (0600); give them the mode any other file gets (0666
     less the process umask), so exported weights can be shared like the JSON next to them."""
     umask = os.umask(0)
@@ -304,7 +313,7 @@ def export_checkpoint(
         state = {k: v.contiguous() for k, v in state.items()}
         weights_path = out_dir / f"{name}.safetensors"
         save_file(state, str(weights_path), metadata={"format": EXPORT_FORMAT, "weights": kind})
-        _normal_permissions(weights_path)
+        normal_permissions(weights_path)
         config = {
             "format": EXPORT_FORMAT,
             "model": entry["model"],

@@ -24,6 +24,9 @@ Contract between the spine (``trellis2.train``) and a system:
   rename keys of foreign checkpoints (e.g. the official release) before loading.
 * **Gradient checkpointing.** ``grad_checkpointing: true/false`` calls ``set_grad_checkpointing`` on
   every exported module that has it (``null`` leaves the model config's choice alone).
+* **Fine-tuning.** The spine calls :meth:`add_adapters` for ``finetune=lora`` (after ``init_from``): LoRA adapters
+  on every exported module, everything else frozen; a checkpoint then holds the adapters only (with the hash of
+  the base weights, checked on resume), and ``strict_loading`` is off (the base comes from ``init_from``).
 * **Randomness.** Lightning does not checkpoint global RNG state, so a system that needs randomness in
   ``training_step`` should draw it from :meth:`step_generator`, which depends only on
   ``(seed, global_step, rank)`` and therefore resumes exactly.
@@ -38,7 +41,10 @@ import lightning.pytorch as pl
 import torch
 from torch import nn
 
+from trellis2.models.adapters import add_lora, base_hash, check_resume, check_targets, checkpoint_adapters
+from trellis2.models.finetune import check_finetune
 from trellis2.models.weights import (
+    ADAPTERS_META_KEY,
     CHECKPOINT_META_KEY,
     EMA_STATE_KEY,
     LoadReport,
@@ -74,6 +80,8 @@ class TrainingSystem(pl.LightningModule):
         self.grad_checkpointing = grad_checkpointing
         self.seed = int(seed)
         self.last_step_skipped = False
+        # {export name: {"prefix", "keys", "base_hash", "stage", **the finetune=lora spec}} (add_adapters)
+        self.adapters: dict[str, dict[str, Any]] = {}
 
     # --- models ----------------------------------------------------------------------------------
     def exportable_modules(self) -> dict[str, tuple[nn.Module, Mapping[str, Any]]]:
@@ -132,6 +140,26 @@ class TrainingSystem(pl.LightningModule):
         if self.grad_checkpointing and not switched:
             raise ValueError(f"grad_checkpointing=true but no module of {type(self).__name__} supports it")
 
+    # --- fine-tuning -----------------------------------------------------------------------------
+    def add_adapters(self, spec: Mapping[str, Any], stage: Optional[str] = None) -> dict[str, str]:
+        """LoRA adapters (``spec``: a ``finetune=lora`` config) on every exported module; every other parameter
+        of the system is frozen. Call it after the base weights are loaded (``init_from``) and before training.
+        Raises :class:`~trellis2.models.finetune.FinetuneError` (before changing anything) when a target
+        matches no layer. Returns ``{export name: hash of its base weights}``."""
+        spec = check_finetune(spec)
+        exports = self.exportable_modules()
+        for name, (module, _) in exports.items():
+            check_targets(module, spec["targets"], f"`{name}`")
+        self.requires_grad_(False)
+        for name, (module, _) in exports.items():
+            prefix, digest = self._module_prefix(module), base_hash(module)
+            keys = add_lora(module, spec, f"`{name}`")
+            self.adapters[name] = {"prefix": prefix, "keys": {prefix + k: v for k, v in keys.items()},
+                                   "base_hash": digest, "stage": stage,
+                                   **{k: v for k, v in spec.items() if k != "mode"}}
+        self.strict_loading = False  # the checkpoints hold the adapters only (checked in on_load_checkpoint)
+        return {name: entry["base_hash"] for name, entry in self.adapters.items()}
+
     # --- checkpoints -----------------------------------------------------------------------------
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         exports = {
@@ -139,6 +167,20 @@ class TrainingSystem(pl.LightningModule):
             for name, (module, config) in self.exportable_modules().items()
         }
         checkpoint[CHECKPOINT_META_KEY] = {"exports": exports, "system": type(self).__name__}
+        if self.adapters:  # the adapters only: the frozen base is init_from's
+            keep = {key for entry in self.adapters.values() for key in entry["keys"]}
+            if checkpoint.get("state_dict") is not None:
+                checkpoint["state_dict"] = {k: v for k, v in checkpoint["state_dict"].items() if k in keep}
+            checkpoint[CHECKPOINT_META_KEY][ADAPTERS_META_KEY] = {
+                name: {**entry, "keys": dict(entry["keys"]), "targets": list(entry["targets"])}
+                for name, entry in self.adapters.items()}
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """A resume continues the same adapters on the same base (FSDP loads the tensors before this hook and
+        leaves no ``state_dict`` here; the hash and key checks hold for every strategy)."""
+        saved = checkpoint_adapters(checkpoint)
+        if saved or self.adapters:
+            check_resume(saved, self.adapters, checkpoint.get("state_dict"))
 
     # --- init_from -------------------------------------------------------------------------------
     def convert_init_state_dict(self, module_name: Optional[str], state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -28,7 +28,7 @@ from trellis2.registry import (
 )
 from trellis2.render.losses import lpips_weight_paths
 from trellis2.sparse.backends import get_default_backend
-from trellis2.train.checks import check_top_level_keys
+from trellis2.train.checks import check_finetune_config, check_top_level_keys
 from trellis2.train.config import ConfigError, open_struct, to_plain
 from trellis2.train.fsdp import CPUFSDPStrategy, block_classes
 
@@ -188,6 +188,7 @@ def resolve_backends(cfg: DictConfig) -> DictConfig:
 def validate(cfg: DictConfig) -> None:
     """Check the whole of ``cfg`` before anything is built; a :class:`ConfigError` names the key."""
     check_top_level_keys(cfg)
+    check_finetune_config(cfg)
     try:
         OmegaConf.to_container(cfg.paths, resolve=True)
     except OmegaConfBaseException as exc:

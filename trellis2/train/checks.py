@@ -17,13 +17,15 @@ from typing import Optional, Sequence
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from trellis2.models.finetune import FinetuneError, check_finetune
 from trellis2.train.config import (CONFIG_DIR, CONFIG_NAME, EXIT_CONFIG_ERROR, ConfigError, compose_config,
-                                   normalize_overrides)
+                                   normalize_overrides, to_plain)
 
 __all__ = [
     "HYDRA_FLAGS_WITHOUT_RUN",
     "known_top_level_keys",
     "check_top_level_keys",
+    "check_finetune_config",
     "precheck",
     "exit_on_config_error",
 ]
@@ -61,6 +63,28 @@ def check_top_level_keys(cfg: DictConfig) -> None:
         )
 
 
+def check_finetune_config(cfg: DictConfig) -> dict:
+    """The run's ``finetune`` settings, checked (:func:`trellis2.models.finetune.check_finetune`) with what LoRA
+    needs of the trainer: adapters stay fp32 (no ``*-true`` half precision, which casts every parameter) and
+    FSDP writes full checkpoints (a sharded one would ask for the frozen base weights on resume)."""
+    try:
+        spec = check_finetune(to_plain(cfg.get("finetune")))
+    except FinetuneError as exc:
+        raise ConfigError(f"finetune: {exc}") from None
+    if spec["mode"] != "lora":
+        return spec
+    trainer = cfg.get("trainer") or {}
+    precision = str(trainer.get("precision"))
+    if precision.endswith("-true") and precision not in ("32-true", "64-true"):
+        raise ConfigError(f"finetune=lora keeps its adapters in fp32, trainer.precision={precision} casts every "
+                          "parameter: use trainer/precision=bf16_mixed (the flow experiments' default) or fp32")
+    strategy = trainer.get("strategy")
+    if isinstance(strategy, (dict, DictConfig)) and strategy.get("state_dict_type") == "sharded":
+        raise ConfigError("finetune=lora with trainer.strategy.state_dict_type=sharded: use full (a LoRA "
+                          "checkpoint holds the adapters only, it is small)")
+    return spec
+
+
 HYDRA_FLAGS_WITHOUT_RUN = ("--help", "-h", "--hydra-help", "--info", "-i", "--shell-completion", "-sc", "-m", "--multirun",
                             "--config-path", "-cp", "--config-name", "-cn", "--config-dir", "-cd", "--experimental-rerun")
 _HYDRA_FLAGS_WITH_VALUE = ("--cfg", "-c", "--package", "-p")
@@ -89,6 +113,7 @@ def precheck(overrides: Sequence[str]) -> Optional[str]:
     try:
         cfg = compose_config([v for v in values if not v.startswith("hydra.")], output_dir=os.devnull)
         check_top_level_keys(cfg)
+        check_finetune_config(cfg)
         cfg.get("init_from")  # resolved here: a recipe that starts from an earlier run names it at once
     except ConfigError as exc:
         return str(exc)

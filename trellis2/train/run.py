@@ -1,7 +1,10 @@
 """A training run from a composed config: the run directory (the resolved config written next to the
 checkpoints, rank 0 only), resume (``ckpt_path=auto``; with the default timestamped run directory the same
 command finds the preempted run of the same task and config) or initial weights (``init_from``), the fit,
-and the run summary (``summary.json`` and one line on the console).
+and the run summary (``summary.json`` and one line on the console). With ``finetune=lora`` the base weights come
+from ``init_from`` on every launch (a resume too), the adapters are added before the fit (a target that matches
+no layer: status 2), a resume on other base weights stops with status 2, and a finished run writes its adapter
+files into ``<run dir>/adapters/``.
 
 Exit status of :func:`run`: 0 finished; 2 bad configuration (the message names the key and, for an unknown
 plugin, lists the known names); ``128 + signal`` when preempted by SIGTERM/SIGUSR1 after writing
@@ -29,6 +32,10 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from trellis2.callbacks.preemption import TrainingPreempted
+from trellis2.models.adapters import check_targets, export_adapters
+from trellis2.models.finetune import FinetuneError
+from trellis2.models.weights import EMA_STATE_KEY, read_checkpoint
+from trellis2.train.checks import check_finetune_config
 from trellis2.train.build import build, resolve_backends, validate
 from trellis2.train.config import EXIT_CONFIG_ERROR, ConfigError, amp_device, finalize_config, open_struct, to_plain
 from trellis2.train.launch_env import MultiProcessRunIdError, env_is_rank_zero
@@ -231,10 +238,21 @@ def train(cfg: DictConfig) -> dict[str, Any]:
         if cfg.get("print_config"):
             print(OmegaConf.to_yaml(cfg, resolve=True))
 
+    finetune = check_finetune_config(cfg)
+    lora = finetune["mode"] == "lora"
     parts = build(cfg)
     system, trainer = parts["system"], parts["trainer"]
+    if lora:  # before any weights load: a target that matches no layer stops the run here
+        try:
+            for name, (module, _) in system.exportable_modules().items():
+                check_targets(module, finetune["targets"], f"`{name}`")
+        except FinetuneError as exc:
+            raise ConfigError(f"finetune: {exc}") from None
     init_report = None
-    if cfg.get("init_from") and resume_from is None:
+    if finetune["mode"] != "none" and not cfg.get("init_from"):
+        _console(f"finetune={finetune['mode']} without init_from: the base weights are the random initialisation"
+                 + (" (its zero output layer gives the adapters no gradient)" if lora else ""))
+    if cfg.get("init_from") and (resume_from is None or lora):  # LoRA: the frozen base comes from init_from
         init_report = system.load_initial_weights(to_plain(cfg.init_from), use_ema=bool(cfg.get("init_from_ema", True)))
         log.info("init_from %s:\n%s", to_plain(cfg.init_from), init_report.format())
         for message in init_report.warnings:
@@ -243,6 +261,14 @@ def train(cfg: DictConfig) -> dict[str, Any]:
             _write_json(output_dir / "init_report.json", {"source": to_plain(cfg.init_from), **init_report.to_dict()})
     elif cfg.get("init_from"):
         log.info("resuming from %s: init_from ignored", resume_from)
+    if lora:
+        try:
+            hashes = system.add_adapters(finetune, stage=str(cfg.system.name))
+        except FinetuneError as exc:
+            raise ConfigError(f"finetune: {exc}") from None
+        trainable = sum(p.numel() for p in system.parameters() if p.requires_grad)
+        _console(f"finetune=lora: rank {finetune['rank']} adapters on {', '.join(finetune['targets'])}, "
+                 f"{trainable:,} trainable parameters; base weights {hashes}")
     if resume_from:
         log.info("resuming from %s", resume_from)
         continue_csv_logs(parts["loggers"])
@@ -269,6 +295,8 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     for callback in parts["callbacks"]:
         if hasattr(callback, "summary"):
             summary.update(callback.summary())
+    if lora and status == "finished":
+        summary["adapters"] = [str(p) for p in _write_adapters(trainer, checkpoint_dir, output_dir)]
     if preempted is not None:
         summary["exit_code"] = preempted.exit_code
         summary["preempted_by_signal"] = preempted.signum
@@ -276,6 +304,20 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     if trainer.is_global_zero:
         _write_json(output_dir / "summary.json", summary)
     return summary
+
+
+def _write_adapters(trainer, checkpoint_dir: Path, output_dir: Path) -> list[Path]:
+    """``<run dir>/adapters/<module>/`` from the final state: ``last.ckpt`` when it is at the final step, else a
+    ``final.ckpt`` saved now (all ranks); the EMA adapters where the run has them. Rank 0 writes."""
+    last = checkpoint_dir / "last.ckpt"
+    if last.exists() and int(read_checkpoint(last).get("global_step", -1)) == trainer.global_step:
+        source = last
+    else:
+        source = checkpoint_dir / "final.ckpt"
+        trainer.save_checkpoint(source)
+    if not trainer.is_global_zero:
+        return []
+    return export_adapters(source, output_dir, use_ema=bool(read_checkpoint(source).get(EMA_STATE_KEY)))
 
 
 def summary_line(summary: Mapping[str, Any], limit: int = 6, keys: Optional[Sequence[str]] = None) -> str:
@@ -301,7 +343,7 @@ def run(cfg: DictConfig) -> int:
     """:func:`train` with errors turned into exit statuses (see the module docstring)."""
     try:
         summary = train(cfg)
-    except (ConfigError, MultiProcessRunIdError, OmegaConfBaseException) as exc:
+    except (ConfigError, FinetuneError, MultiProcessRunIdError, OmegaConfBaseException) as exc:
         print(f"trellis2.train: configuration error: {exc}", file=sys.stderr)
         return EXIT_CONFIG_ERROR
     if env_is_rank_zero():
