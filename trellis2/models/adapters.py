@@ -191,11 +191,16 @@ def write_adapter(out_dir: Union[str, Path], state: Mapping[str, torch.Tensor], 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     lora_config(spec).save_pretrained(str(out_dir))
+    config = out_dir / CONFIG_NAME  # peft keeps target_modules as a set: sorted, the file is the same every time
+    fields = json.loads(config.read_text())
+    if isinstance(fields.get("target_modules"), list):
+        fields["target_modules"] = sorted(fields["target_modules"])
+    config.write_text(json.dumps(fields, indent=2, sort_keys=True) + "\n")
     weights = out_dir / SAFETENSORS_WEIGHTS_NAME
     tensors = {k: v.detach().to("cpu", torch.float32).contiguous() for k, v in state.items()}
     save_file(tensors, str(weights), metadata={"format": "pt", METADATA_KEY: json.dumps(dict(metadata), sort_keys=True)})
     normal_permissions(weights)
-    return [out_dir / CONFIG_NAME, weights]
+    return [config, weights]
 
 
 def read_adapter_metadata(adapter_dir: Union[str, Path]) -> dict[str, Any]:
