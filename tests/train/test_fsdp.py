@@ -26,6 +26,7 @@ from pathlib import Path
 import pytest
 import torch
 from omegaconf import OmegaConf
+from safetensors.torch import save_file
 
 from spine_helpers import subprocess_env
 from trellis2.callbacks.fsdp import clean_name
@@ -33,7 +34,7 @@ from trellis2.models import load_model
 from trellis2.models.dit import DiTBlock, SSFlowDiT
 from trellis2.models.weights import EMA_STATE_KEY, export_checkpoint, read_checkpoint
 from trellis2.train.build import fsdp_block_set
-from trellis2.train.config import CONFIG_DIR, ConfigError
+from trellis2.train.config import CONFIG_DIR, ConfigError, compose_config, to_plain
 
 RUN_TIMEOUT_S = 400
 
@@ -122,7 +123,12 @@ def test_fsdp_loss_equals_ddp_loss_over_six_steps(runs):
 @pytest.mark.slow
 def test_fsdp_loss_equals_ddp_loss_with_lora(tmp_path):
     """LoRA under FSDP: each DiT block (one FSDP unit) holds frozen base and trainable adapter parameters."""
-    lora = ("finetune=lora", "finetune.rank=4", "finetune.targets=[attention,mlp]")
+    # a base with a non-zero output layer (the official initialisation's zero head gives the adapters no gradient)
+    model = load_model(to_plain(compose_config(["+experiment=ss_flow", "debug=fast"], output_dir=tmp_path / "cfg").model))
+    g = torch.Generator().manual_seed(0)
+    save_file({k: (v.detach() + 0.01 * torch.randn(v.shape, generator=g)).contiguous()
+               for k, v in model.named_parameters()}, str(tmp_path / "base.safetensors"))
+    lora = ("finetune=lora", "finetune.rank=4", "finetune.targets=[attention,mlp]", f"init_from={tmp_path / 'base.safetensors'}")
     ddp, fsdp = _train(tmp_path, "ddp_lora", "ddp", *lora), _train(tmp_path, "fsdp_lora", "fsdp", *lora)
     ddp_losses, fsdp_losses = _losses(ddp), _losses(fsdp)
     assert len(ddp_losses) == 6 and sorted(ddp_losses) == sorted(fsdp_losses)
