@@ -91,7 +91,7 @@ def test_only_the_adapters_train(tmp_path):
     parts["trainer"].fit(system, datamodule=parts["datamodule"])
     after = dict(system.named_parameters())
     assert all(torch.equal(after[n], v) for n, v in before.items() if n not in adapter_keys)  # the base is frozen
-    assert any(not torch.equal(after[n], before[n]) for n in adapter_keys if ".lora_B." in n)  # B left zero
+    assert any(not torch.equal(after[n], before[n]) for n in adapter_keys if ".lora_B." in n)  # B starts at 0
     optimizer = parts["trainer"].optimizers[0]
     assert {id(p) for g in optimizer.param_groups for p in g["params"]} == {id(after[n]) for n in adapter_keys}
     checkpoint = read_checkpoint(tmp_path / "checkpoints" / "last.ckpt")
