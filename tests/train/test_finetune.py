@@ -106,7 +106,6 @@ def _assert_same_adapters(a: Path, b: Path) -> None:
     assert (a / "adapter_config.json").read_text() == (b / "adapter_config.json").read_text()
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("experiment", FLOW_EXPERIMENTS)
 def test_every_flow_experiment_fine_tunes_with_lora(experiment, tmp_path):
     torch.set_num_threads(1)
@@ -128,7 +127,6 @@ def test_every_flow_experiment_fine_tunes_with_lora(experiment, tmp_path):
     _assert_same_adapters(tmp_path / "exported" / "adapters" / "model", folder)
 
 
-@pytest.mark.slow
 def test_a_resume_on_other_base_weights_exits_2(tmp_path, capsys):
     torch.set_num_threads(1)
     base, other = _base_weights(tmp_path, "base", 0), _base_weights(tmp_path, "other", 1)
