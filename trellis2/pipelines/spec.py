@@ -15,7 +15,8 @@ Sampler names may be official class names or ``FLOW_SAMPLERS`` names; ``image_co
 ``rembg_model`` names may be official classes or registry names (``dinov3``, ``birefnet``, ``rembg``,
 ``none``). Relative paths are taken from the pipeline folder; a model entry with a Hugging Face repo prefix
 (``microsoft/TRELLIS-image-large/ckpts/ss_dec_conv3d_16l8_fp16``, as the release's SS decoder) falls back to
-``ckpts/<file name>`` of the folder.
+``ckpts/<file name>`` of the folder, then to that repo's snapshot in the local Hugging Face cache. The folder
+itself may be given as a repo id (``microsoft/TRELLIS.2-4B``) found in that cache (:mod:`trellis2.pipelines.hub`).
 
 Texturing (mesh + image → PBR textures) reads ``texturing_pipeline.yaml`` or the release's
 ``texturing_pipeline.json`` of the same folder (:func:`read_texturing_spec`): the same keys, with the models of
@@ -46,6 +47,7 @@ from trellis2.flow.samplers import FlowSampler
 from trellis2.models.conditioners import ImageConditioner, build_conditioner
 from trellis2.models.loading import load_model
 from trellis2.pipelines.background import BackgroundRemover, ModelFileNotFoundError, build_background_remover
+from trellis2.pipelines.hub import PretrainedNotFoundError, cached_snapshot, is_repo_id, resolve_pretrained
 from trellis2.pipelines.release import (DEFAULT_PIPELINE_TYPE, MODEL_KEYS, OFFICIAL_SAMPLER_NAMES,
                                         OFFICIAL_SAMPLER_PARAMS, OFFICIAL_SIGMA_MIN, PIPELINE_TYPES,
                                         RELEASE_PIPELINE_KEYS, STAGES, TEXTURING_MODEL_KEYS, TEXTURING_STAGES)
@@ -135,6 +137,14 @@ class PipelineSpec:
             fallback = self.root / "ckpts" / value.name
             if fallback.with_suffix(".json").is_file():
                 return fallback
+            repo = "/".join(value.parts[:2])
+            if len(value.parts) > 2 and is_repo_id(repo):  # the release's SS decoder: another repo's checkpoint
+                try:
+                    cached = cached_snapshot(repo).joinpath(*value.parts[2:])
+                except PretrainedNotFoundError:
+                    return base
+                if cached.with_suffix(".json").is_file():
+                    return cached
         return base
 
     def local_path(self, value: str) -> str:
@@ -242,8 +252,10 @@ def spec_from_args(args: Mapping[str, Any], root: Optional[Path] = None, source:
         extra={k: v for k, v in args.items() if k not in known})
 
 
-def _pipeline_file(path: Path, names: tuple) -> tuple[Path, Path]:
-    """``(file, folder)`` of a pipeline folder (the first of ``names`` found there) or of a pipeline file."""
+def _pipeline_file(path: Union[str, Path], names: tuple) -> tuple[Path, Path]:
+    """``(file, folder)`` of a pipeline folder (the first of ``names`` found there) or of a pipeline file; a
+    Hugging Face repo id not present locally is its snapshot in the local cache (:mod:`trellis2.pipelines.hub`)."""
+    path = resolve_pretrained(path)
     if path.is_file():
         return path, path.parent
     if path.is_dir():
@@ -255,15 +267,16 @@ def _pipeline_file(path: Path, names: tuple) -> tuple[Path, Path]:
 
 
 def read_pipeline_spec(path: Union[str, Path]) -> PipelineSpec:
-    """Parse a pipeline folder (``pipeline.yaml`` preferred over ``pipeline.json``) or one of those files."""
-    file, root = _pipeline_file(Path(path), PIPELINE_FILES)
+    """Parse a pipeline folder (``pipeline.yaml`` preferred over ``pipeline.json``), one of those files, or a
+    Hugging Face repo id in the local cache (``microsoft/TRELLIS.2-4B``)."""
+    file, root = _pipeline_file(path, PIPELINE_FILES)
     return spec_from_args(_read_args(file), root=root, source=str(file))
 
 
 def read_texturing_spec(path: Union[str, Path]) -> PipelineSpec:
     """Parse the texturing pipeline of a folder (``texturing_pipeline.yaml`` preferred over the release's
     ``texturing_pipeline.json``) or such a file; ``extra["resolution"]`` is its optional O-Voxel resolution."""
-    file, root = _pipeline_file(Path(path), TEXTURING_FILES)
+    file, root = _pipeline_file(path, TEXTURING_FILES)
     return spec_from_args(_read_args(file), root=root, source=str(file), model_keys=TEXTURING_MODEL_KEYS,
                           stages=TEXTURING_STAGES)
 
