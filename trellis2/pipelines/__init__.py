@@ -4,7 +4,9 @@
 
 from trellis2.pipelines.background import (BackgroundRemover, BiRefNetRemover, ModelFileNotFoundError,
                                            NoBackgroundRemoval, RembgRemover, build_background_remover)
-from trellis2.pipelines.image_to_3d import GenerationError, GenerationResult, ImageTo3DPipeline, requantize_coords
+from trellis2.pipelines.hub import PretrainedNotFoundError, hf_hub_cache
+from trellis2.pipelines.image_to_3d import (GenerationError, GenerationResult, ImageTo3DPipeline, Trellis2ImageTo3DPipeline,
+                                           requantize_coords)
 from trellis2.pipelines.preprocess import ImageReadError, preprocess_image, read_image
 from trellis2.pipelines.release import MODEL_KEYS, PAPER_MODEL_CONFIGS, PIPELINE_TYPES, paper_pipeline_args
 from trellis2.pipelines.spec import (PipelineConfigError, PipelineSpec, SamplerSpec, read_pipeline_spec,
@@ -14,7 +16,8 @@ from trellis2.pipelines.texturing import (TexturedPart, TexturingMesh, Texturing
 
 __all__ = [
     "BackgroundRemover", "BiRefNetRemover", "ModelFileNotFoundError", "NoBackgroundRemoval", "RembgRemover",
-    "build_background_remover", "GenerationError", "GenerationResult", "ImageTo3DPipeline", "requantize_coords",
+    "build_background_remover", "GenerationError", "GenerationResult", "ImageTo3DPipeline", "Trellis2ImageTo3DPipeline",
+    "requantize_coords", "PretrainedNotFoundError", "hf_hub_cache",
     "ImageReadError", "preprocess_image", "read_image", "MODEL_KEYS", "PAPER_MODEL_CONFIGS", "PIPELINE_TYPES",
     "paper_pipeline_args", "PipelineConfigError", "PipelineSpec", "SamplerSpec", "read_pipeline_spec",
     "read_texturing_spec", "TexturedPart", "TexturingMesh", "TexturingPipeline", "TexturingResult",

@@ -38,6 +38,10 @@ class BackgroundRemover:
     def __call__(self, image: Image.Image) -> Image.Image:
         raise NotImplementedError
 
+    def to(self, device: Union[str, torch.device]) -> "BackgroundRemover":
+        """Run on ``device`` (a no-op for removers without a torch model); returns the remover."""
+        return self
+
 
 @BACKGROUND_REMOVERS.register("none")
 class NoBackgroundRemoval(BackgroundRemover):
@@ -100,6 +104,11 @@ class BiRefNetRemover(BackgroundRemover):
             raise ModelFileNotFoundError(f"BiRefNet weights in {path} could not be loaded ({exc}); put {where}") from exc
         self.model.eval().to(device)
         self.device = torch.device(device)
+
+    def to(self, device: Union[str, torch.device]) -> "BiRefNetRemover":
+        self.device = torch.device(device)
+        self.model.to(self.device)
+        return self
 
     @torch.no_grad()
     def __call__(self, image: Image.Image) -> Image.Image:

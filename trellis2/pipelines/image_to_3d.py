@@ -53,12 +53,14 @@ from trellis2.models.scvae.mesh import decoded_ovoxels
 from trellis2.ovoxel import OVoxel, ovoxel_to_glb, ovoxel_to_mesh
 from trellis2.pipelines.background import BackgroundRemover
 from trellis2.pipelines.mesh import DEFAULT_MAX_HOLE_PERIMETER, fill_holes
-from trellis2.pipelines.release import CASCADE_STEP, MAX_NUM_TOKENS, MODEL_KEYS, PIPELINE_TYPES, STAGES
+from trellis2.pipelines.release import (CASCADE_STEP, MAX_NUM_TOKENS, MODEL_KEYS, OFFICIAL_RUN_SEED, PBR_ATTR_LAYOUT,
+                                        PIPELINE_TYPES, STAGES)
 from trellis2.pipelines.spec import PipelineSpec, SamplerSpec, load_pipeline_models, read_pipeline_spec
 from trellis2.pipelines.stages import FlowStages, GenerationError, ImageInput, StageClock, multi_image_modes
-from trellis2.sparse import SparseTensor
+from trellis2.sparse import SparseTensor, sparse_cat
 
-__all__ = ["GenerationError", "GenerationResult", "ImageTo3DPipeline", "requantize_coords", "DEFAULT_SS_FALLBACK_TOPK"]
+__all__ = ["GenerationError", "GenerationResult", "ImageTo3DPipeline", "Trellis2ImageTo3DPipeline", "requantize_coords",
+           "DEFAULT_SS_FALLBACK_TOPK"]
 
 DEFAULT_SS_FALLBACK_TOPK = 64
 
@@ -75,6 +77,40 @@ class GenerationResult:
     image: Image.Image
     info: dict = field(default_factory=dict)
     views: list[Image.Image] = field(default_factory=list)
+
+    # the fields of the official ``MeshWithVoxel`` that its example scripts read
+    @property
+    def coords(self) -> torch.Tensor:
+        """(N, 3) voxel indices of the O-Voxel."""
+        return self.ovoxel.coords
+
+    @property
+    def attrs(self) -> torch.Tensor:
+        """(N, 6) float PBR attributes in [0, 1], channels as :attr:`layout`."""
+        a = self.ovoxel.attrs
+        return torch.cat([a[k] for k in PBR_ATTR_LAYOUT], 1).float() / 255.0
+
+    @property
+    def layout(self) -> dict[str, slice]:
+        return dict(PBR_ATTR_LAYOUT)
+
+    @property
+    def voxel_size(self) -> float:
+        return 1.0 / self.ovoxel.resolution
+
+    def simplify(self, target_faces: int) -> None:
+        """Reduce the mesh to at most ``target_faces`` faces in place (quadric decimation); the O-Voxel, whose
+        attributes the export samples, is unchanged."""
+        if self.faces.shape[0] <= int(target_faces):
+            return
+        import fast_simplification
+
+        v, f = fast_simplification.simplify(self.vertices.detach().cpu().numpy().astype("float32"),
+                                            self.faces.cpu().numpy().astype("int64"),
+                                            target_reduction=1.0 - int(target_faces) / self.faces.shape[0])
+        self.vertices = torch.from_numpy(v).to(self.vertices.dtype)
+        self.faces = torch.from_numpy(f.astype("int64")).to(self.faces.dtype)
+        self.info.setdefault("mesh", {})["simplified_faces"] = int(self.faces.shape[0])
 
 
 def requantize_coords(coords: torch.Tensor, fine_resolution: int, grid: int) -> torch.Tensor:
@@ -149,17 +185,69 @@ class ImageTo3DPipeline(FlowStages):
     # -- the run -------------------------------------------------------------------------------------
     @torch.no_grad()
     def run(self, image: Union[ImageInput, Sequence[ImageInput]], *, pipeline_type: Optional[str] = None,
-            seed: int = 0, sampler_params: Optional[Mapping[str, Mapping[str, Any]]] = None, preprocess: bool = True,
-            max_num_tokens: Optional[int] = None, progress: bool = True,
-            multi_image: Union[None, str, Mapping[str, Optional[str]]] = None) -> GenerationResult:
+            seed: Optional[int] = None, sampler_params: Optional[Mapping[str, Mapping[str, Any]]] = None,
+            preprocess: Optional[bool] = None, max_num_tokens: Optional[int] = None, progress: bool = True,
+            multi_image: Union[None, str, Mapping[str, Optional[str]]] = None, num_samples: Optional[int] = None,
+            sparse_structure_sampler_params: Optional[Mapping[str, Any]] = None,
+            shape_slat_sampler_params: Optional[Mapping[str, Any]] = None,
+            tex_slat_sampler_params: Optional[Mapping[str, Any]] = None, preprocess_image: Optional[bool] = None,
+            return_latent: Optional[bool] = None) -> Any:
         """Generate the textured O-Voxel of ``image`` (a PIL image or a file path), or of one object from a
         list of its views.
 
-        ``sampler_params``: per-stage overrides ``{stage: {steps, guidance_strength, ...}}`` of the pipeline's
-        samplers; ``preprocess=False`` takes ``image`` as the finished conditioning image; ``multi_image``: how
-        several views condition the stages, one mode for all (``stochastic`` or ``multidiffusion``) or
-        ``{"mode": ..., <stage>: ...}`` (see :func:`~trellis2.pipelines.stages.multi_image_modes`).
+        trellis2's call returns one :class:`GenerationResult` (seed 0 unless given): ``sampler_params``:
+        per-stage overrides ``{stage: {steps, guidance_strength, ...}}`` of the pipeline's samplers;
+        ``preprocess=False`` takes ``image`` as the finished conditioning image; ``multi_image``: how several
+        views condition the stages, one mode for all (``stochastic`` or ``multidiffusion``) or ``{"mode": ...,
+        <stage>: ...}`` (see :func:`~trellis2.pipelines.stages.multi_image_modes`).
+
+        The official call: any of the official keywords ``num_samples``, ``sparse_structure_sampler_params``,
+        ``shape_slat_sampler_params``, ``tex_slat_sampler_params``, ``preprocess_image``, ``return_latent``
+        gives the official return convention instead: a **list** of ``num_samples`` (1) results, sample *i*
+        with seed ``seed + i`` (``seed`` 42 unless given, as the official run), each exactly the single-result
+        run of that seed; with ``return_latent=True`` ``(results, (shape_slat, tex_slat, resolution))``, the
+        denormalised latents batched over the samples (sample *i* is batch entry *i*; ``resolution`` is a list
+        when the 1536 cascade lowered the samples differently). :class:`Trellis2ImageTo3DPipeline` always
+        uses it, so the official ``pipeline.run(image)[0]`` works. The official and trellis2 spellings of the
+        sampler overrides (``<stage>_sampler_params`` / ``sampler_params``) and of preprocessing
+        (``preprocess_image`` / ``preprocess``) cannot be mixed in one call.
         """
+        official = {"num_samples": num_samples, "sparse_structure_sampler_params": sparse_structure_sampler_params,
+                    "shape_slat_sampler_params": shape_slat_sampler_params,
+                    "tex_slat_sampler_params": tex_slat_sampler_params, "preprocess_image": preprocess_image,
+                    "return_latent": return_latent}
+        given = sorted(k for k, v in official.items() if v is not None)
+        per_stage = {s: official[f"{s}_sampler_params"] for s in STAGES if official[f"{s}_sampler_params"] is not None}
+        if per_stage and sampler_params is not None:
+            raise ValueError(f"run: give sampler overrides as sampler_params or as {sorted(per_stage)}'s official "
+                             f"<stage>_sampler_params, not both")
+        if preprocess_image is not None and preprocess is not None:
+            raise ValueError("run: give preprocess (trellis2) or preprocess_image (official), not both")
+        n = 1 if num_samples is None else int(num_samples)
+        if n < 1:
+            raise ValueError(f"run: num_samples must be >= 1, got {num_samples}")
+        if seed is None:
+            seed = OFFICIAL_RUN_SEED if given else 0
+        pre = preprocess if preprocess is not None else (True if preprocess_image is None else bool(preprocess_image))
+        samples = self._run_samples(image, n, int(seed), pipeline_type, sampler_params if not per_stage else per_stage,
+                                    pre, max_num_tokens, progress, multi_image)
+        results = [r for r, _, _ in samples]
+        if not given:
+            return results[0]
+        if not return_latent:
+            return results
+        resolutions = [r.info["resolution"] for r in results]
+        latents = (sparse_cat([s for _, s, _ in samples]), sparse_cat([t for _, _, t in samples]),
+                   resolutions[0] if len(set(resolutions)) == 1 else resolutions)
+        return results, latents
+
+    def _run_samples(self, image: Union[ImageInput, Sequence[ImageInput]], num_samples: int, seed: int,
+                     pipeline_type: Optional[str], sampler_params: Optional[Mapping[str, Mapping[str, Any]]],
+                     preprocess: bool, max_num_tokens: Optional[int], progress: bool,
+                     multi_image: Union[None, str, Mapping[str, Optional[str]]],
+                     ) -> list[tuple[GenerationResult, SparseTensor, SparseTensor]]:
+        """``num_samples`` generations (seeds ``seed``, ``seed + 1``, ...) sharing one preprocessing and one
+        conditioning; each ``(result, shape latent, texture latent)``, the latents denormalised."""
         ptype = pipeline_type or self.default_pipeline_type
         if ptype not in PIPELINE_TYPES:
             raise ValueError(f"pipeline type {ptype!r} is not one of {list(PIPELINE_TYPES)}")
@@ -170,21 +258,31 @@ class ImageTo3DPipeline(FlowStages):
         specs = {s: self.sampler_for(s, sampler_params.get(s)) for s in STAGES}
         modes = multi_image_modes(multi_image, STAGES)
         cap = self.max_num_tokens if max_num_tokens is None else int(max_num_tokens)
-        clock = StageClock(self.device, progress)
-        tokens: dict[str, int] = {}
-        fallbacks: dict[str, Any] = {}
-        gen = torch.Generator("cpu").manual_seed(int(seed))
-        cascade = ptype.endswith("_cascade")
-
-        with clock.stage("preprocess"):
+        shared = StageClock(self.device, progress)
+        with shared.stage("preprocess"):
             views = self._prepare_images(image, preprocess)
-        with clock.stage("condition", total=2):
+        with shared.stage("condition", total=2):
             size = self.conditioner.image_size
             cond_512 = self._condition(views, size)
             cond_1024 = self._condition(views, 2 * size) if ptype != "512" else None
-        tokens["cond_512"] = int(cond_512[0].shape[1])
+        out = []
+        for i in range(num_samples):
+            clock = StageClock(self.device, progress)
+            clock.timings.update(shared.timings)
+            out.append(self._sample_one(views, cond_512, cond_1024, ptype, seed + i, specs, modes, cap, clock))
+        return out
+
+    def _sample_one(self, views: list[Image.Image], cond_512: list[torch.Tensor],
+                    cond_1024: Optional[list[torch.Tensor]], ptype: str, seed: int, specs: dict[str, SamplerSpec],
+                    modes: dict[str, str], cap: int, clock: StageClock,
+                    ) -> tuple[GenerationResult, SparseTensor, SparseTensor]:
+        """Every stage after the conditioning, from noise drawn by one CPU generator seeded with ``seed``."""
+        tokens: dict[str, int] = {"cond_512": int(cond_512[0].shape[1])}
         if cond_1024 is not None:
             tokens["cond_1024"] = int(cond_1024[0].shape[1])
+        fallbacks: dict[str, Any] = {}
+        gen = torch.Generator("cpu").manual_seed(int(seed))
+        cascade = ptype.endswith("_cascade")
 
         # sparse structure
         flow = self.models["sparse_structure_flow_model"]
@@ -251,9 +349,9 @@ class ImageTo3DPipeline(FlowStages):
 
         # material
         key = "tex_slat_flow_model_512" if ptype == "512" else "tex_slat_flow_model_1024"
-        ov.attrs = self._material(self.models[key], self.models["tex_slat_decoder"], slat,
-                                  cond_512 if ptype == "512" else cond_1024, specs["tex_slat"], modes["tex_slat"],
-                                  gen, clock, guide, out.out.coords)
+        ov.attrs, tex = self._material(self.models[key], self.models["tex_slat_decoder"], slat,
+                                       cond_512 if ptype == "512" else cond_1024, specs["tex_slat"],
+                                       modes["tex_slat"], gen, clock, guide, out.out.coords)
 
         with clock.stage("mesh"):
             ov = ov.cpu()
@@ -269,7 +367,7 @@ class ImageTo3DPipeline(FlowStages):
             "mesh": {"vertices": int(verts.shape[0]), "faces": int(faces.shape[0]), "holes_filled": holes},
             "timings_s": clock.timings, "device": str(self.device), "precision": self.precision,
         }
-        return GenerationResult(ov, verts, faces, views[0], info, views)
+        return GenerationResult(ov, verts, faces, views[0], info, views), slat, tex
 
     def _shape_flow(self, key: str, coords: torch.Tensor, cond: list[torch.Tensor], spec: SamplerSpec,
                     multi_mode: str, gen: torch.Generator, clock: StageClock, stage: str) -> SparseTensor:
@@ -294,3 +392,24 @@ class ImageTo3DPipeline(FlowStages):
         result.info["glb"] = summary
         result.info["timings_s"]["glb"] = round(time.perf_counter() - t0, 4)
         return summary
+
+
+class Trellis2ImageTo3DPipeline(ImageTo3DPipeline):
+    """:class:`ImageTo3DPipeline` under the official class name, whose :meth:`run` has the official signature
+    and return convention: a list of ``num_samples`` results (``(results, (shape_slat, tex_slat, resolution))``
+    with ``return_latent``), seed 42 by default, so the official scripts' ``pipeline.run(image)[0]`` works."""
+
+    @torch.no_grad()
+    def run(self, image: Union[ImageInput, Sequence[ImageInput]], num_samples: int = 1, seed: int = OFFICIAL_RUN_SEED,
+            sparse_structure_sampler_params: Optional[Mapping[str, Any]] = None,
+            shape_slat_sampler_params: Optional[Mapping[str, Any]] = None,
+            tex_slat_sampler_params: Optional[Mapping[str, Any]] = None, preprocess_image: bool = True,
+            return_latent: bool = False, pipeline_type: Optional[str] = None, max_num_tokens: Optional[int] = None,
+            *, progress: bool = True, multi_image: Union[None, str, Mapping[str, Optional[str]]] = None) -> Any:
+        """The official ``run``; see :meth:`ImageTo3DPipeline.run` (the official call)."""
+        return super().run(image, num_samples=num_samples, seed=seed,
+                           sparse_structure_sampler_params=sparse_structure_sampler_params or {},
+                           shape_slat_sampler_params=shape_slat_sampler_params or {},
+                           tex_slat_sampler_params=tex_slat_sampler_params or {}, preprocess_image=preprocess_image,
+                           return_latent=return_latent, pipeline_type=pipeline_type, max_num_tokens=max_num_tokens,
+                           progress=progress, multi_image=multi_image)

@@ -27,6 +27,8 @@ __all__ = [
     "OFFICIAL_SAMPLER_NAMES",
     "OFFICIAL_SAMPLER_PARAMS",
     "OFFICIAL_SIGMA_MIN",
+    "OFFICIAL_RUN_SEED",
+    "PBR_ATTR_LAYOUT",
     "PIPELINE_TYPES",
     "DEFAULT_PIPELINE_TYPE",
     "MAX_NUM_TOKENS",
@@ -72,6 +74,12 @@ TEXTURING_RESOLUTION = 1024
 """O-Voxel resolution of the given mesh (the official texturing pipeline's)."""
 
 OFFICIAL_SIGMA_MIN = 1e-5
+
+OFFICIAL_RUN_SEED = 42
+"""The official ``Trellis2ImageTo3DPipeline.run``'s default seed."""
+
+PBR_ATTR_LAYOUT = {"base_color": slice(0, 3), "metallic": slice(3, 4), "roughness": slice(4, 5), "alpha": slice(5, 6)}
+"""Channels of the official ``MeshWithVoxel.attrs`` (the material decoder's output order)."""
 
 OFFICIAL_SAMPLER_NAMES = {
     "FlowEulerSampler": "euler",

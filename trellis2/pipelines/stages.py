@@ -95,16 +95,35 @@ class FlowStages:
                 raise ValueError(f"{name}: normalization lacks {key!r} (mean, std)")
         if precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be fp32 or bf16, got {precision!r}")
-        self.device = torch.device(device)
         self.normalization = {k: LatentNormalization(len(v[0]), v[0], v[1], what=f"{name}: {k} normalization")
                               for k, v in normalization.items() if v is not None}
         self.conditioner = conditioner.eval()
         self.background_remover = background_remover
-        self.low_vram = bool(low_vram) and self.device.type == "cuda"
         self.precision = precision
+        self._modules = list(modules)
+        self._low_vram_requested = bool(low_vram)
+        self.to(device)
+
+    def to(self, device: Union[str, torch.device]):
+        """Run on ``device`` from now on: every model, the conditioner and the background remover move there
+        (with ``low_vram`` on CUDA they stay on the CPU and each moves to the GPU for its own stage only).
+        Returns the pipeline."""
+        self.device = torch.device(device)
+        self.low_vram = self._low_vram_requested and self.device.type == "cuda"
         home = torch.device("cpu") if self.low_vram else self.device
-        for m in (*modules, self.conditioner):
+        for m in (*self._modules, self.conditioner):
             m.to(home)
+        self.background_remover.to(home)
+        return self
+
+    def cuda(self, device: Union[None, int, str, torch.device] = None):
+        """``to`` the current CUDA device (or CUDA device ``device``)."""
+        if device is None:
+            return self.to("cuda")
+        return self.to(torch.device("cuda", device) if isinstance(device, int) else device)
+
+    def cpu(self):
+        return self.to("cpu")
 
     @contextlib.contextmanager
     def _on_device(self, module: nn.Module) -> Iterator[nn.Module]:
@@ -151,10 +170,17 @@ class FlowStages:
         if not images:
             raise ValueError("image: an empty list of images")
         out = []
-        for im in images:
-            if isinstance(im, (str, Path)):
-                im = read_image(im)
-            out.append(preprocess_image(im, self.background_remover) if preprocess else im.convert("RGB"))
+        remover = self.background_remover
+        if self.low_vram and preprocess:
+            remover.to(self.device)
+        try:
+            for im in images:
+                if isinstance(im, (str, Path)):
+                    im = read_image(im)
+                out.append(preprocess_image(im, remover) if preprocess else im.convert("RGB"))
+        finally:
+            if self.low_vram and preprocess:
+                remover.to("cpu")
         return out
 
     def _condition(self, images: Sequence[Image.Image], size: int) -> list[torch.Tensor]:
@@ -173,11 +199,12 @@ class FlowStages:
 
     def _material(self, flow: nn.Module, decoder: nn.Module, shape_slat: SparseTensor, cond: list[torch.Tensor],
                   spec: SamplerSpec, multi_mode: str, gen: torch.Generator, clock: StageClock, guide: SubdivisionGuide,
-                  coords: torch.Tensor) -> dict[str, torch.Tensor]:
+                  coords: torch.Tensor) -> tuple[dict[str, torch.Tensor], SparseTensor]:
         """Stages ``material`` and ``material_decode``: the texture flow from noise with the shape latent
         ``shape_slat`` (denormalised) *normalised* as ``concat_cond``, its output denormalised; the material
         decoder guided by ``guide``, ``·0.5 + 0.5``. Returns uint8 ``base_color`` (N, 3), ``metallic``, ``roughness``,
-        ``alpha`` (N, 1) rows for ``coords`` (N, 4), which the guided decode must land on."""
+        ``alpha`` (N, 1) rows for ``coords`` (N, 4), which the guided decode must land on, and the (denormalised)
+        texture latent."""
         with clock.stage("material", total=int(spec.params["steps"])) as bar:
             noise = shape_slat.replace(self._noise(gen, shape_slat.num_voxels, flow.out_channels))
             shape_cond = self.normalization["shape"].normalize(shape_slat)
@@ -190,4 +217,5 @@ class FlowStages:
                 raise GenerationError("the material decoder did not land on the shape's voxels")
             attrs = decode_material_features(tout.out.feats)
             u8 = (attrs * 255.0).round().to(torch.uint8).cpu()
-        return {"base_color": u8[:, 0:3], "metallic": u8[:, 3:4], "roughness": u8[:, 4:5], "alpha": u8[:, 5:6]}
+        attrs = {"base_color": u8[:, 0:3], "metallic": u8[:, 3:4], "roughness": u8[:, 4:5], "alpha": u8[:, 5:6]}
+        return attrs, tex

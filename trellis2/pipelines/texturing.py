@@ -382,8 +382,8 @@ class TexturingPipeline(FlowStages):
             slat = encoded.latent.replace(encoded.latent.feats.float())
             guide = SubdivisionGuide.from_encoder(encoded)
         key = "tex_slat_flow_model_512" if res <= 512 else "tex_slat_flow_model_1024"
-        ov.attrs = self._material(self.models[key], self.models["tex_slat_decoder"], slat, cond, spec,
-                                  modes["tex_slat"], gen, clock, guide, x.coords)
+        ov.attrs, _ = self._material(self.models[key], self.models["tex_slat_decoder"], slat, cond, spec,
+                                     modes["tex_slat"], gen, clock, guide, x.coords)
 
         with clock.stage("bake"):
             parts = bake_mesh(mesh, ov, texture_size, progress=progress)
