@@ -4,6 +4,9 @@ CPU, see tests/conftest.py)."""
 
 from __future__ import annotations
 
+import shutil
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -52,3 +55,24 @@ def generated_image():
 def make_image():
     """``make_image(size=96, seed=0)`` → a generated RGBA image (for tests that need several)."""
     return synthetic_rgba
+
+
+HF_REPO = "microsoft/TRELLIS.2-4B"
+HF_COMMIT = "0123456789abcdef0123456789abcdef01234567"
+
+
+def write_hf_cache(cache: Path, pipeline_dir: Path, repo: str = HF_REPO, commit: str = HF_COMMIT) -> Path:
+    """A Hugging Face cache (huggingface_hub's layout) holding ``pipeline_dir`` as the ``main`` snapshot of
+    ``repo``; returns the snapshot folder."""
+    root = cache / ("models--" + repo.replace("/", "--"))
+    snapshot = root / "snapshots" / commit
+    shutil.copytree(pipeline_dir, snapshot)
+    (root / "refs").mkdir(parents=True)
+    (root / "refs" / "main").write_text(commit)
+    return snapshot
+
+
+@pytest.fixture
+def make_hf_cache():
+    """``make_hf_cache(cache, pipeline_dir, repo=HF_REPO, commit=HF_COMMIT)`` → the snapshot folder."""
+    return write_hf_cache

@@ -4,6 +4,7 @@ looked when absent, and a local folder always winning over a repo id."""
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -13,17 +14,7 @@ from trellis2.pipelines.hub import PretrainedNotFoundError, cached_snapshot, hf_
 from trellis2.pipelines.spec import read_pipeline_spec, read_texturing_spec
 
 REPO = "microsoft/TRELLIS.2-4B"
-COMMIT = "0123456789abcdef0123456789abcdef01234567"
-
-
-def make_hf_cache(cache: Path, pipeline_dir: Path, repo: str = REPO, commit: str = COMMIT) -> Path:
-    """A Hugging Face cache holding ``pipeline_dir`` as the ``main`` snapshot of ``repo``; returns the snapshot."""
-    root = cache / ("models--" + repo.replace("/", "--"))
-    snapshot = root / "snapshots" / commit
-    shutil.copytree(pipeline_dir, snapshot)
-    (root / "refs").mkdir(parents=True)
-    (root / "refs" / "main").write_text(commit)
-    return snapshot
+COMMIT = "0123456789abcdef0123456789abcdef01234567"  # the make_hf_cache fixture's default
 
 
 def test_cache_location_follows_the_hugging_face_variables(monkeypatch, tmp_path):
@@ -43,7 +34,7 @@ def test_repo_id_spelling():
         assert not is_repo_id(not_id), not_id
 
 
-def test_repo_id_resolves_to_the_refs_main_snapshot(monkeypatch, tmp_path, tiny_pipeline_dir):
+def test_repo_id_resolves_to_the_refs_main_snapshot(monkeypatch, tmp_path, tiny_pipeline_dir, make_hf_cache):
     cache = tmp_path / "hub"
     snapshot = make_hf_cache(cache, tiny_pipeline_dir)
     # an older snapshot next to it must not be picked: refs/main names the revision
@@ -71,7 +62,7 @@ def test_absent_repo_id_names_where_it_looked(monkeypatch, tmp_path):
     assert isinstance(err.value, FileNotFoundError)
 
 
-def test_ref_naming_a_missing_snapshot_is_reported(monkeypatch, tmp_path, tiny_pipeline_dir):
+def test_ref_naming_a_missing_snapshot_is_reported(monkeypatch, tmp_path, tiny_pipeline_dir, make_hf_cache):
     cache = tmp_path / "hub"
     snapshot = make_hf_cache(cache, tiny_pipeline_dir)
     shutil.rmtree(snapshot)
@@ -81,7 +72,7 @@ def test_ref_naming_a_missing_snapshot_is_reported(monkeypatch, tmp_path, tiny_p
         resolve_pretrained(REPO)
 
 
-def test_local_folder_wins_over_the_cache(monkeypatch, tmp_path, tiny_pipeline_dir):
+def test_local_folder_wins_over_the_cache(monkeypatch, tmp_path, tiny_pipeline_dir, make_hf_cache):
     cache = tmp_path / "hub"
     make_hf_cache(cache, tiny_pipeline_dir)
     monkeypatch.setenv("HF_HUB_CACHE", str(cache))
@@ -91,11 +82,10 @@ def test_local_folder_wins_over_the_cache(monkeypatch, tmp_path, tiny_pipeline_d
     assert read_pipeline_spec(REPO).root == Path(REPO)
 
 
-def test_other_repo_checkpoint_entry_falls_back_to_its_cached_snapshot(monkeypatch, tmp_path, tiny_pipeline_dir):
+def test_other_repo_checkpoint_entry_falls_back_to_its_cached_snapshot(monkeypatch, tmp_path, tiny_pipeline_dir,
+                                                                        make_hf_cache):
     """The release's SS decoder entry names a checkpoint of another repo (TRELLIS v1): with that repo cached
     and the file absent from the folder, the entry resolves into that repo's snapshot."""
-    import json
-
     cache = tmp_path / "hub"
     snapshot = make_hf_cache(cache, tiny_pipeline_dir)
     other = cache / "models--microsoft--TRELLIS-image-large" / "snapshots" / COMMIT / "ckpts"
