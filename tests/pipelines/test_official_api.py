@@ -43,7 +43,11 @@ def test_official_example_calling_code(make_hf_cache, monkeypatch, tmp_path, tin
     assert mesh.vertices.shape[1] == 3 and mesh.faces.shape[1] == 3 and mesh.faces.shape[0] > 0
     assert mesh.attrs.shape == (mesh.coords.shape[0], 6) and mesh.coords.shape[1] == 3
     assert 0.0 <= float(mesh.attrs.min()) and float(mesh.attrs.max()) <= 1.0
-    assert mesh.voxel_size == 1.0 / mesh.ovoxel.resolution
+    assert mesh.voxel_size == pytest.approx(1.0 / mesh.ovoxel.resolution)
+    assert mesh.origin.tolist() == [-0.5, -0.5, -0.5]
+    # the vertices lie in the grid that coords index (to a voxel: dual vertices may sit on a voxel's border)
+    lo, hi = mesh.vertices.min(0).values, mesh.vertices.max(0).values
+    assert bool((lo >= -0.5 - mesh.voxel_size).all()) and bool((hi <= 0.5 + mesh.voxel_size).all())
     base = (mesh.attrs[:, mesh.layout["base_color"]] * 255).round().to(torch.uint8)
     assert torch.equal(base, mesh.ovoxel.attrs["base_color"])
     assert torch.equal((mesh.attrs[:, mesh.layout["roughness"]] * 255).round().to(torch.uint8),

@@ -96,7 +96,13 @@ class GenerationResult:
 
     @property
     def voxel_size(self) -> float:
-        return 1.0 / self.ovoxel.resolution
+        """The voxels' edge (1/R: the generated O-Voxel spans the unit cube)."""
+        return float(self.ovoxel.voxel_size[0])
+
+    @property
+    def origin(self) -> torch.Tensor:
+        """(3,) the grid's lower corner (−0.5 on every axis for a generated O-Voxel)."""
+        return self.ovoxel.aabb[0]
 
     def simplify(self, target_faces: int) -> None:
         """Reduce the mesh to at most ``target_faces`` faces in place (quadric decimation); the O-Voxel, whose
