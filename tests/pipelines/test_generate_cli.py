@@ -124,3 +124,17 @@ def test_configuration_errors_exit_2(tiny_pipeline_dir, tmp_path, capsys, make_i
         err = capsys.readouterr().err.strip()
         assert err.startswith(f"trellis2.generate: {option}: ") and len(err.splitlines()) == 1, err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_repo_id_not_in_the_hugging_face_cache_exits_2_naming_the_cache(tmp_path, capsys, make_image, monkeypatch):
+    from trellis2.generate.runner import run
+
+    make_image().save(tmp_path / "a.png")
+    (tmp_path / "hub").mkdir()
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hub"))
+    monkeypatch.chdir(tmp_path)
+    assert run(_compose(f"image={tmp_path / 'a.png'}", "pipeline=microsoft/TRELLIS.2-4B",
+                        f"output={tmp_path / 'out'}")) == 2
+    err = capsys.readouterr().err
+    assert str(tmp_path / "hub") in err and "nothing is downloaded" in err
+    assert not (tmp_path / "out").exists()
