@@ -33,6 +33,13 @@ mean of the per-image velocities; see :mod:`trellis2.flow.samplers`). One image 
 Every noise tensor is drawn from one CPU generator seeded with ``seed``, so a run is reproducible. With
 ``low_vram`` on CUDA each model is moved to the GPU for its own stage only. Each stage shows a tqdm bar
 and is timed (``info["timings_s"]``).
+
+The official calling convention works too (as its example scripts write it): ``from_pretrained`` takes a
+Hugging Face repo id found in the local cache (:mod:`trellis2.pipelines.hub`), ``cuda()`` / ``to(device)``
+return the pipeline, and ``run`` with the official keywords (``num_samples``, ``<stage>_sampler_params``,
+``preprocess_image``, ``return_latent``), or :class:`Trellis2ImageTo3DPipeline`'s ``run`` always, returns a
+list of results whose fields include those of the official ``MeshWithVoxel`` that its export reads. What still
+differs is listed in ``docs/differences.md`` ("Python API").
 """
 
 from __future__ import annotations
