@@ -10,7 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from trellis2.pipelines.hub import PretrainedNotFoundError, cached_snapshot, hf_hub_cache, is_repo_id, resolve_pretrained
+from trellis2.pipelines.hub import (PretrainedNotFoundError, cached_snapshot, hf_hub_cache, is_repo_id,
+                                   resolve_pretrained)
 from trellis2.pipelines.spec import read_pipeline_spec, read_texturing_spec
 
 REPO = "microsoft/TRELLIS.2-4B"

@@ -22,7 +22,8 @@ def _same(a: GenerationResult, b: GenerationResult) -> bool:
             and all(torch.equal(a.ovoxel.attrs[k], b.ovoxel.attrs[k]) for k in a.ovoxel.attrs))
 
 
-def test_official_example_calling_code(make_hf_cache, monkeypatch, tmp_path, tiny_pipeline_dir, generated_image, one_torch_thread):
+def test_official_example_calling_code(make_hf_cache, monkeypatch, tmp_path, tiny_pipeline_dir, generated_image,
+                                       one_torch_thread):
     """The official example.py's calls, in its order, with only the paths changed (and a smaller texture)."""
     make_hf_cache(tmp_path / "hub", tiny_pipeline_dir)
     monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hub"))

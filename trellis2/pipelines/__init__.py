@@ -5,8 +5,8 @@
 from trellis2.pipelines.background import (BackgroundRemover, BiRefNetRemover, ModelFileNotFoundError,
                                            NoBackgroundRemoval, RembgRemover, build_background_remover)
 from trellis2.pipelines.hub import PretrainedNotFoundError, hf_hub_cache
-from trellis2.pipelines.image_to_3d import (GenerationError, GenerationResult, ImageTo3DPipeline, Trellis2ImageTo3DPipeline,
-                                           requantize_coords)
+from trellis2.pipelines.image_to_3d import (GenerationError, GenerationResult, ImageTo3DPipeline,
+                                           Trellis2ImageTo3DPipeline, requantize_coords)
 from trellis2.pipelines.preprocess import ImageReadError, preprocess_image, read_image
 from trellis2.pipelines.release import MODEL_KEYS, PAPER_MODEL_CONFIGS, PIPELINE_TYPES, paper_pipeline_args
 from trellis2.pipelines.spec import (PipelineConfigError, PipelineSpec, SamplerSpec, read_pipeline_spec,

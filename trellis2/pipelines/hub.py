@@ -47,8 +47,10 @@ def cached_snapshot(repo_id: str, revision: str = "main", cache: Optional[Path] 
     if snapshot.is_dir():
         return snapshot
     found = sorted(p.name for p in (repo / "snapshots").iterdir()) if (repo / "snapshots").is_dir() else []
-    detail = (f"{ref} names {commit!r} but {snapshot} does not exist" if ref.is_file()
-              else f"no {ref}" + (f" (snapshots there: {', '.join(found)})" if found else f" and no {repo / 'snapshots'}"))
+    if ref.is_file():
+        detail = f"{ref} names {commit!r} but {snapshot} does not exist"
+    else:
+        detail = f"no {ref}" + (f" (snapshots there: {', '.join(found)})" if found else f" and no {repo / 'snapshots'}")
     raise PretrainedNotFoundError(
         f"{repo_id!r} is not a local folder and not in the Hugging Face cache {cache} ({detail}); nothing is "
         f"downloaded: fetch it first (`huggingface-cli download {repo_id}`), point HF_HUB_CACHE or HF_HOME at the "
