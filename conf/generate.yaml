@@ -41,6 +41,10 @@ multi_image:               # how several views of one object condition each flow
   shape_slat: null
   tex_slat: null
   per_folder: false        # image=DIR: each subfolder is one object, its images the views
+lora_scale:                # per-stage scale of the pipeline's LoRA adapters (pipeline.yaml `adapters`), a number
+  sparse_structure: null   # >= 0 multiplying alpha/r: 0 = the base models exactly; null: the adapter entry's
+  shape_slat: null         # scale (default 1); a stage without adapters is refused (texturing: tex_slat only)
+  tex_slat: null
 max_num_tokens: null       # the 1536 cascade's token cap (null: 49152)
 ss_fallback_topk: null     # occupancy cells kept when none is > 0 (null: 64)
 decimation_target: null    # GLB face budget (null: 1,000,000; texturing keeps the mesh's faces)

@@ -4,7 +4,7 @@ outputs.
 * :func:`check_command_line` — every ``key=value`` of the command line names a setting of
   ``conf/generate.yaml`` (a misspelled key names the closest one);
 * :func:`check_options` — the values: ``texture_size`` a power of two, ``decimation_target`` and the
-  sampler ``steps`` positive, ``device`` one that exists here, ...;
+  sampler ``steps`` positive, ``lora_scale.<stage>`` a number >= 0, ``device`` one that exists here, ...;
 * :func:`output_names` — one output name per input, unique: an input's file stem, or ``<stem>_<suffix>``
   for inputs that share a stem (``x.png`` and ``x.webp`` give ``x_png`` and ``x_webp``);
 * :func:`check_inputs_kept` — no output file of a run is one of its inputs (``image=DIR output=DIR`` would
@@ -133,6 +133,9 @@ def check_options(cfg: DictConfig, *, cuda_devices: int) -> None:
     samplers = OmegaConf.to_container(cfg.samplers, resolve=True)
     for stage, params in samplers.items():
         _check_sampler(f"samplers.{stage}", params or {})
+    for stage, scale in OmegaConf.to_container(cfg.lora_scale, resolve=True).items():
+        if scale is not None and not (_is_number(scale) and scale >= 0):
+            raise OptionError(f"lora_scale.{stage}: {scale!r} is not a number >= 0 (0: the base models)")
 
 
 def output_names(inputs: Sequence[Path]) -> list[str]:

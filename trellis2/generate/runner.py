@@ -144,6 +144,10 @@ def _sampler_overrides(cfg: DictConfig) -> dict[str, dict]:
     return {k: _drop_none(dict(v)) for k, v in OmegaConf.to_container(cfg.samplers, resolve=True).items()}
 
 
+def _lora_scale(cfg: DictConfig) -> dict[str, float]:
+    return _drop_none(OmegaConf.to_container(cfg.lora_scale, resolve=True))
+
+
 def _remover(cfg: DictConfig) -> Any:
     return OmegaConf.to_container(cfg.background_remover, resolve=True) \
         if isinstance(cfg.background_remover, DictConfig) else cfg.background_remover
@@ -181,13 +185,18 @@ def texture(cfg: DictConfig) -> int:
         other = sorted(k for k, v in samplers.items() if v and k != "tex_slat")
         if other:
             raise ValueError(f"samplers.{other[0]}: texturing samples tex_slat only")
+        lora_scale = _lora_scale(cfg)
+        other = sorted(k for k in lora_scale if k not in TEXTURING_STAGES)
+        if other:
+            raise ValueError(f"lora_scale.{other[0]}: texturing samples tex_slat only")
         spec = read_texturing_spec(str(cfg.pipeline))
         spec.samplers["tex_slat"] = spec.samplers["tex_slat"].with_overrides(samplers.get("tex_slat"),
                                                                             where="samplers.tex_slat")
         with _loading_bars(bool(cfg.progress)):
             pipe = TexturingPipeline.from_spec(spec, device=_device(str(cfg.device)),
                                                background_remover=_remover(cfg), low_vram=cfg.low_vram,
-                                               precision=str(cfg.precision), resolution=cfg.resolution)
+                                               precision=str(cfg.precision), resolution=cfg.resolution,
+                                               lora_scale=lora_scale)
     except (ImageReadError, AssetLoadError, MeshInputError, *_CONFIG_ERRORS) as exc:
         print(_error_line(exc), file=sys.stderr)
         return EXIT_CONFIG_ERROR
@@ -243,7 +252,7 @@ def generate(cfg: DictConfig) -> int:
         with _loading_bars(bool(cfg.progress)):
             pipe = ImageTo3DPipeline.from_spec(
                 spec, device=_device(str(cfg.device)), background_remover=_remover(cfg), low_vram=cfg.low_vram,
-                precision=str(cfg.precision),
+                precision=str(cfg.precision), lora_scale=_lora_scale(cfg),
                 **_drop_none({"max_num_tokens": cfg.max_num_tokens, "ss_fallback_topk": cfg.ss_fallback_topk}))
     except _CONFIG_ERRORS as exc:
         print(_error_line(exc), file=sys.stderr)

@@ -13,6 +13,9 @@ files (PEFT's own format) and merging them into full weights.
 * :func:`export_adapters` writes them from any checkpoint of a LoRA run (its EMA weights by default);
   :func:`merge_adapter` adds them to base weights and writes ``<out>.json`` + ``<out>.safetensors`` in the
   base's own layout (a trellis2 export or an official checkpoint).
+* :func:`load_adapter` puts an adapter folder on a loaded base model for inference (peft's LoRA layers, not
+  merged); :func:`set_adapter_scale` multiplies its ``alpha / r`` by a scale (0 switches the adapter layers
+  off: the module then computes exactly what the base does), :func:`has_adapter` / :func:`adapter_scale` ask.
 """
 
 from __future__ import annotations
@@ -25,10 +28,12 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping, Optional, Union
 
 import torch
-from peft import LoraConfig, PeftModel, get_peft_model_state_dict, inject_adapter_in_model
+from peft import (LoraConfig, PeftModel, get_peft_model_state_dict, inject_adapter_in_model,
+                  set_peft_model_state_dict)
+from peft.tuners.lora import LoraLayer
 from peft.utils import CONFIG_NAME, SAFETENSORS_WEIGHTS_NAME
 from safetensors import safe_open
-from safetensors.torch import save_file
+from safetensors.torch import load_file, save_file
 from torch import nn
 
 from trellis2.models.finetune import LORA_TARGETS, FinetuneError
@@ -60,6 +65,10 @@ __all__ = [
     "read_adapter_metadata",
     "export_adapters",
     "merge_adapter",
+    "load_adapter",
+    "has_adapter",
+    "set_adapter_scale",
+    "adapter_scale",
 ]
 
 ADAPTER_NAME = "default"  # peft's adapter name inside the model
@@ -275,3 +284,68 @@ def merge_adapter(base: Union[str, Path], adapter_dir: Union[str, Path], out: Un
     normal_permissions(out_weights)
     shutil.copyfile(base_config, out_config)
     return [out_config, out_weights]
+
+
+# --- inference -----------------------------------------------------------------------------------------
+def load_adapter(module: nn.Module, adapter_dir: Union[str, Path], *, check_base: bool = True,
+                 what: str = "model") -> dict[str, Any]:
+    """Put the adapters of ``adapter_dir`` on ``module`` (its base weights) in place, unmerged, at scale 1;
+    returns their ``trellis2`` metadata. With ``check_base`` the module must hash as the metadata records
+    (:class:`FinetuneError` otherwise; adapter files without that record are not checked)."""
+    adapter_dir = Path(adapter_dir)
+    metadata = read_adapter_metadata(adapter_dir)
+    if not (adapter_dir / CONFIG_NAME).is_file():
+        raise FileNotFoundError(f"no {CONFIG_NAME} in {adapter_dir} (an adapter folder holds it and "
+                                f"{SAFETENSORS_WEIGHTS_NAME})")
+    recorded = metadata.get("base_hash")
+    if check_base and recorded:
+        digest = base_hash(module)
+        if recorded != digest:
+            raise FinetuneError(f"{adapter_dir} was trained on other base weights (hash {recorded}) than {what} "
+                                f"(hash {digest}); give the adapter the base it was trained on, or set "
+                                "check_base: false in its entry")
+    config = LoraConfig.from_pretrained(str(adapter_dir))
+    check_targets(module, config.target_modules, what)
+    inject_adapter_in_model(config, module, adapter_name=ADAPTER_NAME)
+    state = {k[len(_FILE_PREFIX):] if k.startswith(_FILE_PREFIX) else k: v
+             for k, v in load_file(str(adapter_dir / SAFETENSORS_WEIGHTS_NAME)).items()}
+    result = set_peft_model_state_dict(module, state, adapter_name=ADAPTER_NAME)
+    missing = [k for k in result.missing_keys if "lora_" in k]
+    if missing or result.unexpected_keys:
+        raise FinetuneError(f"{adapter_dir}: its tensors do not fit {what} ({len(missing)} adapter tensors missing, "
+                            f"e.g. {missing[:3]}; {len(result.unexpected_keys)} unexpected, e.g. "
+                            f"{list(result.unexpected_keys)[:3]})")
+    module.requires_grad_(False)
+    return metadata
+
+
+def _lora_layers(module: nn.Module) -> list[LoraLayer]:
+    return [m for m in module.modules() if isinstance(m, LoraLayer)]
+
+
+def has_adapter(module: nn.Module) -> bool:
+    """Whether ``module`` holds peft LoRA layers."""
+    return bool(_lora_layers(module))
+
+
+def set_adapter_scale(module: nn.Module, scale: float) -> None:
+    """Scale every adapter of ``module``: ``scale · alpha / r`` (peft's ``set_scale``); at 0 the adapter
+    layers are switched off, so the module computes its base output exactly (no added zeros)."""
+    scale = float(scale)
+    if not scale >= 0.0:
+        raise ValueError(f"an adapter scale is a number >= 0, got {scale!r}")
+    layers = _lora_layers(module)
+    if not layers:
+        raise ValueError(f"{type(module).__name__} holds no adapters")
+    for layer in layers:
+        layer.set_scale(ADAPTER_NAME, scale)
+        layer.enable_adapters(scale != 0.0)
+        layer.requires_grad_(False)
+
+
+def adapter_scale(module: nn.Module) -> float:
+    """The scale :func:`set_adapter_scale` gave ``module``'s adapters (1 after :func:`load_adapter`)."""
+    layer = _lora_layers(module)[0]
+    if layer.disable_adapters:
+        return 0.0
+    return float(layer.scaling[ADAPTER_NAME] * layer.r[ADAPTER_NAME] / layer.lora_alpha[ADAPTER_NAME])

@@ -131,9 +131,11 @@ class ImageTo3DPipeline(FlowStages):
     # -- loading -------------------------------------------------------------------------------------
     @classmethod
     def from_spec(cls, spec: PipelineSpec, *, device: Union[str, torch.device] = "cpu",
-                  background_remover: Any = None, low_vram: Optional[bool] = None, **kwargs: Any) -> "ImageTo3DPipeline":
-        """Load every model, the conditioner and the background remover of a parsed pipeline folder."""
-        models = load_pipeline_models(spec)
+                  background_remover: Any = None, low_vram: Optional[bool] = None,
+                  lora_scale: Optional[Mapping[str, Optional[float]]] = None, **kwargs: Any) -> "ImageTo3DPipeline":
+        """Load every model, the conditioner and the background remover of a parsed pipeline folder, with the
+        folder's LoRA adapters on; ``lora_scale`` (``{stage: scale}``) overrides their scales (0: the base)."""
+        models = load_pipeline_models(spec, lora_scale=lora_scale)
         conditioner = spec.build_conditioner()
         remover = spec.build_remover(background_remover)
         return cls(models, spec.samplers, spec.normalization, conditioner, remover,
@@ -143,7 +145,8 @@ class ImageTo3DPipeline(FlowStages):
     @classmethod
     def from_pretrained(cls, path: Union[str, Path], **kwargs: Any) -> "ImageTo3DPipeline":
         """A pipeline folder in the official layout (``pipeline.json`` + ``ckpts/``), trellis2's own
-        (``pipeline.yaml`` + exported modules) or a mix (see :mod:`trellis2.pipelines.spec`)."""
+        (``pipeline.yaml`` + exported modules, optionally over a ``base`` folder and with ``adapters``) or a
+        mix (see :mod:`trellis2.pipelines.spec`); ``kwargs`` as :meth:`from_spec`'s (``lora_scale`` too)."""
         return cls.from_spec(read_pipeline_spec(path), **kwargs)
 
     # -- the run -------------------------------------------------------------------------------------
@@ -269,6 +272,8 @@ class ImageTo3DPipeline(FlowStages):
             "mesh": {"vertices": int(verts.shape[0]), "faces": int(faces.shape[0]), "holes_filled": holes},
             "timings_s": clock.timings, "device": str(self.device), "precision": self.precision,
         }
+        if self.lora_scales:
+            info["lora_scale"] = self.lora_scales
         return GenerationResult(ov, verts, faces, views[0], info, views)
 
     def _shape_flow(self, key: str, coords: torch.Tensor, cond: list[torch.Tensor], spec: SamplerSpec,

@@ -24,6 +24,7 @@ from typing import Any, Callable, Mapping
 __all__ = [
     "MODEL_KEYS",
     "STAGES",
+    "STAGE_FLOW_MODELS",
     "OFFICIAL_SAMPLER_NAMES",
     "OFFICIAL_SAMPLER_PARAMS",
     "OFFICIAL_SIGMA_MIN",
@@ -56,6 +57,13 @@ MODEL_KEYS = (
 
 STAGES = ("sparse_structure", "shape_slat", "tex_slat")
 """Sampler blocks: ``pipeline.json`` keys ``<stage>_sampler``."""
+
+STAGE_FLOW_MODELS = {
+    "sparse_structure": ("sparse_structure_flow_model",),
+    "shape_slat": ("shape_slat_flow_model_512", "shape_slat_flow_model_1024"),
+    "tex_slat": ("tex_slat_flow_model_512", "tex_slat_flow_model_1024"),
+}
+"""The flow models each stage samples with (what ``lora_scale.<stage>`` scales the adapters of)."""
 
 TEXTURING_MODEL_KEYS = (
     "shape_slat_encoder",

@@ -22,10 +22,12 @@ from tqdm.auto import tqdm
 
 from trellis2.flow.normalization import LatentNormalization
 from trellis2.flow.samplers import DEFAULT_MULTI_MODE, MULTI_MODES
+from trellis2.models.adapters import adapter_scale, has_adapter, set_adapter_scale
 from trellis2.models.conditioners import ImageConditioner
 from trellis2.models.scvae import SubdivisionGuide, decode_material_features
 from trellis2.pipelines.background import BackgroundRemover
 from trellis2.pipelines.preprocess import preprocess_image, read_image
+from trellis2.pipelines.release import STAGE_FLOW_MODELS
 from trellis2.pipelines.spec import SamplerSpec
 from trellis2.sparse import SparseTensor
 
@@ -85,6 +87,25 @@ class FlowStages:
     """
 
     samplers: dict[str, SamplerSpec]
+    models: dict[str, nn.Module]
+
+    def _adapted(self, stage: str) -> list[nn.Module]:
+        return [self.models[k] for k in STAGE_FLOW_MODELS.get(stage, ()) if k in self.models
+                and has_adapter(self.models[k])]
+
+    @property
+    def lora_scales(self) -> dict[str, float]:
+        """``{stage: scale}`` of the stages whose flow models carry LoRA adapters (none: ``{}``)."""
+        return {s: max(adapter_scale(m) for m in self._adapted(s)) for s in STAGE_FLOW_MODELS if self._adapted(s)}
+
+    def set_lora_scale(self, stage: str, scale: float) -> None:
+        """Scale the adapters of ``stage``'s flow models (``scale · alpha / r``; 0: exactly the base models)."""
+        adapted = self._adapted(stage)
+        if not adapted:
+            have = f"the adapted stages: {', '.join(self.lora_scales)}" if self.lora_scales else "no adapters"
+            raise ValueError(f"lora_scale.{stage}: no adapter on this stage (this pipeline has {have})")
+        for module in adapted:
+            set_adapter_scale(module, scale)
 
     def _setup(self, normalization: Mapping[str, tuple], conditioner: ImageConditioner,
                background_remover: BackgroundRemover, modules, *, low_vram: bool,

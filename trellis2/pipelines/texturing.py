@@ -313,14 +313,16 @@ class TexturingPipeline(FlowStages):
     @classmethod
     def from_spec(cls, spec: PipelineSpec, *, device: Union[str, torch.device] = "cpu",
                   background_remover: Any = None, low_vram: Optional[bool] = None,
-                  resolution: Optional[int] = None, **kwargs: Any) -> "TexturingPipeline":
+                  resolution: Optional[int] = None, lora_scale: Optional[Mapping[str, Optional[float]]] = None,
+                  **kwargs: Any) -> "TexturingPipeline":
         """Load the models, the conditioner and the background remover of a parsed texturing pipeline
-        (:func:`~trellis2.pipelines.spec.read_texturing_spec`); ``resolution`` overrides the file's."""
+        (:func:`~trellis2.pipelines.spec.read_texturing_spec`); ``resolution`` overrides the file's,
+        ``lora_scale`` (``{"tex_slat": scale}``) the scale of its adapters."""
         if "tex_slat" not in spec.samplers:
             raise PipelineConfigError(f"{spec.source}: not a texturing pipeline (no tex_slat sampler)")
         if resolution is None:
             resolution = spec.extra.get("resolution", TEXTURING_RESOLUTION)
-        models = load_pipeline_models(spec, TEXTURING_MODEL_KEYS)
+        models = load_pipeline_models(spec, TEXTURING_MODEL_KEYS, lora_scale=lora_scale)
         _check_resolution(resolution, models["shape_slat_encoder"])  # before the conditioner loads
         return cls(models, spec.samplers["tex_slat"], spec.normalization, spec.build_conditioner(),
                    spec.build_remover(background_remover), resolution=resolution,
