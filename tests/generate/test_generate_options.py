@@ -54,6 +54,9 @@ def test_an_output_over_an_input_is_refused_and_another_folder_is_fine(tmp_path)
     ("precision=fp16", "precision"),
     ("device=gpu", "device"),
     ("device=cuda", "device"),
+    ("lora_scale.shape_slat=-0.5", "lora_scale.shape_slat"),
+    ("lora_scale.tex_slat=strong", "lora_scale.tex_slat"),
+    ("lora_scale.sparse_structure=true", "lora_scale.sparse_structure"),
 ])
 def test_a_bad_value_names_its_setting(override, option):
     with pytest.raises(OptionError) as err:
@@ -65,7 +68,7 @@ def test_a_bad_value_names_its_setting(override, option):
 def test_good_values_pass_and_cuda_needs_a_device():
     check_options(_compose(), cuda_devices=0)
     check_options(_compose("texture_size=1024", "decimation_target=5000", "samplers.shape_slat.steps=1",
-                           "device=cpu"), cuda_devices=0)
+                           "device=cpu", "lora_scale.shape_slat=0", "lora_scale.tex_slat=0.7"), cuda_devices=0)
     check_options(_compose("device=cuda"), cuda_devices=1)
     with pytest.raises(OptionError, match="^device: cuda:1 .*1 CUDA device"):
         check_options(_compose("device=cuda:1"), cuda_devices=1)
@@ -80,5 +83,7 @@ def test_a_misspelled_key_names_the_closest_setting():
         check_command_line(["samplers.shape_slat.step=3"], CONFIG_FILE)
     with pytest.raises(OptionError, match="^bogus_key_xyz: not a setting"):
         check_command_line(["+bogus_key_xyz=1"], CONFIG_FILE)
+    with pytest.raises(OptionError, match=r"^lora_scale.shape: not a setting \(did you mean 'lora_scale.shape_slat'"):
+        check_command_line(["lora_scale.shape=0.7"], CONFIG_FILE)
     check_command_line(["image=a.png", "samplers.tex_slat.steps=2", "hydra.run.dir=.", "--cfg", "job",
                         "background_remover=rembg", "++threads=1"], CONFIG_FILE)

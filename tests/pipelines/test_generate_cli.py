@@ -118,9 +118,16 @@ def test_configuration_errors_exit_2(tiny_pipeline_dir, tmp_path, capsys, make_i
     assert "nope" in capsys.readouterr().err
     # bad values: one line naming the setting, before the pipeline folder is even read (it does not exist)
     for override, option in [("texture_size=1000", "texture_size"), ("decimation_target=-5", "decimation_target"),
-                             ("samplers.shape_slat.steps=0", "samplers.shape_slat.steps")]:
+                             ("samplers.shape_slat.steps=0", "samplers.shape_slat.steps"),
+                             ("lora_scale.shape_slat=-1", "lora_scale.shape_slat")]:
         assert run(_compose(f"image={tmp_path / 'a.png'}", f"pipeline={tmp_path / 'nowhere'}",
                             f"output={tmp_path / 'out'}", override)) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith(f"trellis2.generate: {option}: ") and len(err.splitlines()) == 1, err
+    # a LoRA scale for a stage without adapters: one line naming the adapted stages, before any model loads
+    assert run(_compose(f"image={tmp_path / 'a.png'}", f"pipeline={tiny_pipeline_dir}", out,
+                        "lora_scale.shape_slat=0.7")) == 2
+    err = capsys.readouterr().err.strip()
+    assert "lora_scale.shape_slat: no adapter on this stage (this pipeline has no adapters" in err, err
+    assert len(err.splitlines()) == 1
     assert not (tmp_path / "out").exists()

@@ -5,41 +5,23 @@ clear error."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import pytest
 import torch
 import yaml
 
-from trellis2.models.adapters import add_lora, base_hash, has_adapter, merge_adapter, write_adapter
-from trellis2.models.finetune import FinetuneError, check_finetune
+from trellis2.models.adapters import has_adapter, merge_adapter
+from trellis2.models.finetune import FinetuneError
 from trellis2.models.loading import load_model
 from trellis2.pipelines import ImageTo3DPipeline, PipelineConfigError, read_pipeline_spec
-from trellis2.pipelines.spec import model_files
+from trellis2.pipelines.release import STAGE_FLOW_MODELS
+from trellis2.pipelines.tiny import make_tiny_adapted_pipeline
 from trellis2.sparse import SparseTensor
 
 ADAPTED = "shape_slat_flow_model_512"
-LORA = {"mode": "lora", "rank": 2, "alpha": 4, "dropout": 0.0, "targets": ["attention", "mlp"]}
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
-def _adapter(base_dir: Path, out: Path, seed: int = 0) -> Path:
-    """An adapter on the tiny pipeline's 512 shape flow, A and B random (non-zero), in PEFT's format."""
-    config, weights = model_files(read_pipeline_spec(base_dir), ADAPTED)
-    model = load_model(config, weights=weights, strict=False)
-    spec = check_finetune(LORA)
-    digest = base_hash(model)
-    keys = add_lora(model, spec)
-    params = dict(model.named_parameters())
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        for name in keys:
-            params[name].copy_(torch.randn(params[name].shape, generator=g) * 0.3)
-    write_adapter(out, {k: params[n] for n, k in keys.items()}, spec,
-                  {"base_hash": digest, "stage": "shape_slat", "module": "model"})
-    return out
 
 
 def _write_yaml(folder: Path, content: dict) -> Path:
@@ -50,12 +32,9 @@ def _write_yaml(folder: Path, content: dict) -> Path:
 
 @pytest.fixture(scope="module")
 def adapted_dir(tiny_pipeline_dir, tmp_path_factory):
-    """``<tmp>/adapted/pipeline.yaml``: the tiny pipeline as base (referenced by a relative path), one adapter."""
-    root = tmp_path_factory.mktemp("lora")
+    """``<tmp>/adapted/pipeline.yaml``: the tiny pipeline as base (a relative path), adapters on both shape flows."""
     torch.set_num_threads(1)
-    _adapter(tiny_pipeline_dir, root / "adapted" / "adapters" / "shape")
-    base = os.path.relpath(tiny_pipeline_dir, root / "adapted")
-    return _write_yaml(root / "adapted", {"base": base, "adapters": {ADAPTED: {"path": "adapters/shape"}}})
+    return make_tiny_adapted_pipeline(tiny_pipeline_dir, tmp_path_factory.mktemp("lora") / "adapted")
 
 
 def _glb(pipe: ImageTo3DPipeline, image, path: Path) -> bytes:
@@ -69,9 +48,10 @@ def test_a_yaml_over_a_base_folder_references_its_models(adapted_dir, tiny_pipel
     for key in base.models:
         assert spec.model_path(key) == base.model_path(key)  # the base's files, not copies
     assert spec.conditioner_spec() == base.conditioner_spec()
-    assert set(spec.adapters) == {ADAPTED} and spec.adapters[ADAPTED].path == adapted_dir / "adapters" / "shape"
+    assert set(spec.adapters) == set(STAGE_FLOW_MODELS["shape_slat"])
+    assert spec.adapters[ADAPTED].path == adapted_dir / "adapters" / ADAPTED
     assert spec.adapter_stages() == {"shape_slat": 1.0}
-    assert [p.name for p in adapted_dir.rglob("*.safetensors")] == ["adapter_model.safetensors"]  # nothing copied
+    assert {p.name for p in adapted_dir.rglob("*.safetensors")} == {"adapter_model.safetensors"}  # nothing copied
 
 
 def test_scale_zero_is_the_base_glb_and_scale_one_differs(adapted_dir, tiny_pipeline, generated_image, tmp_path):
@@ -113,7 +93,7 @@ def test_scale_one_matches_the_merged_weights(adapted_dir, tiny_pipeline_dir, tm
 
 def test_bad_entries_and_scales_are_clear_errors(adapted_dir, tiny_pipeline_dir, tmp_path):
     base = str(tiny_pipeline_dir)
-    bad = _write_yaml(tmp_path / "bad", {"base": base, "adapters": {"shape_flow_512": str(adapted_dir / "adapters/shape")}})
+    bad = _write_yaml(tmp_path / "bad", {"base": base, "adapters": {"shape_flow_512": str(adapted_dir / "adapters" / ADAPTED)}})
     with pytest.raises(PipelineConfigError, match="'shape_flow_512' is not a flow model.*shape_slat_flow_model_512"):
         read_pipeline_spec(bad)
     missing = _write_yaml(tmp_path / "missing", {"base": base, "adapters": {ADAPTED: "nowhere"}})
@@ -129,19 +109,11 @@ def test_bad_entries_and_scales_are_clear_errors(adapted_dir, tiny_pipeline_dir,
 
 
 def test_an_adapter_of_other_base_weights_is_refused(adapted_dir, tiny_pipeline_dir, tmp_path):
-    """Trained on the 1024 shape flow (same architecture, other weights), given to the 512 one."""
-    spec = read_pipeline_spec(tiny_pipeline_dir)
-    config, weights = model_files(spec, "shape_slat_flow_model_1024")
-    other = load_model(config, weights=weights, strict=False)
-    lora = check_finetune(LORA)
-    digest = base_hash(other)
-    keys = add_lora(other, lora)
-    params = dict(other.named_parameters())
-    write_adapter(tmp_path / "other", {k: params[n] for n, k in keys.items()}, lora, {"base_hash": digest})
-    folder = _write_yaml(tmp_path / "wrong", {"base": str(tiny_pipeline_dir),
-                                              "adapters": {ADAPTED: str(tmp_path / "other")}})
+    """The 1024 shape flow's adapter (same architecture, trained on other weights) given to the 512 one."""
+    other = adapted_dir / "adapters" / "shape_slat_flow_model_1024"
+    folder = _write_yaml(tmp_path / "wrong", {"base": str(tiny_pipeline_dir), "adapters": {ADAPTED: str(other)}})
     with pytest.raises(FinetuneError, match="other base weights"):
         ImageTo3DPipeline.from_pretrained(folder)
     unchecked = _write_yaml(tmp_path / "unchecked", {"base": str(tiny_pipeline_dir), "adapters": {
-        ADAPTED: {"path": str(tmp_path / "other"), "check_base": False, "scale": 0.5}}})
+        ADAPTED: {"path": str(other), "check_base": False, "scale": 0.5}}})
     assert ImageTo3DPipeline.from_pretrained(unchecked).lora_scales == {"shape_slat": 0.5}

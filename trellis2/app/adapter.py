@@ -3,7 +3,8 @@
 :class:`DemoBackend` holds an :class:`~trellis2.pipelines.ImageTo3DPipeline` and, when the folder has
 one, a :class:`~trellis2.pipelines.TexturingPipeline`. Every default shown on the page is read from the
 parsed pipeline folders (the same ``SamplerSpec`` objects the loaded pipelines use) — their sampler parameters
-(the pipeline files', else the official ones), the default pipeline type, the export defaults of
+(the pipeline files', else the official ones), the scales of their LoRA adapters (adapted stages only),
+the default pipeline type, the export defaults of
 :meth:`~trellis2.pipelines.ImageTo3DPipeline.export_glb` and the texture size of
 :meth:`~trellis2.pipelines.TexturingPipeline.run` — so nothing is restated here; the command line may only
 replace the export values shown at start (``--texture-size``, ``--decimation-target``).
@@ -69,6 +70,7 @@ class DemoDefaults:
     samplers: dict[str, dict[str, Any]]  # {stage: {control: value}} for SAMPLER_CONTROLS
     decimation_target: int
     texture_size: int
+    lora_scales: dict[str, float] = field(default_factory=dict)  # {stage: scale} of the adapted stages
 
 
 @dataclass(frozen=True)
@@ -101,12 +103,14 @@ class DemoBackend:
         texturing_samplers: the texturing pipeline's ``{"tex_slat": SamplerSpec}``, or None when there is no
             texturing pipeline (the texturing tab then says that it is not available).
         texture_size / decimation_target: the export values shown at start (``None``: ``export_glb``'s own).
+        lora_scales: ``{stage: scale}`` of the image-to-3D stages whose flows carry LoRA adapters.
     """
 
     def __init__(self, load: Callable[[], tuple[ImageTo3DPipeline, Optional[TexturingPipeline]]], *,
                  samplers: Mapping[str, SamplerSpec], pipeline_type: str,
                  texturing_samplers: Optional[Mapping[str, SamplerSpec]] = None,
-                 texture_size: Optional[int] = None, decimation_target: Optional[int] = None):
+                 texture_size: Optional[int] = None, decimation_target: Optional[int] = None,
+                 lora_scales: Optional[Mapping[str, float]] = None):
         export_glb = ImageTo3DPipeline.export_glb
         decimation_target = int(_default(export_glb, "decimation_target") if decimation_target is None
                                 else decimation_target)
@@ -116,7 +120,8 @@ class DemoBackend:
             pipeline_type=pipeline_type, pipeline_types=tuple(PIPELINE_TYPES),
             samplers={s: {c: samplers[s].params[c] for c in SAMPLER_CONTROLS} for s in STAGES},
             decimation_target=decimation_target,
-            texture_size=_texture_size(_default(export_glb, "texture_size") if texture_size is None else texture_size))
+            texture_size=_texture_size(_default(export_glb, "texture_size") if texture_size is None else texture_size),
+            lora_scales=dict(lora_scales or {}))
         self.texturing_defaults = None if texturing_samplers is None else TexturingDefaults(
             samplers={s: {c: texturing_samplers[s].params[c] for c in SAMPLER_CONTROLS} for s in TEXTURING_STAGES},
             texture_size=_texture_size(_default(TexturingPipeline.run, "texture_size") if texture_size is None
@@ -146,7 +151,8 @@ class DemoBackend:
 
         return cls(load, samplers=spec.samplers, pipeline_type=spec.default_pipeline_type,
                    texturing_samplers=None if texturing_spec is None else texturing_spec.samplers,
-                   texture_size=texture_size, decimation_target=decimation_target)
+                   texture_size=texture_size, decimation_target=decimation_target,
+                   lora_scales=spec.adapter_stages())
 
     @classmethod
     def from_pipelines(cls, pipeline: ImageTo3DPipeline, texturing: Optional[TexturingPipeline] = None, *,
@@ -155,7 +161,8 @@ class DemoBackend:
         backend = cls(lambda: (pipeline, texturing), samplers=pipeline.samplers,
                       pipeline_type=pipeline.default_pipeline_type,
                       texturing_samplers=None if texturing is None else texturing.samplers,
-                      texture_size=texture_size, decimation_target=decimation_target)
+                      texture_size=texture_size, decimation_target=decimation_target,
+                      lora_scales=pipeline.lora_scales)
         backend.load()
         return backend
 
@@ -204,12 +211,15 @@ class DemoBackend:
 
     def generate(self, image: Image.Image, out_dir: Union[str, Path], *, seed: int, pipeline_type: str,
                  sampler_params: Mapping[str, Mapping[str, Any]], decimation_target: int, texture_size: int,
-                 progress: bool = True) -> DemoOutput:
-        """Image → textured GLB ``out_dir/trellis2_<seed>.glb`` (+ its ``.json`` info next to it)."""
+                 lora_scale: Optional[Mapping[str, float]] = None, progress: bool = True) -> DemoOutput:
+        """Image → textured GLB ``out_dir/trellis2_<seed>.glb`` (+ its ``.json`` info next to it);
+        ``lora_scale``: ``{stage: scale}`` for adapted stages (kept for later calls until changed)."""
         if pipeline_type not in PIPELINE_TYPES:
             raise ValueError(f"pipeline type {pipeline_type!r} is not one of {list(PIPELINE_TYPES)}")
         texture_size = _texture_size(texture_size)
         pipeline = self.pipeline
+        for stage, scale in (lora_scale or {}).items():
+            pipeline.set_lora_scale(stage, float(scale))
         result: GenerationResult = pipeline.run(image, seed=int(seed), pipeline_type=pipeline_type,
                                                 sampler_params=_controls(sampler_params), progress=progress)
         out_dir = Path(out_dir)

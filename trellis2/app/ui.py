@@ -2,8 +2,9 @@
 
 The API endpoints (also what :mod:`gradio_client` calls): ``/preprocess`` (image → conditioning image),
 ``/generate`` (``image``, ``seed``, ``randomize_seed``, ``pipeline_type``, ``decimation_target``,
-``texture_size`` and ``<stage>__<control>`` for every stage of
-:data:`~trellis2.pipelines.release.STAGES` and control of :data:`~trellis2.app.adapter.SAMPLER_CONTROLS`;
+``texture_size``, ``<stage>__<control>`` for every stage of
+:data:`~trellis2.pipelines.release.STAGES` and control of :data:`~trellis2.app.adapter.SAMPLER_CONTROLS` and,
+for a pipeline with LoRA adapters, ``lora_scale__<stage>`` for every adapted stage (a slider each, 0: the base);
 returns the seed used, the GLB shown in the viewer, the GLB to download, the conditioning image and the
 run's info) and, when a texturing pipeline is loaded, ``/texture`` (``mesh``, ``image``, ``seed``,
 ``randomize_seed``, ``texture_size`` and ``tex_slat__<control>``; the same five outputs). ``texture_size`` is
@@ -32,7 +33,7 @@ try:
 except ImportError as exc:  # the [app] extra
     raise ImportError("the demo needs gradio: pip install -e '.[app]'") from exc
 
-__all__ = ["build_demo", "control_name", "CACHE_CLEANUP", "image_input", "size_dropdown"]
+__all__ = ["build_demo", "control_name", "lora_control_name", "CACHE_CLEANUP", "image_input", "size_dropdown"]
 
 CACHE_CLEANUP = (900, 3600)  # gradio's own file cache: every 15 min, drop files older than an hour
 
@@ -93,6 +94,18 @@ def control_name(stage: str, control: str) -> str:
     return f"{stage}__{control}"
 
 
+def lora_control_name(stage: str) -> str:
+    """The keyword of a stage's LoRA scale in the ``/generate`` endpoint, e.g. ``lora_scale__shape_slat``."""
+    return f"lora_scale__{stage}"
+
+
+def _lora_sliders(scales: dict[str, float]) -> dict[str, Any]:
+    return {lora_control_name(s): gr.Slider(0.0, max(2.0, v), value=v, step=0.05,
+                                            label=f"{_STAGE_LABELS.get(s, s)}: LoRA scale",
+                                            elem_id=f"lora-scale-{s}")
+            for s, v in scales.items()}
+
+
 def _session(sessions: SessionDirs, request: Optional[gr.Request]):
     if request is None or not request.session_hash:
         raise gr.Error("no session: reload the page")
@@ -145,10 +158,11 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
             old.unlink()  # the page already holds its own copy of an earlier result
         seed = random_seed() if randomize_seed else int(seed)
         show_model_loading(progress)
+        lora = {s: float(controls[lora_control_name(s)]) for s in d.lora_scales if lora_control_name(s) in controls}
         try:
             out = backend.generate(image, folder, seed=seed, pipeline_type=str(pipeline_type),
                                    sampler_params=_params(STAGES, controls), decimation_target=int(decimation_target),
-                                   texture_size=int(texture_size))
+                                   texture_size=int(texture_size), lora_scale=lora)
         except _USER_ERRORS as exc:
             raise gr.Error(f"{type(exc).__name__}: {exc}") from exc
         path = str(out.glb)
@@ -190,6 +204,10 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
                             randomize = gr.Checkbox(value=False, label="Randomize seed")
                         ptype = gr.Radio(list(d.pipeline_types), value=d.pipeline_type,
                                          label="Resolution (pipeline type)")
+                        lora_sliders: dict[str, Any] = {}
+                        if d.lora_scales:
+                            with gr.Accordion("LoRA adapters (scale per stage; 0: the base model)", open=True):
+                                lora_sliders = _lora_sliders(d.lora_scales)
                         with gr.Accordion("Sampler settings", open=False):
                             controls = _sampler_controls(STAGES, d.samplers)
                         with gr.Accordion("Export settings", open=False):
@@ -207,7 +225,7 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
                 image.upload(_cleared_result, outputs=[viewer, download, info], api_visibility="private")
                 image.clear(lambda: None, outputs=[cond], api_visibility="private")
                 run.click(generate, inputs=[image, seed, randomize, ptype, decimation, tex_size],
-                          inputs_kwargs=controls, outputs=[seed, viewer, download, cond, info],
+                          inputs_kwargs={**controls, **lora_sliders}, outputs=[seed, viewer, download, cond, info],
                           api_name="generate", concurrency_id="pipeline", concurrency_limit=1)
             with gr.Tab("Texturing", id="texturing"):
                 td = backend.texturing_defaults

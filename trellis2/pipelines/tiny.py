@@ -5,7 +5,8 @@
 tiny random DINOv3 ViT (``save_pretrained``) as the conditioner; and, for mesh texturing,
 ``texturing_pipeline.json`` (as the release's) over the shape encoder ``ckpts/shape_slat_encoder_tiny`` and
 the same texture flows, texture decoder and conditioner, with the O-Voxel ``resolution`` lowered from the
-release's 1024 (``texturing_resolution``) to keep CPU runs short. Its outputs carry no meaning; it exercises
+release's 1024 (``texturing_resolution``) to keep CPU runs short. :func:`make_tiny_adapted_pipeline` writes a
+``pipeline.yaml`` over such a folder (``base``) with random LoRA adapters on some stages' flows. Its outputs carry no meaning; it exercises
 every stage end to end.
 
 The random weights are shaped so the stages stay small and non-degenerate (documented, not hidden):
@@ -23,23 +24,31 @@ The random weights are shaped so the stages stay small and non-degenerate (docum
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import Any, Union
 
 import torch
 import transformers
+import yaml
 from safetensors.torch import save_file
 from torch import nn
 
+from trellis2.models.adapters import add_lora, base_hash, write_adapter
+from trellis2.models.finetune import check_finetune
 from trellis2.models.loading import load_model
 from trellis2.models.presets import preset_kwargs
 from trellis2.models.weights import normal_permissions
-from trellis2.pipelines.release import (MODEL_KEYS, OFFICIAL_SAMPLER_PARAMS, OFFICIAL_SIGMA_MIN, STAGES,
-                                        TEXTURING_MODEL_KEYS, TEXTURING_STAGES, release_model_configs)
+from trellis2.pipelines.release import (MODEL_KEYS, OFFICIAL_SAMPLER_PARAMS, OFFICIAL_SIGMA_MIN, STAGE_FLOW_MODELS,
+                                        STAGES, TEXTURING_MODEL_KEYS, TEXTURING_STAGES, release_model_configs)
+from trellis2.pipelines.spec import model_files, read_pipeline_spec
 from trellis2.sparse import SparseTensor
 
 __all__ = ["SIZES", "TINY_MODEL_CONFIGS", "TINY_SHAPE_ENCODER_CONFIG", "TINY_CONDITIONER", "pipeline_configs",
-           "make_tiny_pipeline"]
+           "make_tiny_pipeline", "TINY_LORA", "make_tiny_adapted_pipeline"]
+
+TINY_LORA = {"mode": "lora", "rank": 2, "alpha": 4, "dropout": 0.0, "targets": ["attention", "mlp"]}
+"""The LoRA settings of :func:`make_tiny_adapted_pipeline`'s adapters."""
 
 _COND = 64  # conditioner width = the flows' cond_channels
 SIZES = ("tiny", "small")
@@ -202,4 +211,31 @@ def make_tiny_pipeline(out_dir: Union[str, Path], *, seed: int = 0, ss_occupancy
                 "models": {k: models[k] for k in TEXTURING_MODEL_KEYS}, "resolution": int(texturing_resolution)}
     (out / "texturing_pipeline.json").write_text(
         json.dumps({"name": "Trellis2TexturingPipeline", "args": tex_args}, indent=2) + "\n")
+    return out
+
+
+@torch.no_grad()
+def make_tiny_adapted_pipeline(base_dir: Union[str, Path], out_dir: Union[str, Path], *,
+                               stages: tuple = ("shape_slat",), seed: int = 0, std: float = 0.3) -> Path:
+    """``out_dir/pipeline.yaml`` over the pipeline folder ``base_dir`` (``base``, a path relative to
+    ``out_dir``: referenced, not copied) with a LoRA adapter (:data:`TINY_LORA`, A and B random with ``std``,
+    the base hash recorded) on each flow model of ``stages``, in ``out_dir/adapters/<model>/``."""
+    base_dir, out = Path(base_dir), Path(out_dir)
+    spec = read_pipeline_spec(base_dir)
+    lora = check_finetune(TINY_LORA)
+    gen = torch.Generator().manual_seed(int(seed))
+    adapters = {}
+    for stage in stages:
+        for key in STAGE_FLOW_MODELS[stage]:
+            config, weights = model_files(spec, key)
+            model = load_model(config, weights=weights, strict=False)
+            digest = base_hash(model)
+            keys = add_lora(model, lora, what=key)
+            params = dict(model.named_parameters())
+            state = {k: torch.randn(params[n].shape, generator=gen) * std for n, k in keys.items()}
+            write_adapter(out / "adapters" / key, state, lora,
+                          {"base_hash": digest, "stage": stage, "module": key, "weights": "random"})
+            adapters[key] = {"path": f"adapters/{key}", "scale": 1.0}
+    base = os.path.relpath(base_dir.resolve(), out.resolve())
+    (out / "pipeline.yaml").write_text(yaml.safe_dump({"base": base, "adapters": adapters}, sort_keys=False))
     return out
