@@ -13,6 +13,7 @@ from trellis2.app.sessions import SessionDirs
 from trellis2.pipelines import (ImageTo3DPipeline, ModelFileNotFoundError, TexturingPipeline, read_pipeline_spec,
                                 read_texturing_spec)
 from trellis2.pipelines.release import STAGES
+from trellis2.pipelines.tiny import make_tiny_adapted_pipeline
 
 
 @pytest.fixture(scope="module")
@@ -127,3 +128,20 @@ def test_session_folders_are_apart_and_removed(tmp_path):
     assert own.root.is_dir()
     own.close()
     assert not own.root.exists()
+
+
+def test_the_lora_scale_of_a_request_is_the_pipelines_and_zero_is_the_base(demo_pipeline_dir, tmp_path,
+                                                                           generated_rgba):
+    adapted = ImageTo3DPipeline.from_pretrained(make_tiny_adapted_pipeline(demo_pipeline_dir, tmp_path / "adapted"))
+    backend = DemoBackend.from_pipelines(adapted)
+    assert backend.defaults.lora_scales == {"shape_slat": 1.0}
+    args = dict(seed=0, pipeline_type="512", sampler_params={}, decimation_target=2000, texture_size=256,
+                progress=False)
+    zero = backend.generate(generated_rgba, tmp_path / "zero", lora_scale={"shape_slat": 0.0}, **args)
+    assert zero.info["lora_scale"] == {"shape_slat": 0.0} and adapted.lora_scales == {"shape_slat": 0.0}
+    plain = ImageTo3DPipeline.from_pretrained(demo_pipeline_dir)  # not the module's, whose samplers a test changes
+    base = DemoBackend.from_pipelines(plain).generate(generated_rgba, tmp_path / "base", **args)
+    assert "lora_scale" not in base.info
+    assert zero.glb.read_bytes() == base.glb.read_bytes()
+    with pytest.raises(ValueError, match="lora_scale.tex_slat: no adapter"):
+        backend.generate(generated_rgba, tmp_path / "x", lora_scale={"tex_slat": 1.0}, **args)

@@ -1,5 +1,5 @@
 """The demo's page built in-process (not served, models not loaded): its inputs' handling of bad uploads and
-sizes, and the upload that clears the previous result."""
+sizes, the upload that clears the previous result, and the LoRA scale sliders of a pipeline with adapters."""
 
 from __future__ import annotations
 
@@ -8,11 +8,12 @@ import pytest
 from trellis2.app.adapter import TEXTURE_SIZES, DemoBackend
 from trellis2.app.sessions import SessionDirs
 from trellis2.pipelines import read_pipeline_spec, read_texturing_spec
+from trellis2.pipelines.tiny import make_tiny_adapted_pipeline
 
 gr = pytest.importorskip("gradio")
 from gradio.data_classes import ImageData  # noqa: E402
 
-from trellis2.app.ui import build_demo, image_input, size_dropdown  # noqa: E402
+from trellis2.app.ui import build_demo, image_input, lora_control_name, size_dropdown  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -62,3 +63,19 @@ def test_an_upload_clears_the_previous_result(demo, source_id, viewer_id):
     assert not clearing[0].inputs  # it runs even when the upload itself cannot be read
     model, download, info = clearing[0].fn()
     assert model is None and info is None and download.interactive is False
+
+
+def test_an_adapted_pipeline_gets_a_lora_scale_slider_per_adapted_stage(demo, demo_pipeline_dir, tmp_path):
+    adapted = make_tiny_adapted_pipeline(demo_pipeline_dir, tmp_path / "adapted", stages=("shape_slat",))
+    backend = DemoBackend.from_specs(read_pipeline_spec(adapted))
+    assert backend.defaults.lora_scales == {"shape_slat": 1.0}
+    with SessionDirs(tmp_path / "sessions") as sessions:
+        page = build_demo(backend, sessions)
+    slider = _by_elem_id(page, "lora-scale-shape_slat")
+    assert isinstance(slider, gr.Slider) and slider.value == 1.0 and slider.minimum == 0.0
+    params = {p["parameter_name"] for p in page.get_api_info()["named_endpoints"]["/generate"]["parameters"]}
+    assert lora_control_name("shape_slat") in params
+    assert not {lora_control_name(s) for s in ("sparse_structure", "tex_slat")} & params  # not adapted: no slider
+    plain = {p["parameter_name"] for p in demo.get_api_info()["named_endpoints"]["/generate"]["parameters"]}
+    assert not any(p.startswith("lora_scale") for p in plain)
+    assert not any(str(getattr(b, "elem_id", "")).startswith("lora-scale") for b in demo.blocks.values())
