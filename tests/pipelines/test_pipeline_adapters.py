@@ -5,6 +5,7 @@ clear error."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -117,3 +118,27 @@ def test_an_adapter_of_other_base_weights_is_refused(adapted_dir, tiny_pipeline_
     unchecked = _write_yaml(tmp_path / "unchecked", {"base": str(tiny_pipeline_dir), "adapters": {
         ADAPTED: {"path": str(other), "check_base": False, "scale": 0.5}}})
     assert ImageTo3DPipeline.from_pretrained(unchecked).lora_scales == {"shape_slat": 0.5}
+
+
+def test_generate_takes_lora_scale_per_stage(adapted_dir, tiny_pipeline_dir, tmp_path, generated_image):
+    from hydra import compose, initialize_config_dir
+
+    from trellis2.generate import CONFIG_DIR
+    from trellis2.generate.runner import run
+
+    generated_image.save(tmp_path / "a.png")
+
+    def generate(pipeline, out, *overrides):
+        with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+            cfg = compose(config_name="generate", overrides=[
+                f"image={tmp_path / 'a.png'}", f"pipeline={pipeline}", f"output={tmp_path / out}", "type=512",
+                "threads=1", "texture_size=64", "decimation_target=5000", "preview=false", "progress=false",
+                *overrides])
+        return run(cfg)
+
+    assert generate(tiny_pipeline_dir, "base") == 0
+    assert generate(adapted_dir, "zero", "lora_scale.shape_slat=0") == 0
+    assert generate(adapted_dir, "one") == 0
+    base, zero, one = ((tmp_path / d / "a.glb").read_bytes() for d in ("base", "zero", "one"))
+    assert zero == base and one != base
+    assert json.loads((tmp_path / "zero" / "a.json").read_text())["lora_scale"] == {"shape_slat": 0.0}
