@@ -15,7 +15,8 @@ import yaml
 from trellis2.models.adapters import has_adapter, merge_adapter
 from trellis2.models.finetune import FinetuneError
 from trellis2.models.loading import load_model
-from trellis2.pipelines import ImageTo3DPipeline, PipelineConfigError, read_pipeline_spec
+from trellis2.pipelines import (ImageTo3DPipeline, PipelineConfigError, TexturingPipeline, read_pipeline_spec,
+                                read_texturing_spec)
 from trellis2.pipelines.release import STAGE_FLOW_MODELS
 from trellis2.pipelines.tiny import make_tiny_adapted_pipeline
 from trellis2.sparse import SparseTensor
@@ -142,3 +143,14 @@ def test_generate_takes_lora_scale_per_stage(adapted_dir, tiny_pipeline_dir, tmp
     base, zero, one = ((tmp_path / d / "a.glb").read_bytes() for d in ("base", "zero", "one"))
     assert zero == base and one != base
     assert json.loads((tmp_path / "zero" / "a.json").read_text())["lora_scale"] == {"shape_slat": 0.0}
+
+
+def test_the_texturing_pipeline_over_a_base_takes_its_adapters(tiny_pipeline_dir, tmp_path):
+    folder = make_tiny_adapted_pipeline(tiny_pipeline_dir, tmp_path / "tex", stages=("tex_slat",))
+    spec = read_texturing_spec(folder)
+    assert set(spec.adapters) == set(STAGE_FLOW_MODELS["tex_slat"])
+    assert spec.extra["resolution"] == read_texturing_spec(tiny_pipeline_dir).extra["resolution"]
+    texturing = TexturingPipeline.from_spec(spec, lora_scale={"tex_slat": 0.25})
+    assert texturing.lora_scales == {"tex_slat": 0.25}
+    with pytest.raises(PipelineConfigError, match="lora_scale.shape_slat: no adapter"):
+        TexturingPipeline.from_spec(spec, lora_scale={"shape_slat": 1.0})

@@ -41,7 +41,7 @@ from trellis2.models.presets import preset_kwargs
 from trellis2.models.weights import normal_permissions
 from trellis2.pipelines.release import (MODEL_KEYS, OFFICIAL_SAMPLER_PARAMS, OFFICIAL_SIGMA_MIN, STAGE_FLOW_MODELS,
                                         STAGES, TEXTURING_MODEL_KEYS, TEXTURING_STAGES, release_model_configs)
-from trellis2.pipelines.spec import model_files, read_pipeline_spec
+from trellis2.pipelines.spec import TEXTURING_FILES, model_files, read_pipeline_spec
 from trellis2.sparse import SparseTensor
 
 __all__ = ["SIZES", "TINY_MODEL_CONFIGS", "TINY_SHAPE_ENCODER_CONFIG", "TINY_CONDITIONER", "pipeline_configs",
@@ -219,7 +219,8 @@ def make_tiny_adapted_pipeline(base_dir: Union[str, Path], out_dir: Union[str, P
                                stages: tuple = ("shape_slat",), seed: int = 0, std: float = 0.3) -> Path:
     """``out_dir/pipeline.yaml`` over the pipeline folder ``base_dir`` (``base``, a path relative to
     ``out_dir``: referenced, not copied) with a LoRA adapter (:data:`TINY_LORA`, A and B random with ``std``,
-    the base hash recorded) on each flow model of ``stages``, in ``out_dir/adapters/<model>/``."""
+    the base hash recorded) on each flow model of ``stages``, in ``out_dir/adapters/<model>/``; and, when the
+    base has a texturing pipeline, ``texturing_pipeline.yaml`` over it with the texture flows' adapters."""
     base_dir, out = Path(base_dir), Path(out_dir)
     spec = read_pipeline_spec(base_dir)
     lora = check_finetune(TINY_LORA)
@@ -238,4 +239,7 @@ def make_tiny_adapted_pipeline(base_dir: Union[str, Path], out_dir: Union[str, P
             adapters[key] = {"path": f"adapters/{key}", "scale": 1.0}
     base = os.path.relpath(base_dir.resolve(), out.resolve())
     (out / "pipeline.yaml").write_text(yaml.safe_dump({"base": base, "adapters": adapters}, sort_keys=False))
+    if any((base_dir / name).is_file() for name in TEXTURING_FILES):
+        texturing = {k: v for k, v in adapters.items() if k in TEXTURING_MODEL_KEYS}
+        (out / TEXTURING_FILES[0]).write_text(yaml.safe_dump({"base": base, "adapters": texturing}, sort_keys=False))
     return out
