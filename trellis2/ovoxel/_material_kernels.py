@@ -269,3 +269,63 @@ def trilinear_sample(points, sorted_keys, order, feats, res, lo, vs):
             for c in range(ch):
                 out[p, c] *= inv
     return out
+
+
+@njit(cache=True)
+def _find_key(sorted_keys, order, key):
+    pos = np.searchsorted(sorted_keys, key)
+    if pos < sorted_keys.shape[0] and sorted_keys[pos] == key:
+        return order[pos]
+    return -1
+
+
+@njit(cache=True, parallel=True)
+def trilinear_sample_coherent(points, sorted_keys, order, feats, res, lo, vs, chunk):
+    """:func:`trilinear_sample` (same weights, same corner order, so the same floats) for points where
+    neighbours tend to share a cell, e.g. the texels of a UV atlas in raster order: each run of ``chunk``
+    points keeps the 8 corner rows of the last cell it looked up and only searches on a new cell."""
+    n = points.shape[0]
+    ch = feats.shape[1]
+    out = np.zeros((n, ch))
+    nchunks = (n + chunk - 1) // chunk
+    for c_i in prange(nchunks):
+        rows = np.empty(8, dtype=np.int64)
+        cb0 = np.int64(-(1 << 40))
+        cb1 = cb0
+        cb2 = cb0
+        for p in range(c_i * chunk, min(n, (c_i + 1) * chunk)):
+            q0 = (points[p, 0] - lo[0]) / vs - 0.5
+            q1 = (points[p, 1] - lo[1]) / vs - 0.5
+            q2 = (points[p, 2] - lo[2]) / vs - 0.5
+            b0 = np.int64(np.floor(q0))
+            b1 = np.int64(np.floor(q1))
+            b2 = np.int64(np.floor(q2))
+            if b0 != cb0 or b1 != cb1 or b2 != cb2:
+                cb0, cb1, cb2 = b0, b1, b2
+                for corner in range(8):
+                    i = b0 + (corner >> 2)
+                    j = b1 + ((corner >> 1) & 1)
+                    k = b2 + (corner & 1)
+                    if i < 0 or j < 0 or k < 0 or i >= res or j >= res or k >= res:
+                        rows[corner] = -1
+                    else:
+                        rows[corner] = _find_key(sorted_keys, order, (i * res + j) * res + k)
+            wsum = 0.0
+            for corner in range(8):
+                row = rows[corner]
+                if row < 0:
+                    continue
+                i = b0 + (corner >> 2)
+                j = b1 + ((corner >> 1) & 1)
+                k = b2 + (corner & 1)
+                w = (1.0 - abs(q0 - i)) * (1.0 - abs(q1 - j)) * (1.0 - abs(q2 - k))
+                if w <= 0.0:
+                    continue
+                for c in range(ch):
+                    out[p, c] += w * feats[row, c]
+                wsum += w
+            if wsum > 0.0:
+                inv = 1.0 / max(wsum, 1e-12)
+                for c in range(ch):
+                    out[p, c] *= inv
+    return out

@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from typing import Optional, Union
 
 import numpy as np
 import torch
 from numba import njit
+from tqdm.auto import tqdm
 
 from .asset import z_up_to_y_up
-from .material import sample_attrs
+from .material import AttrSampler
 from .mesh import ovoxel_to_mesh
 from .structure import OVoxel
 
@@ -54,49 +56,78 @@ def rasterize_uv(uv, faces, positions, size):
     return pos, mask
 
 
-def _inpaint(img: np.ndarray, covered: np.ndarray, radius: int, band: int = 8) -> np.ndarray:
-    """Fill uncovered texels: Telea inpainting in a band around the charts, the mean colour beyond it."""
+_DEFAULTS = {"base_color": (0.8, 0.8, 0.8), "metallic": (0.0,), "roughness": (0.5,), "alpha": (1.0,)}
+TILE_ROWS = 256
+"""Texel rows sampled per tile of :func:`bake_textures` (one progress step each)."""
+
+
+def _inpaint_jobs(img: np.ndarray, covered: np.ndarray, near: np.ndarray, holes: np.ndarray, radius: int) -> list:
+    """Fill ``img``'s texels beyond ``near`` with the mean colour of the covered ones (in place) and return
+    the Telea inpainting of the band ``holes`` as ``(channel slice, thunk)`` jobs (cv2.inpaint takes 1 or 3
+    channels)."""
     import cv2
 
-    if covered.all() or not covered.any():
-        return img
-    out = img.copy()
-    kernel = np.ones((3, 3), np.uint8)
-    near = cv2.dilate(covered.astype(np.uint8), kernel, iterations=band).astype(bool)
-    mean = img[covered].mean(axis=0)
-    out[~near] = np.round(mean).astype(np.uint8)
-    holes = (near & ~covered).astype(np.uint8)
-    if out.shape[2] == 1:
-        return cv2.inpaint(out[:, :, 0], holes, radius, cv2.INPAINT_TELEA)[:, :, None]
-    if out.shape[2] == 4:   # cv2.inpaint takes 1 or 3 channels
-        rgb = cv2.inpaint(np.ascontiguousarray(out[:, :, :3]), holes, radius, cv2.INPAINT_TELEA)
-        a = cv2.inpaint(np.ascontiguousarray(out[:, :, 3]), holes, radius, cv2.INPAINT_TELEA)
-        return np.concatenate([rgb, a[:, :, None]], axis=2)
-    return cv2.inpaint(out, holes, radius, cv2.INPAINT_TELEA)
+    img[~near] = np.round(img[covered].mean(axis=0)).astype(np.uint8)
+    groups = [slice(0, 3), slice(3, 4)] if img.shape[2] == 4 else [slice(0, img.shape[2])]
+    jobs = []
+    for sl in groups:
+        part = img[:, :, sl]
+        src = np.ascontiguousarray(part if part.shape[2] == 3 else part[:, :, 0])
+        jobs.append((sl, lambda src=src: cv2.inpaint(src, holes.view(np.uint8), radius, cv2.INPAINT_TELEA)))
+    return jobs
 
 
-def bake_textures(ov: OVoxel, positions: np.ndarray, covered: np.ndarray) -> dict[str, np.ndarray]:
+def bake_textures(ov: OVoxel, positions: np.ndarray, covered: np.ndarray, *, progress: bool = False,
+                  threads: Optional[int] = None) -> dict[str, np.ndarray]:
     """Sample the O-Voxel's material at the texel positions and inpaint the rest.
 
     Returns ``base_color`` (H, W, 4) RGBA and ``metallic_roughness`` (H, W, 3) (R 0, G roughness,
     B metallic) uint8 images. Missing attributes fall back to 0.8 grey / metallic 0 / roughness 0.5 /
-    alpha 1.
+    alpha 1. Uncovered texels within 8 texels of a covered one are inpainted (Telea, radius 3 for the
+    colour, 1 for metallic/roughness), the others get the mean of the covered texels.
+
+    The texels are sampled in tiles of :data:`TILE_ROWS` rows (texels in raster order share voxel-cell
+    lookups; one ``progress`` step per tile), then the inpainting runs its images on up to ``threads``
+    threads (default: the CPU count).
     """
     h, w = covered.shape
-    pts = torch.from_numpy(positions[covered].astype(np.float32))
-    names = [k for k in ("base_color", "metallic", "roughness", "alpha") if k in ov.attrs]
-    vals = sample_attrs(ov, pts, names) if names else {}
-    defaults = {"base_color": (0.8, 0.8, 0.8), "metallic": (0.0,), "roughness": (0.5,), "alpha": (1.0,)}
-    chans = {}
-    for k, d in defaults.items():
-        img = np.zeros((h, w, len(d)), dtype=np.uint8)
-        v = vals[k].numpy() if k in vals else np.tile(np.asarray(d, dtype=np.float32), (pts.shape[0], 1))
-        img[covered] = np.clip(np.round(v * 255.0), 0, 255).astype(np.uint8)
-        chans[k] = img
-    rgba = np.concatenate([chans["base_color"], chans["alpha"]], axis=2)
-    rgba = _inpaint(rgba, covered, 3)
-    mr = np.concatenate([np.zeros((h, w, 1), np.uint8), chans["roughness"], chans["metallic"]], axis=2)
-    mr = _inpaint(mr, covered, 1)
+    names = [k for k in _DEFAULTS if k in ov.attrs]
+    sampler = AttrSampler(ov, names)
+    chans = {k: np.zeros((h, w, len(d)), dtype=np.uint8) for k, d in _DEFAULTS.items()}
+    for k, d in _DEFAULTS.items():
+        if k not in names:
+            chans[k][covered] = np.clip(np.round(np.asarray(d, dtype=np.float32) * 255.0), 0, 255).astype(np.uint8)
+    covered_any = bool(covered.any())
+    tiles = range(0, h, TILE_ROWS)
+    with tqdm(total=len(tiles) + 3, desc="bake", unit="tile", leave=False, disable=not progress) as bar:
+        for r0 in tiles:
+            r1 = min(h, r0 + TILE_ROWS)
+            cov = covered[r0:r1]
+            if names and cov.any():
+                # float32 texel positions, as the atlas is sampled at them
+                pts = positions[r0:r1][cov].astype(np.float32).astype(np.float64)
+                for k, v in sampler.split(sampler(pts, coherent=True).astype(np.float32)).items():
+                    chans[k][r0:r1][cov] = np.clip(np.round(v * 255.0), 0, 255).astype(np.uint8)
+            bar.update(1)
+        rgba = np.concatenate([chans["base_color"], chans["alpha"]], axis=2)
+        mr = np.concatenate([np.zeros((h, w, 1), np.uint8), chans["roughness"], chans["metallic"]], axis=2)
+        if covered_any and not covered.all():
+            import cv2
+
+            near = cv2.dilate(covered.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=8).astype(bool)
+            holes = near & ~covered
+            jobs = [(rgba, *j) for j in _inpaint_jobs(rgba, covered, near, holes, 3)]
+            jobs += [(mr, *j) for j in _inpaint_jobs(mr, covered, near, holes, 1)]
+            workers = max(1, min(len(jobs), threads or os.cpu_count() or 1))
+            with ThreadPoolExecutor(max_workers=workers) as pool:
+                futures = {pool.submit(fn): (img, sl) for img, sl, fn in jobs}
+                for fut in as_completed(futures):
+                    img, sl = futures[fut]
+                    out = fut.result()
+                    img[:, :, sl] = out if out.ndim == 3 else out[:, :, None]
+                    bar.update(1)
+        else:
+            bar.update(3)
     return {"base_color": rgba, "metallic_roughness": mr}
 
 
@@ -109,6 +140,7 @@ def ovoxel_to_glb(
     z_up: bool = True,
     alpha_mode: str = "OPAQUE",
     mesh: Optional[tuple] = None,
+    progress: bool = False,
 ) -> dict:
     """Export an O-Voxel with material attributes as a textured PBR GLB.
 
@@ -122,6 +154,7 @@ def ovoxel_to_glb(
     ``z_up=False`` writes the O-Voxel's axes unchanged (for O-Voxels made with ``load_asset(...,
     z_up=False)``). ``mesh``: ``(vertices (V, 3), faces (F, 3))`` in world units to export instead of the
     O-Voxel's own dual mesh (e.g. after hole filling); its texels still sample the O-Voxel's attributes.
+    ``progress``: a bar over the bake's tiles (:func:`bake_textures`).
     """
     import trimesh
     import xatlas
@@ -151,7 +184,7 @@ def ovoxel_to_glb(
     f_out = indices.astype(np.int64)
     uvs = uvs.astype(np.float64)
     pos, covered = rasterize_uv(uvs, f_out, v_out, int(texture_size))
-    tex = bake_textures(ov, pos, covered)
+    tex = bake_textures(ov, pos, covered, progress=progress)
     if z_up:
         v_out = z_up_to_y_up(v_out)
     material = trimesh.visual.material.PBRMaterial(

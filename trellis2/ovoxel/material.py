@@ -18,7 +18,7 @@ from .structure import OVoxel, linear_keys
 from .convert import check_mesh_arrays
 from .errors import MeshInputError
 
-__all__ = ["ATTR_LAYOUT", "voxelize_material", "sample_attrs", "build_mipmaps", "triangle_mip_lengths"]
+__all__ = ["ATTR_LAYOUT", "voxelize_material", "sample_attrs", "AttrSampler", "build_mipmaps", "triangle_mip_lengths"]
 
 ATTR_LAYOUT = (("base_color", 3), ("metallic", 1), ("roughness", 1), ("alpha", 1))
 _WRAP = {"REPEAT": MK.WRAP_REPEAT, "CLAMP": MK.WRAP_CLAMP, "MIRROR": MK.WRAP_MIRROR}
@@ -214,6 +214,48 @@ def _sample_torch(ov: OVoxel, points: torch.Tensor, feats: torch.Tensor) -> torc
     return out / wsum.clamp_min(1e-12).unsqueeze(1)
 
 
+class AttrSampler:
+    """:func:`sample_attrs` on the CPU, with the sorted voxel keys and the features prepared once, for many
+    calls on one O-Voxel (e.g. a texture baked tile by tile). ``sampler(points)`` takes float64 world points
+    (P, 3) and returns float64 (P, C) values, the attributes ``names`` side by side (uint8 ones / 255), the
+    same floats as :func:`sample_attrs` before its float32 cast. ``coherent``: points whose neighbours tend
+    to share a voxel cell (texels in raster order) reuse that cell's lookups; the values are unchanged."""
+
+    def __init__(self, ov: OVoxel, names: Iterable[str]):
+        self.names = list(names)
+        missing = [k for k in self.names if k not in ov.attrs]
+        if missing:
+            raise KeyError(f"O-Voxel has no attribute(s) {missing}; available: {sorted(ov.attrs)}")
+        ov = ov.cpu()
+        self.channels = [int(ov.attrs[k].shape[1]) for k in self.names]
+        scale = [1.0 / 255.0 if ov.attrs[k].dtype == torch.uint8 else 1.0 for k in self.names]
+        self.feats = (torch.cat([ov.attrs[k].to(torch.float64) * s for k, s in zip(self.names, scale)], dim=1).numpy()
+                      if self.names else np.zeros((ov.num_voxels, 0)))
+        keys = ov.keys().numpy()
+        self.order = np.argsort(keys, kind="stable")
+        self.sorted_keys = keys[self.order]
+        box = ov.aabb.numpy().astype(np.float64)
+        self.lo, self.vs, self.res = box[0], (box[1, 0] - box[0, 0]) / ov.resolution, ov.resolution
+
+    def __call__(self, points: np.ndarray, coherent: bool = False) -> np.ndarray:
+        points = np.ascontiguousarray(points, dtype=np.float64)
+        if self.sorted_keys.shape[0] == 0 or points.shape[0] == 0:
+            return np.zeros((points.shape[0], self.feats.shape[1]))
+        with threads_for(points.shape[0] // 4):
+            if coherent:
+                return MK.trilinear_sample_coherent(points, self.sorted_keys, self.order, self.feats, self.res,
+                                                    self.lo, self.vs, 4096)
+            return MK.trilinear_sample(points, self.sorted_keys, self.order, self.feats, self.res, self.lo, self.vs)
+
+    def split(self, vals: np.ndarray) -> dict[str, np.ndarray]:
+        """(P, C) values → ``{name: (P, channels) view}``."""
+        out, c = {}, 0
+        for k, ch in zip(self.names, self.channels):
+            out[k] = vals[:, c:c + ch]
+            c += ch
+        return out
+
+
 def sample_attrs(ov: OVoxel, points: torch.Tensor, names: Optional[Iterable[str]] = None
                  ) -> dict[str, torch.Tensor]:
     """Trilinear interpolation of voxel attributes at world points (P, 3), float32.
@@ -235,13 +277,7 @@ def sample_attrs(ov: OVoxel, points: torch.Tensor, names: Optional[Iterable[str]
     if ov.num_voxels == 0 or points.shape[0] == 0:
         vals = torch.zeros(points.shape[0], feats.shape[1], dtype=torch.float64, device=points.device)
     elif points.device.type == "cpu":
-        keys = ov.keys().numpy()
-        order = np.argsort(keys, kind="stable")
-        box = ov.aabb.numpy().astype(np.float64)
-        vs = (box[1, 0] - box[0, 0]) / ov.resolution
-        with threads_for(points.shape[0] // 4):
-            vals = torch.from_numpy(MK.trilinear_sample(points.detach().numpy().astype(np.float64), keys[order],
-                                                        order, feats.numpy(), ov.resolution, box[0], vs))
+        vals = torch.from_numpy(AttrSampler(ov, names)(points.detach().numpy()))
     else:
         vals = _sample_torch(ov, points.detach(), feats.to(points.device))
     out, c = {}, 0

@@ -287,10 +287,8 @@ class ImageTo3DPipeline(FlowStages):
         """Write ``result`` as a GLB with baked PBR textures; returns the export summary (also stored in
         ``result.info["glb"]``, with the time in ``result.info["timings_s"]["glb"]``)."""
         t0 = time.perf_counter()
-        with tqdm(total=1, desc="glb", leave=False, disable=not progress) as bar:
-            summary = ovoxel_to_glb(result.ovoxel, path, texture_size=int(texture_size),
-                                    simplify_to=int(decimation_target), mesh=(result.vertices, result.faces))
-            bar.update(1)
+        summary = ovoxel_to_glb(result.ovoxel, path, texture_size=int(texture_size), simplify_to=int(decimation_target),
+                                mesh=(result.vertices, result.faces), progress=progress)
         result.info["glb"] = summary
         result.info["timings_s"]["glb"] = round(time.perf_counter() - t0, 4)
         return summary
