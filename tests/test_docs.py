@@ -18,6 +18,11 @@ def _row(text: str, first_cell: str) -> str:
     return rows[0]
 
 
+def _defined_in_a_test(obj) -> bool:
+    module = getattr(obj, "__module__", None) or ""
+    return any(part.startswith(("test_", "conftest")) or part == "tests" for part in module.split("."))
+
+
 def test_the_architecture_registry_table_lists_every_registry_its_names_and_modules():
     text = (ROOT / "docs" / "architecture.md").read_text()
     names = [n for n in dir(registry) if isinstance(getattr(registry, n), registry.Registry)]
@@ -25,7 +30,9 @@ def test_the_architecture_registry_table_lists_every_registry_its_names_and_modu
     for name in names:
         reg = getattr(registry, name)
         row = _row(text, f"`{name}`")
-        missing = [f"`{n}`" for n in reg.names() if f"`{n}`" not in row]
+        # names the package itself registers (a test may add its own to a registry of the same process)
+        builtin = [n for n in reg.names() if not _defined_in_a_test(reg.get(n))]
+        missing = [f"`{n}`" for n in builtin if f"`{n}`" not in row]
         missing += [f"`{m}`" for m in reg.builtin_modules if f"`{m}`" not in row]
         assert not missing, f"{name}: docs/architecture.md's row lacks {missing}"
 

@@ -84,8 +84,10 @@ def test_fast_run_writes_reconstructions(experiment, tmp_path):
     step_dir = tmp_path / "reconstructions" / "step00000002"
     metrics = json.loads((step_dir / "metrics.json").read_text())
     assert metrics and all(m["voxels"] > 0 for m in metrics)
-    glbs, pngs = sorted(step_dir.glob("*.glb")), sorted(step_dir.glob("*.png"))
+    glbs = sorted(step_dir.glob("*.glb"))
+    pngs = sorted(p for p in step_dir.glob("*.png") if p.name != "overview.png")
     assert len(glbs) == len(metrics) and len(pngs) == len(metrics)
+    assert (step_dir / "overview.png").is_file()  # all samples in one labelled picture
     mesh = trimesh.load(glbs[0], force="mesh")
     assert len(mesh.vertices) > 0
     if experiment == "quickstart":
