@@ -59,6 +59,9 @@ def test_bad_values_are_refused_by_name(pipeline, texturing, tmp_path, generated
                          decimation_target=1000, texture_size=512)
     with pytest.raises(TexturingUnavailableError, match="texturing_pipeline"):
         backend.texture(tmp_path / "mesh.glb", generated_rgba, tmp_path, seed=0, sampler_params={}, texture_size=512)
+    with pytest.raises(ValueError, match="multi_image must be one of"):
+        backend.generate([generated_rgba, generated_rgba], tmp_path, seed=0, pipeline_type="512", sampler_params={},
+                         decimation_target=1000, texture_size=512, multi_image="average")
     with pytest.raises(ValueError, match="mesh.fbx: a mesh must be one of"):
         DemoBackend.from_pipelines(pipeline, texturing).texture(tmp_path / "mesh.fbx", generated_rgba, tmp_path, seed=0,
                                                  sampler_params={}, texture_size=512)

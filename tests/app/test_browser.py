@@ -1,6 +1,7 @@
 """The page in a real browser: headless Chromium (the system's ``chromium``, driven by playwright) uploads a
-prompt image, clicks Generate and the viewer shows the model; a corrupt upload then shows one line naming
-the file and clears the viewer. Every request that does not go to the
+prompt image and a second view of it (the more-views gallery, both preprocessed views shown), clicks Generate
+and the viewer shows the model made from both; a corrupt upload then shows one line naming the file and clears
+the viewer. Every request that does not go to the
 loopback server is refused and recorded: the page must work without the internet.
 
 Set ``TRELLIS2_DEMO_SCREENSHOT=docs/images/demo.png`` to keep the screenshot (the README's picture).
@@ -9,6 +10,7 @@ Set ``TRELLIS2_DEMO_SCREENSHOT=docs/images/demo.png`` to keep the screenshot (th
 from __future__ import annotations
 
 import io
+import json
 import os
 import shutil
 import time
@@ -41,6 +43,14 @@ def prompt_image(shared_dir) -> Path:
 
 
 @pytest.fixture(scope="module")
+def second_view(prompt_image, tmp_path_factory) -> Path:
+    """The prompt seen from its other side (mirrored): a second view of the same object."""
+    path = tmp_path_factory.mktemp("views") / "prompt_a_back.png"
+    Image.open(prompt_image).transpose(Image.Transpose.FLIP_LEFT_RIGHT).save(path)
+    return path
+
+
+@pytest.fixture(scope="module")
 def chromium() -> Path:
     if not CHROMIUM.exists():
         pytest.skip(f"{CHROMIUM} not found (apt-get install chromium)")
@@ -66,7 +76,7 @@ def _model_fraction(png: bytes) -> float:
 
 @pytest.mark.slow
 @pytest.mark.timeout(1200)
-def test_upload_generate_and_see_the_model(solid_pipeline_dir, prompt_image, chromium, tmp_path):
+def test_upload_generate_and_see_the_model(solid_pipeline_dir, prompt_image, second_view, chromium, tmp_path):
     refused: list[str] = []
 
     def only_loopback(route):
@@ -87,9 +97,17 @@ def test_upload_generate_and_see_the_model(solid_pipeline_dir, prompt_image, chr
             page.goto(demo.url, wait_until="load", timeout=120_000)
             page.locator("#input-image input[type=file]").set_input_files(str(prompt_image))
             page.wait_for_selector("#preprocessed img", timeout=120_000)  # the preprocessed preview
+            page.get_by_text("More views of the same object (optional)").first.click()
+            page.locator("#more-views input[type=file]").set_input_files(str(second_view))
+            # the second view uploaded, then preprocessed (an image served by the demo, not the empty gallery's icon)
+            page.wait_for_selector("#more-views img[src*='/file=']", timeout=120_000)
+            page.wait_for_selector("#preprocessed-views img[src*='/file=']", timeout=120_000)
+            page.get_by_label("multidiffusion", exact=True).check()
             page.get_by_label("512", exact=True).check()
             page.click("#generate")
             page.wait_for_selector("#download:not([disabled])", timeout=GENERATE_TIMEOUT_S * 1000)
+            info_path = next(demo.sessions_dir.rglob("trellis2_*.json"))
+            info = json.loads(info_path.read_text())
             canvas = page.locator("#viewer canvas")
             canvas.wait_for(timeout=60_000)
             deadline, fraction = time.monotonic() + RENDER_TIMEOUT_S, 0.0
@@ -115,6 +133,7 @@ def test_upload_generate_and_see_the_model(solid_pipeline_dir, prompt_image, chr
             browser.close()
     print(f"demo answered after {demo.start_s:.1f} s; model covers {fraction:.1%} of the viewer")
     assert not refused, f"the page tried to reach the internet: {refused}"
+    assert info["views"] == 2 and set(info["multi_image"].values()) == {"multidiffusion"}, info
     assert 0.01 < fraction < 0.9, f"the viewer shows no model ({fraction:.2%} of its pixels differ from the clear colour)"
     keep = os.environ.get("TRELLIS2_DEMO_SCREENSHOT")
     if keep:

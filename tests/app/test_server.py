@@ -39,8 +39,9 @@ def test_generate_through_gradio_client(demo_pipeline_dir, tmp_path):
         print(f"page ready {page_s:.1f} s, models loaded {loaded_s:.1f} s after start")
         assert log.index("page ready") < log.index("models loaded") and page_s < loaded_s
 
-        seed, viewer_glb, download_glb, _, info = a.predict(image=gradio_client.handle_file(str(image)), seed=5,
-                                                          api_name="/generate")
+        seed, viewer_glb, download_glb, _, info, more = a.predict(image=gradio_client.handle_file(str(image)), seed=5,
+                                                                api_name="/generate")
+        assert info["views"] == 1 and not more
         assert seed == 5 and info["seed"] == 5
         assert info["samplers"]["shape_slat"]["params"]["steps"] == FAST_STEPS  # the pipeline's own default
         assert info["glb"]["texture_size"] == 256  # --texture-size sets what the page starts with
@@ -53,7 +54,7 @@ def test_generate_through_gradio_client(demo_pipeline_dir, tmp_path):
 
         # a second user: its own session folder; every page setting reaches the pipeline
         b = _client(demo.url, tmp_path, "b")
-        seed_b, glb_b, _, _, info_b = b.predict(image=gradio_client.handle_file(str(image)), seed=5,
+        seed_b, glb_b, _, _, info_b, _ = b.predict(image=gradio_client.handle_file(str(image)), seed=5,
                                                randomize_seed=True, pipeline_type="512", shape_slat__steps=1,
                                                tex_slat__guidance_strength=2.5, decimation_target=2000,
                                                api_name="/generate")
@@ -62,6 +63,15 @@ def test_generate_through_gradio_client(demo_pipeline_dir, tmp_path):
         assert info_b["samplers"]["tex_slat"]["params"]["guidance_strength"] == 2.5
         assert info_b["glb"]["faces"] <= 2000
         assert trimesh.load(glb_b, force="scene").geometry
+        # several views of one object: the gallery's images condition with the first, in the chosen mode
+        side = tmp_path / "side.png"
+        disc_rgba().transpose(Image.Transpose.FLIP_LEFT_RIGHT).save(side)
+        _, _, _, _, info_m, more_m = b.predict(image=gradio_client.handle_file(str(image)), seed=5,
+                                               more_views=[{"image": gradio_client.handle_file(str(side))}],
+                                               multi_image="multidiffusion", shape_slat__steps=1, texture_size=256,
+                                               api_name="/generate")
+        assert info_m["views"] == 2 and set(info_m["multi_image"].values()) == {"multidiffusion"}, info_m
+        assert len(more_m) == 1  # the second view's conditioning image
         folders = sorted(p for p in demo.sessions_dir.iterdir() if p.is_dir())
         assert len(folders) == 2, folders
         assert all(len(list(f.glob("*.glb"))) == 1 for f in folders)
@@ -69,7 +79,7 @@ def test_generate_through_gradio_client(demo_pipeline_dir, tmp_path):
         # texturing: a box without UVs keeps its shape and gets xatlas UVs and baked textures
         box = tmp_path / "box.glb"
         trimesh.creation.box(extents=(1.0, 0.6, 0.4)).export(box)
-        seed_t, glb_t, _, _, info_t = a.predict(mesh=gradio_client.handle_file(str(box)),
+        seed_t, glb_t, _, _, info_t, _ = a.predict(mesh=gradio_client.handle_file(str(box)),
                                                 image=gradio_client.handle_file(str(image)), seed=7,
                                                 texture_size=256, tex_slat__steps=1, api_name="/texture")
         assert seed_t == info_t["seed"] == 7 and info_t["samplers"]["tex_slat"]["params"]["steps"] == 1

@@ -54,7 +54,8 @@ def test_texture_sizes_are_integers_to_clients_and_their_strings_are_taken(demo)
 
 
 @pytest.mark.parametrize("source_id, viewer_id", [("input-image", "viewer"), ("texturing-image", "texturing-viewer"),
-                                                  ("texturing-mesh", "texturing-viewer")])
+                                                  ("texturing-mesh", "texturing-viewer"), ("more-views", "viewer"),
+                                                  ("texturing-more-views", "texturing-viewer")])
 def test_an_upload_clears_the_previous_result(demo, source_id, viewer_id):
     source, viewer = _by_elem_id(demo, source_id), _by_elem_id(demo, viewer_id)
     clearing = [fn for fn in demo.fns.values()
@@ -79,3 +80,27 @@ def test_an_adapted_pipeline_gets_a_lora_scale_slider_per_adapted_stage(demo, de
     plain = {p["parameter_name"] for p in demo.get_api_info()["named_endpoints"]["/generate"]["parameters"]}
     assert not any(p.startswith("lora_scale") for p in plain)
     assert not any(str(getattr(b, "elem_id", "")).startswith("lora-scale") for b in demo.blocks.values())
+
+
+@pytest.mark.parametrize("prefix", ["", "texturing-"])
+def test_more_views_are_each_preprocessed_and_an_unreadable_one_is_named(demo_pipeline_dir, tmp_path, generated_rgba,
+                                                                         prefix):
+    backend = DemoBackend.from_specs(read_pipeline_spec(demo_pipeline_dir), read_texturing_spec(demo_pipeline_dir))
+    backend.load()  # preprocessing needs the pipeline's background remover
+    with SessionDirs(tmp_path / "sessions") as sessions:
+        demo = build_demo(backend, sessions)
+    more, shown = _by_elem_id(demo, f"{prefix}more-views"), _by_elem_id(demo, f"{prefix}preprocessed-views")
+    preprocess = next(fn for fn in demo.fns.values()
+                      if (more._id, "upload") in [(t[0], t[1]) for t in fn.targets] and shown in fn.outputs)
+    good, broken = tmp_path / "side.png", tmp_path / "cache" / "77aa" / "back.png"
+    generated_rgba.save(good)
+    broken.parent.mkdir(parents=True)
+    broken.write_bytes(b"\x89PNG\r\n\x1a\n not really a png")
+    views = preprocess.fn([(str(good), None), (str(good), "caption")])
+    assert len(views) == 2 and all(v.mode == "RGB" and v.size[0] == v.size[1] for v in views)
+    with pytest.raises(gr.Error) as err:
+        preprocess.fn([(str(good), None), (str(broken), None)])
+    message = str(err.value.message)
+    assert message.startswith("back.png: not a readable image") and str(broken.parent) not in message
+    params = {p["parameter_name"] for p in demo.get_api_info()["named_endpoints"]["/generate"]["parameters"]}
+    assert {"more_views", "multi_image"} <= params

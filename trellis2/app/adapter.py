@@ -19,15 +19,17 @@ import secrets
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Optional, Union
+from typing import Any, Callable, Mapping, Optional, Sequence, Union
 
 from PIL import Image
 
+from trellis2.flow.samplers import MULTI_MODES
 from trellis2.ovoxel.asset import SUPPORTED_SUFFIXES
 from trellis2.pipelines import (PIPELINE_TYPES, GenerationResult, ImageTo3DPipeline, PipelineSpec, SamplerSpec,
-                                TexturingPipeline, TexturingResult, preprocess_image)
+                                TexturingPipeline, TexturingResult, preprocess_image, read_image)
 from trellis2.pipelines.release import MODEL_KEYS, STAGES, TEXTURING_MODEL_KEYS, TEXTURING_STAGES
 from trellis2.pipelines.spec import model_files
+from trellis2.pipelines.stages import ImageInput
 
 __all__ = ["MAX_SEED", "SAMPLER_CONTROLS", "TEXTURE_SIZES", "DemoDefaults", "TexturingDefaults",
            "DemoOutput", "DemoBackend", "TexturingUnavailableError", "PipelinesLoadingError", "random_seed"]
@@ -83,11 +85,13 @@ class TexturingDefaults:
 
 @dataclass
 class DemoOutput:
-    """One finished generation: the GLB (in the session's folder), the conditioning image, the run's info."""
+    """One finished generation: the GLB (in the session's folder), the (first) conditioning image, the run's
+    info and every view's conditioning image, in the order given."""
 
     glb: Path
     image: Image.Image
     info: dict = field(default_factory=dict)
+    views: list[Image.Image] = field(default_factory=list)
 
 
 class DemoBackend:
@@ -209,47 +213,64 @@ class DemoBackend:
         """The conditioning image the pipeline will see (background removed, square crop, premultiplied)."""
         return preprocess_image(image, self.pipeline.background_remover)
 
-    def generate(self, image: Image.Image, out_dir: Union[str, Path], *, seed: int, pipeline_type: str,
-                 sampler_params: Mapping[str, Mapping[str, Any]], decimation_target: int, texture_size: int,
-                 lora_scale: Optional[Mapping[str, float]] = None, progress: bool = True) -> DemoOutput:
-        """Image → textured GLB ``out_dir/trellis2_<seed>.glb`` (+ its ``.json`` info next to it);
-        ``lora_scale``: ``{stage: scale}`` for adapted stages (kept for later calls until changed)."""
+    def preprocess_views(self, images: Sequence[ImageInput]) -> list[Image.Image]:
+        """:meth:`preprocess` of each view (a path is read first, an unreadable file naming itself)."""
+        return [self.preprocess(read_image(im) if isinstance(im, (str, Path)) else im) for im in images]
+
+    def generate(self, image: Union[ImageInput, Sequence[ImageInput]], out_dir: Union[str, Path], *, seed: int,
+                 pipeline_type: str, sampler_params: Mapping[str, Mapping[str, Any]], decimation_target: int,
+                 texture_size: int, lora_scale: Optional[Mapping[str, float]] = None,
+                 multi_image: Optional[str] = None, progress: bool = True) -> DemoOutput:
+        """Image, or several views of one object, → textured GLB ``out_dir/trellis2_<seed>.glb`` (+ its
+        ``.json`` info next to it); ``lora_scale``: ``{stage: scale}`` for adapted stages (kept for later calls
+        until changed); ``multi_image``: how several views condition (one of ``MULTI_MODES``; None: the
+        pipeline's default)."""
         if pipeline_type not in PIPELINE_TYPES:
             raise ValueError(f"pipeline type {pipeline_type!r} is not one of {list(PIPELINE_TYPES)}")
         texture_size = _texture_size(texture_size)
+        multi_image = _multi_mode(multi_image)
         pipeline = self.pipeline
         for stage, scale in (lora_scale or {}).items():
             pipeline.set_lora_scale(stage, float(scale))
         result: GenerationResult = pipeline.run(image, seed=int(seed), pipeline_type=pipeline_type,
-                                                sampler_params=_controls(sampler_params), progress=progress)
+                                                sampler_params=_controls(sampler_params), multi_image=multi_image,
+                                                progress=progress)
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         glb = out_dir / f"trellis2_{pipeline_type}_{int(seed)}.glb"
         pipeline.export_glb(result, glb, decimation_target=int(decimation_target), texture_size=int(texture_size),
                             progress=progress)
         glb.with_suffix(".json").write_text(json.dumps(result.info, indent=2, default=str) + "\n")
-        return DemoOutput(glb, result.image, result.info)
+        return DemoOutput(glb, result.image, result.info, list(result.views))
 
-    def texture(self, mesh: Union[str, Path], image: Image.Image, out_dir: Union[str, Path], *, seed: int,
-                sampler_params: Mapping[str, Mapping[str, Any]], texture_size: int,
-                progress: bool = True) -> DemoOutput:
-        """Mesh file + image → ``out_dir/textured_<mesh name>_<seed>.glb``: the mesh's own geometry and UVs
-        with baked PBR textures (+ its ``.json`` info next to it)."""
+    def texture(self, mesh: Union[str, Path], image: Union[ImageInput, Sequence[ImageInput]],
+                out_dir: Union[str, Path], *, seed: int, sampler_params: Mapping[str, Mapping[str, Any]],
+                texture_size: int, multi_image: Optional[str] = None, progress: bool = True) -> DemoOutput:
+        """Mesh file + image (or several views) → ``out_dir/textured_<mesh name>_<seed>.glb``: the mesh's own
+        geometry and UVs with baked PBR textures (+ its ``.json`` info next to it)."""
         if not self.has_texturing:
             raise TexturingUnavailableError("this demo was started without a texturing pipeline "
                                             "(the pipeline folder has no texturing_pipeline.json / .yaml)")
         mesh = Path(mesh)
         if mesh.suffix.lower() not in SUPPORTED_SUFFIXES:
             raise ValueError(f"{mesh.name}: a mesh must be one of {', '.join(SUPPORTED_SUFFIXES)}")
+        multi_image = _multi_mode(multi_image)
         texturing = self.texturing
         result: TexturingResult = texturing.run(mesh, image, seed=int(seed), texture_size=_texture_size(texture_size),
-                                                sampler_params=_controls(sampler_params), progress=progress)
+                                                sampler_params=_controls(sampler_params), multi_image=multi_image,
+                                                progress=progress)
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         glb = out_dir / f"textured_{mesh.stem}_{int(seed)}.glb"
         texturing.export_glb(result, glb, progress=progress)
         glb.with_suffix(".json").write_text(json.dumps(result.info, indent=2, default=str) + "\n")
-        return DemoOutput(glb, result.image, result.info)
+        return DemoOutput(glb, result.image, result.info, list(result.views))
+
+
+def _multi_mode(mode: Optional[str]) -> Optional[str]:
+    if mode is not None and mode not in MULTI_MODES:
+        raise ValueError(f"multi_image must be one of {list(MULTI_MODES)}, got {mode!r}")
+    return mode
 
 
 def _controls(sampler_params: Mapping[str, Mapping[str, Any]]) -> dict:

@@ -2,28 +2,33 @@
 
 The API endpoints (also what :mod:`gradio_client` calls): ``/preprocess`` (image → conditioning image),
 ``/generate`` (``image``, ``seed``, ``randomize_seed``, ``pipeline_type``, ``decimation_target``,
-``texture_size``, ``<stage>__<control>`` for every stage of
+``texture_size``, ``more_views`` (more images of the same object, a gallery: from gradio_client a list of
+``{"image": handle_file(path)}``), ``multi_image`` (how several
+views condition: one of :data:`~trellis2.flow.samplers.MULTI_MODES`), ``<stage>__<control>`` for every stage of
 :data:`~trellis2.pipelines.release.STAGES` and control of :data:`~trellis2.app.adapter.SAMPLER_CONTROLS` and,
 for a pipeline with LoRA adapters, ``lora_scale__<stage>`` for every adapted stage (a slider each, 0: the base);
-returns the seed used, the GLB shown in the viewer, the GLB to download, the conditioning image and the
-run's info) and, when a texturing pipeline is loaded, ``/texture`` (``mesh``, ``image``, ``seed``,
-``randomize_seed``, ``texture_size`` and ``tex_slat__<control>``; the same five outputs). ``texture_size`` is
-an integer (one of :data:`~trellis2.app.adapter.TEXTURE_SIZES`; its decimal string is taken too).
+returns the seed used, the GLB shown in the viewer, the GLB to download, the conditioning image, the
+run's info and the conditioning images of the more views) and, when a texturing pipeline is loaded,
+``/texture`` (``mesh``, ``image``, ``seed``, ``randomize_seed``, ``texture_size``, ``more_views``,
+``multi_image`` and ``tex_slat__<control>``; the same six outputs). ``texture_size`` is an integer (one of
+:data:`~trellis2.app.adapter.TEXTURE_SIZES`; its decimal string is taken too).
 
-An upload that is not a readable image is one line naming the file; uploading an image clears the previous
-result (viewer, download, run info), so a model is never shown beside an image it was not made from.
+An upload that is not a readable image is one line naming the file; uploading an image (or more views) clears
+the previous result (viewer, download, run info), so a model is never shown beside images it was not made from.
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any, Optional, Sequence
 
 from PIL import Image
 
 from trellis2.app.adapter import (MAX_SEED, SAMPLER_CONTROLS, TEXTURE_SIZES, DemoBackend,
                                   PipelinesLoadingError, TexturingUnavailableError, random_seed)
+from trellis2.flow.samplers import DEFAULT_MULTI_MODE, MULTI_MODES
 from trellis2.app.sessions import SessionDirs
-from trellis2.pipelines import GenerationError, ImageReadError
+from trellis2.pipelines import GenerationError, ImageReadError, read_image
 from trellis2.ovoxel import AssetLoadError, MeshInputError
 from trellis2.ovoxel.asset import SUPPORTED_SUFFIXES
 from trellis2.pipelines.release import STAGES, TEXTURING_STAGES
@@ -33,7 +38,8 @@ try:
 except ImportError as exc:  # the [app] extra
     raise ImportError("the demo needs gradio: pip install -e '.[app]'") from exc
 
-__all__ = ["build_demo", "control_name", "lora_control_name", "CACHE_CLEANUP", "image_input", "size_dropdown"]
+__all__ = ["build_demo", "control_name", "lora_control_name", "CACHE_CLEANUP", "image_input", "size_dropdown",
+           "view_paths"]
 
 CACHE_CLEANUP = (900, 3600)  # gradio's own file cache: every 15 min, drop files older than an hour
 
@@ -84,6 +90,26 @@ def size_dropdown(sizes: Sequence[int], **kwargs: Any) -> "gr.Dropdown":
     return dropdown
 
 
+def view_paths(gallery: Optional[Sequence[Any]]) -> list[str]:
+    """The file paths of an upload gallery's value (``(path, caption)`` pairs, or paths)."""
+    return [item[0] if isinstance(item, (tuple, list)) else item for item in gallery or []]
+
+
+def _views_input(elem_prefix: str) -> tuple["gr.Gallery", "gr.Radio", "gr.Gallery"]:
+    """More views of the object (an upload gallery), their multi-image mode and their conditioning images."""
+    with gr.Accordion("More views of the same object (optional)", open=False):
+        more = gr.Gallery(label="More views (front, back, side, ...)", type="filepath", interactive=True,
+                          file_types=["image"], columns=4, height=180, preview=False, object_fit="contain",
+                          fit_columns=False, elem_id=f"{elem_prefix}more-views")
+        mode = gr.Radio(list(MULTI_MODES), value=DEFAULT_MULTI_MODE, label="How several views condition",
+                        info="stochastic: one view per sampler step in turn; multidiffusion: the mean over the "
+                             "views at every step (slower)", elem_id=f"{elem_prefix}multi-image")
+        shown = gr.Gallery(label="Their preprocessed views (what the model sees)", interactive=False, columns=4,
+                           height=180, preview=False, object_fit="contain", fit_columns=False,
+                           elem_id=f"{elem_prefix}preprocessed-views")
+    return more, mode, shown
+
+
 def _cleared_result() -> tuple:
     """The viewer, download button and run info of no result."""
     return None, gr.DownloadButton(value=None, interactive=False), None
@@ -132,6 +158,14 @@ def _params(stages, controls: dict[str, Any]) -> dict[str, dict[str, Any]]:
             for s in stages}
 
 
+def _wire_views(more: "gr.Gallery", shown: "gr.Gallery", preprocess_more, result: list) -> None:
+    """New more views: their conditioning images shown, the previous result cleared; none: none shown."""
+    more.upload(preprocess_more, inputs=[more], outputs=[shown], api_visibility="private")
+    more.upload(_cleared_result, outputs=result, api_visibility="private")
+    more.change(lambda views: None if not views else gr.skip(), inputs=[more], outputs=[shown],
+                api_visibility="private")
+
+
 def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "trellis2: image to 3D") -> "gr.Blocks":
     """The page; launch it with ``.queue().launch(...)``. Generated files go to ``sessions``' folders."""
     d = backend.defaults
@@ -148,11 +182,30 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
         except _USER_ERRORS as exc:
             raise gr.Error(str(exc)) from exc
 
+    def views_of(image: Optional[Image.Image], more_views: Optional[Sequence[Any]]) -> list:
+        """The image followed by the more views' files, each checked readable (one line naming a bad one)."""
+        views: list = [image]
+        for path in view_paths(more_views):
+            try:
+                views.append(read_image(path))
+            except ImageReadError as exc:
+                raise gr.Error(f"{Path(path).name}: not a readable image (upload a PNG, JPEG or WebP file)") from exc
+        return views
+
+    def preprocess_more(more_views: Optional[Sequence[Any]]) -> list[Image.Image]:
+        views = views_of(None, more_views)[1:]
+        try:
+            return backend.preprocess_views(views)
+        except _USER_ERRORS as exc:
+            raise gr.Error(str(exc)) from exc
+
     def generate(image: Optional[Image.Image], seed: float, randomize_seed: bool, pipeline_type: str,
                  decimation_target: float, texture_size: float, request: gr.Request,
-                 progress=gr.Progress(track_tqdm=True), **controls: Any):
+                 progress=gr.Progress(track_tqdm=True), more_views: Optional[Sequence[Any]] = None,
+                 multi_image: str = DEFAULT_MULTI_MODE, **controls: Any):
         if image is None:
             raise gr.Error("upload an image first")
+        views = views_of(image, more_views)
         folder = _session(sessions, request)
         for old in folder.glob("trellis2_*"):
             old.unlink()  # the page already holds its own copy of an earlier result
@@ -160,30 +213,34 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
         show_model_loading(progress)
         lora = {s: float(controls[lora_control_name(s)]) for s in d.lora_scales if lora_control_name(s) in controls}
         try:
-            out = backend.generate(image, folder, seed=seed, pipeline_type=str(pipeline_type),
-                                   sampler_params=_params(STAGES, controls), decimation_target=int(decimation_target),
-                                   texture_size=int(texture_size), lora_scale=lora)
+            out = backend.generate(views if len(views) > 1 else image, folder, seed=seed,
+                                   pipeline_type=str(pipeline_type), sampler_params=_params(STAGES, controls),
+                                   decimation_target=int(decimation_target), texture_size=int(texture_size),
+                                   lora_scale=lora, multi_image=str(multi_image))
         except _USER_ERRORS as exc:
             raise gr.Error(f"{type(exc).__name__}: {exc}") from exc
         path = str(out.glb)
-        return seed, path, gr.DownloadButton(value=path, interactive=True), out.image, out.info
+        return seed, path, gr.DownloadButton(value=path, interactive=True), out.image, out.info, out.views[1:]
 
     def texture(mesh: Optional[str], image: Optional[Image.Image], seed: float, randomize_seed: bool,
-                texture_size: float, request: gr.Request, progress=gr.Progress(track_tqdm=True), **controls: Any):
+                texture_size: float, request: gr.Request, progress=gr.Progress(track_tqdm=True),
+                more_views: Optional[Sequence[Any]] = None, multi_image: str = DEFAULT_MULTI_MODE, **controls: Any):
         if mesh is None or image is None:
             raise gr.Error("upload a mesh and an image first")
+        views = views_of(image, more_views)
         folder = _session(sessions, request)
         for old in folder.glob("textured_*"):
             old.unlink()
         seed = random_seed() if randomize_seed else int(seed)
         show_model_loading(progress)
         try:
-            out = backend.texture(mesh, image, folder, seed=seed, sampler_params=_params(TEXTURING_STAGES, controls),
-                                  texture_size=int(texture_size))
+            out = backend.texture(mesh, views if len(views) > 1 else image, folder, seed=seed,
+                                  sampler_params=_params(TEXTURING_STAGES, controls), texture_size=int(texture_size),
+                                  multi_image=str(multi_image))
         except _USER_ERRORS as exc:
             raise gr.Error(f"{type(exc).__name__}: {exc}") from exc
         path = str(out.glb)
-        return seed, path, gr.DownloadButton(value=path, interactive=True), out.image, out.info
+        return seed, path, gr.DownloadButton(value=path, interactive=True), out.image, out.info, out.views[1:]
 
     def end_session(request: gr.Request) -> None:
         sessions.end(request.session_hash or "")
@@ -199,6 +256,7 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
                                          height=300, elem_id="input-image")
                         cond = gr.Image(label="Preprocessed (what the model sees)", type="pil", interactive=False,
                                         height=200, elem_id="preprocessed")
+                        more_views, multi_mode, more_cond = _views_input("")
                         with gr.Row():
                             seed = gr.Number(value=0, label="Seed", precision=0, minimum=0, maximum=MAX_SEED)
                             randomize = gr.Checkbox(value=False, label="Randomize seed")
@@ -224,8 +282,11 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
                 image.upload(preprocess, inputs=[image], outputs=[cond], api_name="preprocess")
                 image.upload(_cleared_result, outputs=[viewer, download, info], api_visibility="private")
                 image.clear(lambda: None, outputs=[cond], api_visibility="private")
+                _wire_views(more_views, more_cond, preprocess_more, [viewer, download, info])
                 run.click(generate, inputs=[image, seed, randomize, ptype, decimation, tex_size],
-                          inputs_kwargs={**controls, **lora_sliders}, outputs=[seed, viewer, download, cond, info],
+                          inputs_kwargs={"more_views": more_views, "multi_image": multi_mode, **controls,
+                                         **lora_sliders},
+                          outputs=[seed, viewer, download, cond, info, more_cond],
                           api_name="generate", concurrency_id="pipeline", concurrency_limit=1)
             with gr.Tab("Texturing", id="texturing"):
                 td = backend.texturing_defaults
@@ -241,6 +302,7 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
                                                sources=["upload", "clipboard"], height=300, elem_id="texturing-image")
                             t_cond = gr.Image(label="Preprocessed (what the model sees)", type="pil",
                                               interactive=False, height=200)
+                            t_more, t_mode, t_more_cond = _views_input("texturing-")
                             with gr.Row():
                                 t_seed = gr.Number(value=0, label="Seed", precision=0, minimum=0, maximum=MAX_SEED)
                                 t_randomize = gr.Checkbox(value=False, label="Randomize seed")
@@ -258,9 +320,11 @@ def build_demo(backend: DemoBackend, sessions: SessionDirs, *, title: str = "tre
                     t_image.upload(preprocess, inputs=[t_image], outputs=[t_cond], api_visibility="private")
                     for upload in (t_image.upload, t_mesh.upload):
                         upload(_cleared_result, outputs=[t_viewer, t_download, t_info], api_visibility="private")
-                    t_run.click(texture, inputs=[t_mesh, t_image, t_seed, t_randomize, t_size], inputs_kwargs=t_controls,
-                                outputs=[t_seed, t_viewer, t_download, t_cond, t_info], api_name="texture",
-                                concurrency_id="pipeline", concurrency_limit=1)
+                    _wire_views(t_more, t_more_cond, preprocess_more, [t_viewer, t_download, t_info])
+                    t_run.click(texture, inputs=[t_mesh, t_image, t_seed, t_randomize, t_size],
+                                inputs_kwargs={"more_views": t_more, "multi_image": t_mode, **t_controls},
+                                outputs=[t_seed, t_viewer, t_download, t_cond, t_info, t_more_cond],
+                                api_name="texture", concurrency_id="pipeline", concurrency_limit=1)
                 else:
                     gr.Markdown("### Texturing is not available\nThe pipeline folder has no texturing pipeline "
                                 "(`texturing_pipeline.json` or `.yaml`), or the demo was started with "
