@@ -5,24 +5,43 @@ view gives a GLB with faces and the figures of the summary (the full-length run 
 
 from __future__ import annotations
 
+import io
 import json
 
 import numpy as np
 import pytest
 import trimesh
 from omegaconf import OmegaConf
+from PIL import Image
 
+from trellis2.flow.samplers import MULTI_MODES
 from trellis2.models.weights import EXPORT_FORMAT
 from trellis2.pipelines import ImageTo3DPipeline, read_pipeline_spec
 from trellis2.pipelines.release import OFFICIAL_SAMPLER_PARAMS, STAGES
 from trellis2.recipes.train_tiny import (COSINE_DECAY, SAMPLER_OVERRIDES, SYSTEM_OVERRIDES, TRAINING_STAGES,
-                                          TinyGeneratorConfig, train_tiny_generator)
+                                          TinyGeneratorConfig, evaluate_generations, generation_table,
+                                          train_tiny_generator, views_by_foreground)
 
-pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("one_torch_thread")]
+pytestmark = [pytest.mark.usefixtures("one_torch_thread")]
 
 
+def _png(alpha_pixels: int, side: int = 16) -> bytes:
+    rgba = np.zeros((side, side, 4), np.uint8)
+    rgba.reshape(-1, 4)[:alpha_pixels, 3] = 255
+    buf = io.BytesIO()
+    Image.fromarray(rgba, "RGBA").save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def test_views_are_ordered_by_foreground_area_largest_first():
+    raw = {"__key__": "k", "view_000.png": _png(10), "view_001.png": _png(200), "view_002.png": _png(0),
+           "view_003.png": _png(200), "ovoxel.npz": b""}
+    assert views_by_foreground(raw) == [1, 3, 0, 2]  # ties keep view order; the empty view comes last
+
+
+@pytest.mark.slow
 def test_minimal_chain_writes_a_loadable_pipeline_and_a_glb(tmp_path):
-    cfg = TinyGeneratorConfig(num_assets=2, num_views=1, view_size=64, steps={s: 1 for s in TRAINING_STAGES},
+    cfg = TinyGeneratorConfig(num_assets=2, num_views=2, view_size=64, steps={s: 1 for s in TRAINING_STAGES},
                               sampler_steps=1, md_points=2000, eval_image_size=64, texture_size=64, progress=False)
     out = tmp_path / "run"
     summary = train_tiny_generator(out, cfg)
@@ -61,3 +80,19 @@ def test_minimal_chain_writes_a_loadable_pipeline_and_a_glb(tmp_path):
     assert summary["scvae_recon_md_prompted"] > 0 and np.isfinite(summary["base_color_psnr_db"])
     assert len(summary["base_color_psnr_per_view_db"]) == 4
     assert (out / "prompt_to_result.png").is_file()
+
+    # every asset prompted from 1 and 2 of its views, in both modes; the main generation used the largest view
+    result = evaluate_generations(out, view_counts=[1, 2], modes=MULTI_MODES, progress=False)
+    rows = result["rows"]
+    assert [(r["asset"], r["views"], r["mode"]) for r in rows] == [
+        (a, k, m) for a in (0, 1) for k, m in ((1, "stochastic"), (2, "stochastic"), (2, "multidiffusion"))]
+    assert all(np.isfinite(r["md"]) and r["recon_md"] > 0 and len(r["view_indices"]) == r["views"] for r in rows)
+    assert rows[0]["md"] == pytest.approx(summary["md_prompted"])  # asset 0 from its largest view: the main run's
+    assert summary["prompt_view"] == rows[0]["view_indices"][0]
+    assert len(list((out / "evaluations").glob("*.glb"))) == len(rows)
+    lines = generation_table(result).splitlines()
+    assert len(lines) == 2 + 2 + 2 and lines[-1].startswith("| CPU s per generation")
+    with pytest.raises(ValueError, match="view counts"):
+        evaluate_generations(out, view_counts=[3], progress=False)
+    with pytest.raises(FileNotFoundError, match="summary.json"):
+        evaluate_generations(tmp_path, progress=False)

@@ -19,8 +19,8 @@
 6. **export** — each module's EMA weights (:func:`trellis2.models.weights.export_checkpoint`) into a pipeline
    folder in trellis2's own layout (``pipeline.yaml`` + exported modules, :mod:`trellis2.pipelines.spec`);
 7. **generate** — :class:`~trellis2.pipelines.image_to_3d.ImageTo3DPipeline` from that folder (type
-   ``512``; the official sampler parameters with :data:`SAMPLER_OVERRIDES`) on rendered view 0 of asset
-   ``prompt_asset`` in the crop the flows were trained on (the pipeline's own preprocessing is skipped),
+   ``512``; the official sampler parameters with :data:`SAMPLER_OVERRIDES`) on the rendered view of largest
+   foreground (:func:`views_by_foreground`) of asset ``prompt_asset`` in the crop the flows were trained on (the pipeline's own preprocessing is skipped),
    written as a GLB;
 8. **evaluate** — the GLB's mesh distance (MD, :func:`trellis2.metrics.geometry.mesh_distance`) to every
    training asset, the shape SC-VAE's reconstruction MD of the prompted asset (its latent decoded by the
@@ -29,7 +29,8 @@
    result (:func:`trellis2.pipelines.preview.render_preview`).
 
 Every stage is timed (wall and process CPU seconds) into ``summary.json`` in the output folder. The
-step counts of the training stages are :data:`DEFAULT_STEPS` times ``steps_scale``.
+step counts of the training stages are :data:`DEFAULT_STEPS` times ``steps_scale``. :func:`evaluate_generations`
+prompts a finished run with every asset, from one or several of its views.
 """
 
 from __future__ import annotations
@@ -67,12 +68,14 @@ from trellis2.models.weights import export_checkpoint
 from trellis2.ovoxel import load_asset, ovoxel_to_mesh
 from trellis2.pipelines.image_to_3d import ImageTo3DPipeline
 from trellis2.pipelines.preview import render_preview
+from trellis2.flow.samplers import MULTI_MODES
 from trellis2.pipelines.release import OFFICIAL_SAMPLER_PARAMS, STAGES
 from trellis2.render import load_textured_mesh, textured_mesh_from_asset
 from trellis2.train.run import train
 
 __all__ = ["TinyGeneratorConfig", "DEFAULT_STEPS", "DEFAULT_LR", "SYSTEM_OVERRIDES", "SAMPLER_OVERRIDES", "COSINE_DECAY",
-           "TRAINING_STAGES", "train_tiny_generator"]
+           "TRAINING_STAGES", "train_tiny_generator", "views_by_foreground", "evaluate_generations",
+           "generation_table"]
 
 TRAINING_STAGES = ("scvae_stage1", "scvae_material_stage1", "ss_vae", "ss_flow", "shape_flow_512",
                    "material_flow_512")
@@ -257,11 +260,19 @@ def _raw_samples(shards: Path, assets: Sequence[Path]) -> list[dict]:
     return [by_source[a.name] for a in assets]
 
 
-def _prompt_image(raw: Mapping[str, Any], size: int) -> Image.Image:
-    """Rendered view 0 of a shard sample with the crop the flows were trained on (``crop_view``: square
-    box around ``alpha > 0``, premultiplied, ``size``²). The pipeline's own preprocessing crops around
-    ``alpha > 0.8``, which the synthetic assets' translucent materials may not reach."""
-    _, image = ViewSampler(size, random_view=False)(raw)
+def views_by_foreground(raw: Mapping[str, Any]) -> list[int]:
+    """The rendered views of a shard sample, largest foreground (pixels of ``alpha > 0``) first; ties in view
+    order. A view that sees a thin asset edge-on is almost empty: it comes last."""
+    areas = [int((fmt.decode_image(raw[name])[..., 3] > 0).sum()) for name in fmt.view_fields(raw)]
+    return sorted(range(len(areas)), key=lambda i: (-areas[i], i))
+
+
+def _prompt_image(raw: Mapping[str, Any], size: int, view: Optional[int] = None) -> Image.Image:
+    """Rendered view ``view`` (None: the one of largest foreground) of a shard sample with the crop the flows
+    were trained on (``crop_view``: square box around ``alpha > 0``, premultiplied, ``size``²). The pipeline's
+    own preprocessing crops around ``alpha > 0.8``, which the synthetic assets' translucent materials may not
+    reach."""
+    _, image = ViewSampler(size, random_view=False)(raw, views_by_foreground(raw)[0] if view is None else view)
     return Image.fromarray((image.permute(1, 2, 0).numpy() * 255.0).round().astype(np.uint8), "RGB")
 
 
@@ -295,6 +306,108 @@ def _picture(prompt: Image.Image, preview: Path, out: Path) -> Path:
     return out
 
 
+def _base_color_psnr(gen, gt, size: int) -> np.ndarray:
+    """Per-view base-colour PSNR (dB) of a textured mesh against an asset, on the evaluation views."""
+    pred = textured_material_images(gen, image_size=size)["base_color"]
+    return psnr(pred, textured_material_images(textured_mesh_from_asset(gt), image_size=size)["base_color"]).numpy()
+
+
+def evaluate_generations(run_dir: Union[str, Path], *, assets: Optional[Sequence[int]] = None,
+                         view_counts: Sequence[int] = (1,), modes: Sequence[str] = ("stochastic",),
+                         seed: Optional[int] = None, progress: bool = True) -> dict:
+    """Prompt a finished tiny-generator run (``run_dir`` of :func:`train_tiny_generator`) with views of its
+    own assets: for each asset (``assets``: indices; None: all) and each count k of ``view_counts``, its k views
+    of largest foreground, generated in each multi-image mode of ``modes`` (one generation for k = 1, where the
+    modes agree). Each generation's MD to its asset, the ratio to the shape SC-VAE's reconstruction MD of the
+    asset, base-colour PSNR and process CPU seconds; GLBs under ``run_dir/evaluations``.
+
+    Returns ``{"rows": [{asset, file, views, view_indices, mode, md, recon_md, md_ratio, base_color_psnr_db,
+    md_smallest_to_asset, cpu_s}, ...], "config": ..., "cpu_s_per_mode": {views: {mode: mean}}}``."""
+    run = Path(run_dir)
+    summary_path = run / "summary.json"
+    if not summary_path.is_file():
+        raise FileNotFoundError(f"{run}: no summary.json (not a finished train_tiny_generator run)")
+    summary = json.loads(summary_path.read_text())
+    cfg = TinyGeneratorConfig(**{k: v for k, v in summary["config"].items()
+                                 if k in TinyGeneratorConfig.__dataclass_fields__})
+    seed = cfg.seed if seed is None else int(seed)
+    files = sorted((run / "assets").glob("*.glb"))
+    raws = _raw_samples(run / "shards", files)
+    gts = [load_asset(p) for p in files]
+    chosen = list(range(len(files))) if assets is None else [int(a) for a in assets]
+    bad = [a for a in chosen if not 0 <= a < len(files)]
+    if bad:
+        raise ValueError(f"assets {bad} out of range: the run has {len(files)} assets")
+    counts = sorted({int(k) for k in view_counts})
+    if not counts or counts[0] < 1 or counts[-1] > cfg.num_views:
+        raise ValueError(f"view counts must be in [1, {cfg.num_views}] (the views rendered per asset), got {counts}")
+    pipe_root = run / "pipeline"
+    pipe = ImageTo3DPipeline.from_pretrained(pipe_root)
+    decoder = pipe_root / (yaml.safe_load((pipe_root / "pipeline.yaml").read_text())["models"]["shape_slat_decoder"]
+                           + ".safetensors")
+    out = run / "evaluations"
+    out.mkdir(exist_ok=True)
+    jobs = [(a, k, m) for a in chosen for k in counts for m in (modes[:1] if k == 1 else modes)]
+    rows, recon = [], {}
+    previous = torch.get_num_threads()
+    if cfg.threads is not None:
+        torch.set_num_threads(int(cfg.threads))
+    try:
+        for a, k, mode in tqdm(jobs, desc="evaluate_generations", disable=not progress):
+            if a not in recon:
+                rec_v, rec_f = _reconstruction_mesh(raws[a], cfg.resolution, Path(summary["checkpoints"]["scvae_stage1"]),
+                                                    decoder)
+                recon[a] = _md(rec_v.numpy(), rec_f.numpy(), gts[a], cfg.md_points, cfg.seed)
+            order = views_by_foreground(raws[a])[:k]
+            images = [_prompt_image(raws[a], cfg.image_size, v) for v in order]
+            c0 = time.process_time()
+            result = pipe.run(images if k > 1 else images[0], seed=seed, preprocess=False, multi_image=mode,
+                              progress=False)
+            cpu_s = time.process_time() - c0
+            glb = out / f"asset{a}_views{k}_{mode}_seed{seed}.glb"
+            pipe.export_glb(result, glb, texture_size=cfg.texture_size, progress=False)
+            gen = load_textured_mesh(glb, normalize=False)
+            md_all = [_md(gen.vertices.numpy(), gen.faces.numpy(), gt, cfg.md_points, cfg.seed) for gt in gts]
+            rows.append({"asset": a, "file": files[a].name, "views": k, "view_indices": order, "mode": mode,
+                         "md": md_all[a], "recon_md": recon[a],
+                         "md_ratio": md_all[a] / recon[a] if recon[a] > 0 else float("inf"),
+                         "md_smallest_to_asset": bool(all(md_all[a] < m for i, m in enumerate(md_all) if i != a)),
+                         "base_color_psnr_db": float(_base_color_psnr(gen, gts[a], cfg.eval_image_size).mean()),
+                         "cpu_s": round(cpu_s, 3)})
+    finally:
+        torch.set_num_threads(previous)
+    per_mode: dict[str, dict[str, float]] = {}
+    for r in rows:
+        per_mode.setdefault(str(r["views"]), {}).setdefault(r["mode"], []).append(r["cpu_s"])
+    return {"run": str(run), "seed": seed, "config": asdict(cfg), "rows": rows,
+            "cpu_s_per_mode": {k: {m: round(float(np.mean(v)), 3) for m, v in d.items()} for k, d in per_mode.items()}}
+
+
+def generation_table(result: Mapping[str, Any]) -> str:
+    """:func:`evaluate_generations`' rows as a Markdown table: per asset, MD ratio / base-colour PSNR of each
+    view count and mode, their means and the CPU seconds of one generation."""
+    rows = result["rows"]
+    columns = sorted({(r["views"], r["mode"]) for r in rows}, key=lambda c: (c[0], MULTI_MODES.index(c[1])))
+    label = {c: ("1 view" if c[0] == 1 else f"{c[0]} views {c[1]}") for c in columns}
+    lines = ["| asset | recon MD ×1e-6 | " + " | ".join(f"{label[c]}: MD ratio / PSNR dB" for c in columns) + " |",
+             "|---|---:|" + "---:|" * len(columns)]
+    cell = {(r["asset"], r["views"], r["mode"]): r for r in rows}
+    for a in sorted({r["asset"] for r in rows}):
+        first = next(r for r in rows if r["asset"] == a)
+        vals = [cell[(a, *c)] for c in columns]
+        lines.append(f"| {a} ({first['file']}) | {first['recon_md'] * 1e6:.2f} | "
+                     + " | ".join(f"{v['md_ratio']:.2f} / {v['base_color_psnr_db']:.1f}" for v in vals) + " |")
+    means = []
+    for c in columns:
+        col = [r for r in rows if (r["views"], r["mode"]) == c]
+        means.append(f"{sum(r['md_ratio'] for r in col) / len(col):.2f} / "
+                     f"{sum(r['base_color_psnr_db'] for r in col) / len(col):.1f}")
+    lines.append("| mean | | " + " | ".join(means) + " |")
+    cpu = result["cpu_s_per_mode"]
+    lines.append("| CPU s per generation | | " + " | ".join(f"{cpu[str(c[0])][c[1]]:.2f}" for c in columns) + " |")
+    return "\n".join(lines)
+
+
 def _evaluate(cfg: TinyGeneratorConfig, out: Path, raws: list[dict], glb: Path, shape_ckpt: Path,
               shape_decoder: Path) -> dict:
     assets = sorted((out / "assets").glob("*.glb"))  # the order of ``raws``
@@ -306,9 +419,7 @@ def _evaluate(cfg: TinyGeneratorConfig, out: Path, raws: list[dict], glb: Path, 
     md_all = [_md(gen_v, gen_f, gt, cfg.md_points, cfg.seed) for gt in gts]
     rec_v, rec_f = _reconstruction_mesh(raws[p], cfg.resolution, shape_ckpt, shape_decoder)
     recon_md = _md(rec_v.numpy(), rec_f.numpy(), gts[p], cfg.md_points, cfg.seed)
-    pred_img = textured_material_images(gen, image_size=cfg.eval_image_size)["base_color"]
-    gt_img = textured_material_images(textured_mesh_from_asset(gts[p]), image_size=cfg.eval_image_size)["base_color"]
-    views_db = psnr(pred_img, gt_img)
+    views_db = _base_color_psnr(gen, gts[p], cfg.eval_image_size)
     md_prompt = md_all[p]
     others = [m for i, m in enumerate(md_all) if i != p]
     verdicts = {
@@ -393,7 +504,8 @@ def _run(cfg: TinyGeneratorConfig, out: Path) -> dict:
     _write_pipeline(cfg, pipe_root, exports, latents, dino)
 
     raws = _raw_samples(shards, sorted((out / "assets").glob("*.glb")))
-    prompt = _prompt_image(raws[cfg.prompt_asset], cfg.image_size)
+    prompt_view = views_by_foreground(raws[cfg.prompt_asset])[0]
+    prompt = _prompt_image(raws[cfg.prompt_asset], cfg.image_size, prompt_view)
     glb = out / "generated.glb"
 
     def _generate() -> dict:
@@ -420,6 +532,7 @@ def _run(cfg: TinyGeneratorConfig, out: Path) -> dict:
         "pipeline": str(pipe_root),
         "glb": str(glb),
         "picture": str(picture),
+        "prompt_view": prompt_view,
         "generation": {"tokens": info["tokens"], "fallbacks": info["fallbacks"], "mesh": info["mesh"],
                        "timings_s": info["timings_s"]},
         **metrics,
