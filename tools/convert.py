@@ -89,12 +89,16 @@ def cmd_to_mesh(args: argparse.Namespace) -> None:
 
 def cmd_to_glb(args: argparse.Namespace) -> None:
     from trellis2.ovoxel.export import ovoxel_to_glb
+    from trellis2.ovoxel.quality import quality_table
     from trellis2.ovoxel.storage import read_ovoxel
 
     ov = _timed("read", read_ovoxel, args.input)
     info = _timed("O-Voxel -> GLB", ovoxel_to_glb, ov, args.output, texture_size=args.texture_size,
                   simplify_to=args.simplify_to or None, z_up=not args.keep_axes)
+    quality = info.pop("mesh_quality")
+    print("  " + ", ".join(f"{k} {v:.3f}" for k, v in info.pop("timings_s").items()))
     print(f"  {json.dumps(info)} -> {args.output}")
+    print(quality_table([{"name": Path(args.output).name, **quality}]))
 
 
 def cmd_info(args: argparse.Namespace) -> None:

@@ -16,6 +16,10 @@ def test_glb_round_trip(mesh_files, tmp_path):
     path = tmp_path / "duck.glb"
     info = ovoxel_to_glb(ov, path, texture_size=256, simplify_to=8000)
     assert info["faces"] <= 8000 and info["texel_coverage"] > 0.3
+    quality = info["mesh_quality"]  # of the written geometry: the faces of the file, its UV seams welded
+    assert quality["faces"] == info["faces"] and quality["welded_vertices"] < info["vertices"]
+    assert quality["components"] >= 1 and quality["degenerate_faces"] >= 0
+    assert set(info["timings_s"]) == {"simplify", "unwrap", "bake", "write", "quality"}
     scene = trimesh.load(path)
     mesh = list(scene.geometry.values())[0]
     mat = mesh.visual.material

@@ -37,6 +37,7 @@ def _check_outputs(out, name):
     assert {"sparse_structure", "shape", "shape_decode", "material", "material_decode", "mesh", "glb",
             "preview"} <= set(record["timings_s"])
     assert record["tokens"]["ss_tokens"] >= 1 and record["glb"]["faces"] == len(mesh.faces)
+    assert record["mesh_quality"]["faces"] == len(mesh.faces)  # the report of the shipped mesh
     assert record["outputs"] == {"glb": f"{name}.glb", "preview": f"{name}.png", "input": f"{name}_input.png"}
     print(f"{name}: {len(mesh.faces)} faces, tokens {record['tokens']}, timings {record['timings_s']}")
     return record

@@ -61,6 +61,9 @@ def test_glb_has_faces_and_pbr_textures(tiny_pipeline, generated_image, tmp_path
     assert isinstance(mat, trimesh.visual.material.PBRMaterial)
     assert mat.baseColorTexture.size == (128, 128) and mat.metallicRoughnessTexture.size == (128, 128)
     assert r.info["glb"]["faces"] == len(mesh.faces)
+    q = r.info["mesh_quality"]
+    assert q["faces"] == len(mesh.faces) and q["welded_vertices"] <= len(mesh.vertices)
+    assert q["watertight"] == (q["boundary_edges"] == 0 and q["non_manifold_edges"] == 0)
 
 
 @pytest.mark.slow

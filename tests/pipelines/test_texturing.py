@@ -19,6 +19,7 @@ from trellis2.pipelines import TexturingPipeline, load_texturing_mesh, read_text
 from trellis2.pipelines.texturing import bake_mesh, part_texture_sizes
 from trellis2.pipelines.release import PAPER_SHAPE_ENCODER_CONFIG, TEXTURING_MODEL_KEYS
 from trellis2.pipelines.spec import PipelineConfigError
+from trellis2.ovoxel.quality import mesh_quality
 
 TEXTURE = 64
 
@@ -57,6 +58,10 @@ def test_mesh_with_uvs_keeps_scene_vertices_faces_and_uvs(texturing_pipeline, sh
     assert all(v.shape[0] == r.ovoxel.num_voxels for v in r.ovoxel.attrs.values())
     a, b = _nodes(trimesh.load(src, process=False)), _nodes(trimesh.load(out, process=False))
     assert set(a) == set(b) == {p.node for p in r.parts}
+    # the report of the scene as shipped (parts by their transforms): the input's own geometry
+    source = trimesh.load(src, force="mesh", process=False)
+    assert r.info["mesh_quality"]["faces"] == len(source.faces)
+    assert r.info["mesh_quality"]["components"] == mesh_quality(source.vertices, source.faces)["components"]
     sizes = {p.node: p.base_color.shape[0] for p in r.parts}
     assert max(sizes.values()) == TEXTURE  # the largest part; the others scale with their surface
     for node, (ta, ga) in a.items():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from typing import Optional, Union
 
@@ -14,6 +15,7 @@ from tqdm.auto import tqdm
 from .asset import z_up_to_y_up
 from .material import AttrSampler
 from .mesh import ovoxel_to_mesh
+from .quality import mesh_quality
 from .structure import OVoxel
 
 __all__ = ["ovoxel_to_glb", "bake_textures", "rasterize_uv"]
@@ -146,7 +148,9 @@ def ovoxel_to_glb(
 
     The consistently oriented dual mesh (unreferenced vertices dropped) is simplified to ``simplify_to``
     faces (``None``: keep all), unwrapped with xatlas, and baked: each covered texel's 3-D position samples
-    the voxel attributes trilinearly; uncovered texels are inpainted. Returns a summary dict.
+    the voxel attributes trilinearly; uncovered texels are inpainted. Returns a summary dict: vertex and face
+    counts, texture size and texel coverage, ``mesh_quality`` (:func:`~trellis2.ovoxel.quality.mesh_quality` of
+    the written mesh) and ``timings_s`` (seconds of each step: simplify, unwrap, bake, write, quality).
 
     Frame: the O-Voxel is taken to be in the Z-up world frame (the project's convention, and the official
     toolkit's) and is written as glTF Y-up, ``(x, y, z) → (x, z, −y)``, as the official export does, so
@@ -172,6 +176,14 @@ def ovoxel_to_glb(
         raise ValueError("O-Voxel produces no faces; nothing to export")
     used, inv = np.unique(f.reshape(-1), return_inverse=True)
     v, f = v[used], inv.reshape(-1, 3)
+    timings: dict[str, float] = {}
+    clock = [time.perf_counter()]
+
+    def lap(step: str) -> None:
+        now = time.perf_counter()
+        timings[step] = round(now - clock[0], 4)
+        clock[0] = now
+
     if simplify_to is not None and f.shape[0] > simplify_to:
         import fast_simplification
 
@@ -179,12 +191,15 @@ def ovoxel_to_glb(
                                             target_reduction=1.0 - simplify_to / f.shape[0])
         v = np.asarray(v, dtype=np.float64)
         f = np.asarray(f, dtype=np.int64)
+    lap("simplify")
     vmapping, indices, uvs = xatlas.parametrize(v.astype(np.float32), f.astype(np.uint32))
     v_out = v[vmapping]
     f_out = indices.astype(np.int64)
     uvs = uvs.astype(np.float64)
+    lap("unwrap")
     pos, covered = rasterize_uv(uvs, f_out, v_out, int(texture_size))
     tex = bake_textures(ov, pos, covered, progress=progress)
+    lap("bake")
     if z_up:
         v_out = z_up_to_y_up(v_out)
     material = trimesh.visual.material.PBRMaterial(
@@ -200,5 +215,9 @@ def ovoxel_to_glb(
     mesh = trimesh.Trimesh(vertices=v_out, faces=f_out, process=False,
                            visual=trimesh.visual.TextureVisuals(uv=uvs, material=material))
     mesh.export(str(path), file_type="glb")
+    lap("write")
+    quality = mesh_quality(v, f)  # the written geometry (before the unwrap split vertices along UV seams)
+    lap("quality")
     return {"vertices": int(v_out.shape[0]), "faces": int(f_out.shape[0]),
-            "texture_size": int(texture_size), "texel_coverage": float(covered.mean())}
+            "texture_size": int(texture_size), "texel_coverage": float(covered.mean()),
+            "mesh_quality": quality, "timings_s": timings}

@@ -401,11 +401,13 @@ class ImageTo3DPipeline(FlowStages):
     def export_glb(self, result: GenerationResult, path: Union[str, Path], *, decimation_target: int = 1_000_000,
                    texture_size: int = 4096, progress: bool = True) -> dict:
         """Write ``result`` as a GLB with baked PBR textures; returns the export summary (also stored in
-        ``result.info["glb"]``, with the time in ``result.info["timings_s"]["glb"]``)."""
+        ``result.info["glb"]``, with the time in ``result.info["timings_s"]["glb"]`` and the written mesh's
+        :func:`~trellis2.ovoxel.quality.mesh_quality` in ``result.info["mesh_quality"]``)."""
         t0 = time.perf_counter()
         summary = ovoxel_to_glb(result.ovoxel, path, texture_size=int(texture_size), simplify_to=int(decimation_target),
                                 mesh=(result.vertices, result.faces), progress=progress)
-        result.info["glb"] = summary
+        result.info["glb"] = {k: v for k, v in summary.items() if k != "mesh_quality"}
+        result.info["mesh_quality"] = summary["mesh_quality"]
         result.info["timings_s"]["glb"] = round(time.perf_counter() - t0, 4)
         return summary
 

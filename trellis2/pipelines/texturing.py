@@ -55,6 +55,7 @@ from trellis2.ovoxel import (AssetLoadError, EmptyMeshError, MeshInputError, OVo
 from trellis2.ovoxel.asset import Y_UP_SUFFIXES, check_asset_file
 from trellis2.ovoxel.convert import check_mesh_arrays
 from trellis2.ovoxel.export import bake_textures, rasterize_uv
+from trellis2.ovoxel.quality import mesh_quality
 from trellis2.pipelines.background import BackgroundRemover
 from trellis2.pipelines.release import TEXTURING_MODEL_KEYS, TEXTURING_RESOLUTION, TEXTURING_STAGES
 from trellis2.pipelines.spec import (PipelineConfigError, PipelineSpec, SamplerSpec, load_pipeline_models,
@@ -271,6 +272,17 @@ def bake_mesh(mesh: TexturingMesh, ov: OVoxel, texture_size: int = DEFAULT_TEXTU
             for part, positions, size in tqdm(items, total=len(sizes), desc="bake", leave=False, disable=not progress)]
 
 
+def _scene_quality(parts: Sequence[TexturedPart]) -> dict:
+    """:func:`mesh_quality` of the parts together, each placed by its node transform (the scene as shipped)."""
+    vertices, faces, offset = [], [], 0
+    for part in parts:
+        v = np.asarray(part.vertices, np.float64)
+        vertices.append(v @ part.transform[:3, :3].T + part.transform[:3, 3])
+        faces.append(np.asarray(part.faces, np.int64) + offset)
+        offset += len(v)
+    return mesh_quality(np.concatenate(vertices), np.concatenate(faces))
+
+
 def _check_resolution(resolution: Any, encoder: nn.Module) -> int:
     """``resolution`` as an int, if it is a positive multiple of the encoder's downsampling factor."""
     factor = encoder.downsample_factor
@@ -405,7 +417,8 @@ class TexturingPipeline(FlowStages):
     def export_glb(self, result: TexturingResult, path: Union[str, Path], *, progress: bool = True) -> dict:
         """Write ``result`` as a GLB: the input's scene graph, each part's own vertices, faces and UVs, and a
         PBR material with its baked textures. Returns a summary (also in ``result.info["glb"]``, with the
-        time in ``result.info["timings_s"]["glb"]``)."""
+        time in ``result.info["timings_s"]["glb"]`` and the :func:`~trellis2.ovoxel.quality.mesh_quality` of
+        the parts together, placed by their transforms, in ``result.info["mesh_quality"]``)."""
         import trimesh
 
         t0 = time.perf_counter()
@@ -427,5 +440,6 @@ class TexturingPipeline(FlowStages):
                    "faces": int(sum(p.faces.shape[0] for p in result.parts)),
                    "texture_sizes": [int(p.base_color.shape[0]) for p in result.parts]}
         result.info["glb"] = summary
+        result.info["mesh_quality"] = _scene_quality(result.parts)
         result.info["timings_s"]["glb"] = round(time.perf_counter() - t0, 4)
         return summary
