@@ -43,6 +43,15 @@ def test_an_output_over_an_input_is_refused_and_another_folder_is_fine(tmp_path)
                                                                  "photo_input.png"}
 
 
+def test_the_conditioning_image_of_every_view_is_an_output_too(tmp_path):
+    out = tmp_path / "out"
+    front, second = tmp_path / "front.png", out / "front_input_2.png"  # a view named as a conditioning image
+    assert {p.name for p in output_files(out, "front", views=3)} >= {"front_input_2.png", "front_input_3.png"}
+    check_inputs_kept(out, ["front"], [front, second], [1])  # one view: no front_input_2.png is written
+    with pytest.raises(OptionError, match="front_input_2.png"):  # two views: the second's image would overwrite it
+        check_inputs_kept(out, ["front"], [front, second], [2])
+
+
 @pytest.mark.parametrize("override, option", [
     ("texture_size=1000", "texture_size"),
     ("texture_size=4", "texture_size"),
@@ -87,3 +96,18 @@ def test_a_misspelled_key_names_the_closest_setting():
         check_command_line(["lora_scale.shape=0.7"], CONFIG_FILE)
     check_command_line(["image=a.png", "samplers.tex_slat.steps=2", "hydra.run.dir=.", "--cfg", "job",
                         "background_remover=rembg", "++threads=1"], CONFIG_FILE)
+
+
+def test_a_folder_lists_its_images_but_those_an_earlier_run_wrote_there(tmp_path, capsys):
+    import json
+
+    from trellis2.generate.runner import list_images
+
+    for name in ("photo.webp", "photo.png", "photo_input.png", "other.png", "notes.json"):
+        (tmp_path / name).write_bytes(b"x")
+    (tmp_path / "notes.json").write_text("[1, 2]")  # a json that is not a record: ignored
+    assert [p.name for p in list_images(tmp_path)] == ["other.png", "photo.png", "photo.webp", "photo_input.png"]
+    record = {"status": "ok", "outputs": {"glb": "photo.glb", "preview": "photo.png", "input": ["photo_input.png"]}}
+    (tmp_path / "photo.json").write_text(json.dumps(record))
+    assert [p.name for p in list_images(tmp_path)] == ["other.png", "photo.webp"]  # a second run: the same inputs
+    assert "skipping 2 file(s)" in capsys.readouterr().err

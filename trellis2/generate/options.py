@@ -19,7 +19,7 @@ from __future__ import annotations
 import difflib
 import re
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Iterable, Mapping, Optional, Sequence
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -158,16 +158,21 @@ def output_names(inputs: Sequence[Path]) -> list[str]:
     return names
 
 
-def output_files(out_dir: Path, name: str) -> list[Path]:
-    """The files a run writes for the output ``name`` (:data:`OUTPUT_SUFFIXES`)."""
-    return [out_dir / f"{name}{suffix}" for suffix in OUTPUT_SUFFIXES]
+def output_files(out_dir: Path, name: str, views: int = 1) -> list[Path]:
+    """The files a run writes for the output ``name`` (:data:`OUTPUT_SUFFIXES`; for ``views`` views of one
+    object also ``<name>_input_2.png``, ... ``<name>_input_<views>.png``)."""
+    return [*(out_dir / f"{name}{suffix}" for suffix in OUTPUT_SUFFIXES),
+            *(out_dir / f"{name}_input_{k}.png" for k in range(2, int(views) + 1))]
 
 
-def check_inputs_kept(out_dir: Path, names: Iterable[str], inputs: Iterable[Path]) -> None:
-    """No file written to ``out_dir`` for ``names`` is one of ``inputs``: otherwise the run is refused."""
+def check_inputs_kept(out_dir: Path, names: Iterable[str], inputs: Iterable[Path],
+                      views: Optional[Iterable[int]] = None) -> None:
+    """No file written to ``out_dir`` for ``names`` (``views``: each one's number of views, default 1) is one
+    of ``inputs``: otherwise the run is refused."""
     kept = {p.resolve(): p for p in inputs}
-    for name in names:
-        for out in output_files(out_dir, name):
+    names = list(names)
+    for name, count in zip(names, views if views is not None else [1] * len(names)):
+        for out in output_files(out_dir, name, count):
             if out.resolve() in kept:
                 raise OptionError(f"output: writing {out.name} to {out_dir} would overwrite the input "
                                   f"{kept[out.resolve()]}; choose another output folder")

@@ -82,10 +82,32 @@ def _write_record(record: dict, json_path: Path, path: Path, t0: float) -> None:
     print(f"{path.name}: {record['status']} ({record['total_s']:.1f} s)")
 
 
+def earlier_outputs(folder: Path) -> set[str]:
+    """Names of the files an earlier run wrote into ``folder``: the ``outputs`` of each ``<name>.json`` record
+    there (its preview and conditioning images are not new inputs when the output folder is the input one)."""
+    names: set[str] = set()
+    for record_path in folder.glob("*.json"):
+        try:
+            outputs = json.loads(record_path.read_text()).get("outputs")
+        except (OSError, ValueError, AttributeError):
+            continue  # not a record of ours
+        if isinstance(outputs, dict):
+            for value in outputs.values():
+                names.update(str(v) for v in (value if isinstance(value, list) else [value]))
+    return names
+
+
 def list_images(path: Path) -> list[Path]:
-    """``path`` itself, or the image files of the folder ``path`` (sorted by name)."""
+    """``path`` itself, or the image files of the folder ``path`` (sorted by name) but those an earlier run
+    wrote there (:func:`earlier_outputs`, skipped with a note)."""
     if path.is_dir():
-        return sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+        images = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+        written = earlier_outputs(path)
+        skipped = [p.name for p in images if p.name in written]
+        if skipped:
+            print(f"image: skipping {len(skipped)} file(s) of {path} written by an earlier run "
+                  f"({', '.join(skipped[:4])}{', ...' if len(skipped) > 4 else ''})", file=sys.stderr)
+        return [p for p in images if p.name not in written]
     if path.is_file():
         return [path]
     raise FileNotFoundError(f"image: {path} is neither a file nor a folder")
@@ -173,7 +195,7 @@ def texture(cfg: DictConfig) -> int:
             if image_path.is_dir():
                 raise ValueError(f"image: texturing takes image files, got the folder {image_path}")
         out_dir, name = Path(str(cfg.output)), mesh_path.stem
-        check_inputs_kept(out_dir, [name], [*views, mesh_path])
+        check_inputs_kept(out_dir, [name], [*views, mesh_path], [len(views)])
         images = [read_image(p) for p in views]
         multi_image = _multi_image(cfg)
         other = sorted(k for k, v in multi_image.items() if v is not None and k not in ("mode", "tex_slat"))
@@ -245,7 +267,8 @@ def generate(cfg: DictConfig) -> int:
             raise FileNotFoundError(f"image: no image files ({', '.join(IMAGE_SUFFIXES)}) in {where}{cfg.image}")
         multi_image = multi_image_modes(_multi_image(cfg), STAGES)
         out_dir, names = Path(str(cfg.output)), output_names([path for path, _ in objects])
-        check_inputs_kept(out_dir, names, [view for _, views in objects for view in views])
+        check_inputs_kept(out_dir, names, [view for _, views in objects for view in views],
+                          [len(views) for _, views in objects])
         spec = read_pipeline_spec(str(cfg.pipeline))
         for stage, params in _sampler_overrides(cfg).items():
             spec.samplers[stage] = spec.samplers[stage].with_overrides(params, where=f"samplers.{stage}")
