@@ -260,3 +260,34 @@ def test_validation_asset_is_not_lost_when_the_first_choice_fails(tmp_path, monk
     with tarfile.open(list_shards(out, "val")[0]) as t:
         meta = json.loads(t.extractfile([n for n in t.getnames() if n.endswith(".meta.json")][0]).read())
     assert meta["split"] == "val"
+
+
+def test_a_missing_input_or_an_unwritable_output_is_one_line_exit_2_leaving_nothing(tmp_path, capsys):
+    from trellis2.data.prepare import main
+
+    out = tmp_path / "out"
+    assert main([f"inputs=[{tmp_path / 'no_such_dir'}]", f"output={out}"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "no_such_dir" in err, err
+    assert not out.exists()  # nothing written for a mistyped input
+    assert main([f"inputs=[{tmp_path / 'meshes' / '*.fbx'}]", f"output={out}"]) == 2
+    assert "matches no files" in capsys.readouterr().err and not out.exists()
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    (tmp_path / "meshes").mkdir()
+    assert main([f"inputs=[{tmp_path / 'meshes'}]", f"output={blocker / 'out'}"]) == 2  # a file where a folder goes
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "cannot be written" in err, err
+
+
+def test_no_input_file_at_all_is_a_warning_and_exit_1(tmp_path, caplog):
+    from trellis2.data.prepare import main
+
+    empty, unsupported = tmp_path / "empty", tmp_path / "unsupported"
+    empty.mkdir()
+    unsupported.mkdir()
+    (unsupported / "chair.fbx").write_bytes(b"x")
+    for folder in (empty, unsupported):
+        caplog.clear()
+        assert main([f"inputs=[{folder}]", f"output={tmp_path / ('out_' + folder.name)}", "progress=false"]) == 1
+        assert "no input file found" in caplog.text and ".glb" in caplog.text, caplog.text

@@ -16,7 +16,9 @@ failures), and a run killed at any point is completed by running the same comman
 duplicates (see :mod:`trellis2.data.shards`). Ctrl-C (SIGINT) or SIGTERM stops it within the asset being
 processed, commits the finished samples and exits with status 130. One bad asset never stops the run:
 its stage (``hash`` for a file that cannot be read) and reason go to ``failures.jsonl``;
-``summary.json`` has the counts and per-stage timings.
+``summary.json`` has the counts and per-stage timings. An input that does not exist or an output folder that
+cannot be written is one line and exit status 2, before anything is written; no input file at all (an empty
+folder, or only unsupported files) is a warning and exit status 1.
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ from trellis2.cli import run_main
 from .shards import (FailureLog, ShardWriter, asset_key, atomic_write_text, scan_shards, split_for_key, split_score,
                      write_manifest)
 
-__all__ = ["PrepareConfig", "AssetTask", "discover_inputs", "prepare", "prepare_whole", "finished", "load_config", "main"]
+__all__ = ["PrepareConfig", "PrepareSetupError", "AssetTask", "discover_inputs", "prepare", "prepare_whole", "finished", "load_config", "main"]
 
 log = logging.getLogger(__name__)
 
@@ -139,6 +141,10 @@ def _read_csv(path: Path) -> list[dict]:
             rows.append({"path": p, "score": float(score) if score not in (None, "") else None,
                          "split": (r.get("split") or None)})
     return rows
+
+
+class PrepareSetupError(ValueError):
+    """The inputs or the output folder cannot be used: reported in one line (exit status 2) before any work."""
 
 
 def discover_inputs(inputs: Sequence[str], recursive: bool = True) -> list[dict]:
@@ -283,12 +289,19 @@ def prepare(cfg: PrepareConfig) -> dict:
     cfg.validate()
     t_start = time.perf_counter()
     out = Path(cfg.output)
-    out.mkdir(parents=True, exist_ok=True)
+    try:  # the inputs before the output folder: a mistyped input leaves nothing behind
+        found = discover_inputs(cfg.inputs, cfg.recursive)
+    except FileNotFoundError as exc:
+        raise PrepareSetupError(str(exc)) from exc
+    if not found:
+        log.warning("no input file found in %s (supported: %s)", list(cfg.inputs), ", ".join(SUPPORTED_SUFFIXES))
     from omegaconf import OmegaConf
 
-    atomic_write_text(out / "prepare_config.yaml", OmegaConf.to_yaml(OmegaConf.structured(cfg)))
-
-    found = discover_inputs(cfg.inputs, cfg.recursive)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / "prepare_config.yaml", OmegaConf.to_yaml(OmegaConf.structured(cfg)))
+    except OSError as exc:
+        raise PrepareSetupError(f"output {out}: cannot be written ({exc.strerror or exc})") from exc
     keys = _hash_all([r["path"] for r in found], cfg.progress)
     scan = scan_shards(out)
     if scan.removed:
@@ -547,11 +560,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         summary = prepare(cfg)
+    except PrepareSetupError as exc:
+        print(f"prepare: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:  # before any asset was processed (discovery, hashing): nothing to commit
         print("prepare: interrupted before processing started; rerun to continue", file=sys.stderr)
         return 130
     _print_summary(summary, cfg.output)
-    return 130 if summary["interrupted"] else 0
+    if summary["interrupted"]:
+        return 130
+    if summary["inputs"] == 0:  # nothing to do is not success (a wrong folder, only unsupported files): warned
+        return 1
+    return 0
 
 
 if __name__ == "__main__":
