@@ -27,7 +27,6 @@ import argparse
 import csv
 import glob
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -109,6 +108,7 @@ def iter_references(spec: str, limit: int | None):
     folder = Path(spec)
     if not folder.is_dir():
         raise SystemExit(f"--meshes: {spec} is neither a folder of meshes nor data shards")
+    from trellis2.data.checks import inspect_asset_file
     from trellis2.ovoxel.asset import load_asset
 
     files = sorted(f for f in folder.iterdir() if f.suffix.lower() in SUPPORTED_SUFFIXES)
@@ -116,6 +116,8 @@ def iter_references(spec: str, limit: int | None):
         raise SystemExit(f"--meshes: no mesh files ({', '.join(SUPPORTED_SUFFIXES)}) in {folder}")
     for f in files[:limit] if limit else files:
         try:
+            for warning in inspect_asset_file(f):  # the checks of convert.py and prepare (a truncated GLB, ...)
+                print(f"  warning: {f.name}: {warning}")
             asset = load_asset(f)
         except Exception as exc:  # noqa: BLE001 - one unreadable file is one failed row
             yield ReferenceMesh(f.stem, None, None, error=exc)
@@ -224,7 +226,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="also compare voxel materials with the textured asset (mesh files, no --ckpt)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--limit", type=int, default=None, help="evaluate only the first N assets")
-    parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch threads (default: torch's own, which follows OMP_NUM_THREADS)")
     args = parser.parse_args(argv)
 
     import torch
@@ -232,7 +235,8 @@ def main(argv: list[str] | None = None) -> int:
     from trellis2.metrics.evaluate import EvalSettings, evaluate_reconstructions
     from trellis2.metrics.render_metrics import load_lpips_distance
 
-    torch.set_num_threads(args.threads)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
     lpips_fn, lpips_note = None, "off"
     if args.lpips in ("auto", "pretrained", "random"):
         try:

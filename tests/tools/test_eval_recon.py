@@ -141,14 +141,18 @@ def test_bad_assets_are_listed_and_the_rest_scored(tmp_path):
     (meshes / "cloud.ply").write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
                                       "property float z\nend_header\n0 0 0\n1 0 0\n0 1 0\n")  # no faces
     (meshes / "line.obj").write_text("v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\n")  # loads, but no voxels
+    whole = io.BytesIO()
+    trimesh.creation.box().export(whole, file_type="glb")
+    (meshes / "cut.glb").write_bytes(whole.getvalue()[: len(whole.getvalue()) // 2])  # a truncated download
     out = tmp_path / "out"
     status = _tool().main(["--meshes", str(meshes), "--out", str(out), *FAST])
     assert status == 1                                                       # some assets failed
     rows = {r["asset"]: r for r in _read(out)}
-    assert set(rows) == {"box", "cloud", "empty", "line"}
+    assert set(rows) == {"box", "cloud", "empty", "line", "cut"}
+    assert "truncated" in rows["cut"]["error"] and "JSONDecodeError" not in rows["cut"]["error"], rows["cut"]
     assert float(rows["box"]["md"]) < (1 / 32) ** 2 * 1e6 and not rows["box"]["error"]
     assert "empty file" in rows["empty"]["error"] and "no faces" in rows["cloud"]["error"]
     assert int(rows["line"]["tokens"]) == 0 and not rows["line"]["error"]   # scored: an empty reconstruction
     table = (out / "table.md").read_text()
-    assert "**mean (2)**" in table and "Failed (2)" in table
+    assert "**mean (2)**" in table and "Failed (3)" in table
     assert "empty: " in table and "cloud: " in table
