@@ -185,3 +185,26 @@ def test_train_batch_budget_larger_than_the_data_still_completes(tmp_path):
     assert len(batches) == len(stream) == 1
     for b in batches:
         assert len(b["keys"]) == len(set(b["keys"]))  # no sample twice in one batch
+
+
+def test_a_sample_that_fails_is_decoded_and_logged_once_per_run(tmp_path, caplog):
+    from _toy_shards import toy_row_size, toy_size
+
+    rows = write_toy_dataset(tmp_path, num_samples=4, samples_per_shard=4, sizes=[10] * 4)
+    shard = list_shards(tmp_path, "train")[0]
+    _corrupt_member(shard, rows[2]["key"], "coords.npy")
+    attempts = collections.Counter()
+
+    def counting_decode(raw):
+        attempts[raw["__key__"]] += 1
+        return toy_decode(raw)
+
+    stream = ShardStream([ShardSource("toy", [str(shard)], rows)], decode=counting_decode, size=toy_size,
+                         collate=toy_collate, size_from_row=toy_row_size, max_voxels=10, mode="train",
+                         batches_per_rank=30)  # ten passes over the 3 readable samples
+    with caplog.at_level("WARNING", logger="trellis2.data.stream"):
+        batches = _collect(stream, 0)
+    assert len(batches) == 30 and rows[2]["key"] not in {k for b in batches for k in b["keys"]}
+    assert attempts[rows[2]["key"]] == 1 and attempts[rows[0]["key"]] >= 9
+    assert sum("skipping corrupt sample" in r.getMessage() for r in caplog.records) == 1
+    assert sum(b["num_skipped"] for b in batches) >= 9  # still counted on every pass

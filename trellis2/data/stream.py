@@ -307,6 +307,7 @@ class ShardStream(IterableDataset):
 
     def _decoded(self, raws: Iterator[dict], stats: SkipStats, name: str = "") -> Iterator[Any]:
         ok_this_pass = 0
+        failed: dict[tuple, str] = {}  # (shard, key) → reason: a sample that failed once is not decoded again
         for raw in raws:
             if raw is _END_OF_PASS:
                 if ok_this_pass == 0:  # cycling would spin forever without yielding
@@ -314,13 +315,19 @@ class ShardStream(IterableDataset):
                                        f"readable sample (skips: {dict(stats.reasons)})")
                 ok_this_pass = 0
                 continue
+            where = (raw.get("__url__"), raw.get("__key__"))
+            if where in failed:  # counted again, logged once
+                stats.note("sample", failed[where])
+                continue
             raw["__epoch__"] = self._current_epoch  # a decoder's per-epoch randomness depends on it
             try:
                 sample = self.decode(raw)
             except Exception as exc:  # noqa: BLE001 - any decode failure marks the sample corrupt
                 reason = f"{type(exc).__name__}: {str(exc)[:200]}"
+                failed[where] = reason
                 stats.note("sample", reason)
-                log.warning("skipping corrupt sample %s from %s: %s", raw.get("__key__"), raw.get("__url__"), reason)
+                log.warning("skipping corrupt sample %s from %s for the rest of the run: %s", raw.get("__key__"),
+                            raw.get("__url__"), reason)
                 continue
             ok_this_pass += 1
             yield name, sample  # the dataset name travels with the sample into the batch
