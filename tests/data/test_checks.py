@@ -76,3 +76,26 @@ def test_every_loader_format_has_a_container_check(tmp_path, suffix):
     p.write_bytes(b"\x00not a mesh\x00" * 4)
     with pytest.raises(CorruptAssetError):
         inspect_asset_file(p)
+
+
+def test_a_large_file_that_is_not_a_mesh_is_refused_from_its_first_bytes(tmp_path, monkeypatch):
+    import pathlib
+
+    from trellis2.data.checks import referenced_files
+
+    sparse_obj, not_glb, not_stl = tmp_path / "big.obj", tmp_path / "big.glb", tmp_path / "big.stl"
+    for path in (sparse_obj, not_glb, not_stl):
+        with open(path, "wb") as f:
+            f.truncate(256 * 1024**2)  # 256 MB of zeros, sparse on disk
+
+    def whole_read(self):
+        raise AssertionError(f"{self.name} was read whole")
+
+    monkeypatch.setattr(pathlib.Path, "read_bytes", whole_read)
+    monkeypatch.setattr(pathlib.Path, "read_text", whole_read)
+    with pytest.raises(CorruptAssetError, match="binary data"):
+        inspect_asset_file(sparse_obj)
+    assert referenced_files(sparse_obj) == []
+    with pytest.raises(CorruptAssetError, match="not a GLB"):
+        inspect_asset_file(not_glb)
+    assert inspect_asset_file(not_stl) == []  # a binary STL header claiming 0 triangles: read 4 KiB, no more

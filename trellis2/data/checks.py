@@ -54,17 +54,19 @@ def _check_gltf_json(doc: dict, base: Path, name: str) -> None:
 
 
 def _check_glb(path: Path) -> None:
-    data = path.read_bytes()
-    name = path.name
-    if len(data) < 12:
-        raise CorruptAssetError(f"{name}: {len(data)} bytes is too short for a GLB header")
-    magic, version, length = struct.unpack_from("<4sII", data, 0)
+    name, size = path.name, path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(12)  # the header first: a large file that is not a GLB is refused without reading it
+    if len(head) < 12:
+        raise CorruptAssetError(f"{name}: {len(head)} bytes is too short for a GLB header")
+    magic, version, length = struct.unpack_from("<4sII", head, 0)
     if magic != b"glTF":
         raise CorruptAssetError(f"{name}: not a GLB file (magic {magic!r}, expected b'glTF')")
     if version != 2:
         raise UnsupportedFormatError(f"{name}: GLB version {version}, only version 2 is supported")
-    if length != len(data):
-        raise CorruptAssetError(f"{name}: truncated or padded GLB: header says {length} bytes, file has {len(data)}")
+    if length != size:
+        raise CorruptAssetError(f"{name}: truncated or padded GLB: header says {length} bytes, file has {size}")
+    data = path.read_bytes()
     offset, chunks = 12, []
     while offset < length:
         if offset + 8 > length:
@@ -108,14 +110,26 @@ def _resolve_map_path(rest: str, base: Path) -> Path | None:
     return None
 
 
-def _obj_text(path: Path) -> str:
-    raw = path.read_bytes()
-    if b"\x00" in raw[:4096]:
-        raise CorruptAssetError(f"{path.name}: binary data in a file named .obj (OBJ is a text format)")
-    try:
-        return raw.decode("utf-8")
-    except UnicodeDecodeError:
-        return raw.decode("latin-1")
+def _obj_lines(path: Path) -> Iterator[str]:
+    """The lines of an OBJ file, read as a stream (a large file is never held whole); binary data in its first
+    4 KiB is refused before anything else is read."""
+    with open(path, "rb") as f:
+        if b"\x00" in f.read(4096):
+            raise CorruptAssetError(f"{path.name}: binary data in a file named .obj (OBJ is a text format)")
+        f.seek(0)
+        for raw in f:
+            try:
+                yield raw.decode("utf-8")
+            except UnicodeDecodeError:
+                yield raw.decode("latin-1")
+
+
+def _mtllib_lines(path: Path) -> Iterator[str]:
+    """The ``mtllib`` statements of an OBJ file (left-stripped, line end removed)."""
+    for line in _obj_lines(path):
+        s = line.lstrip()
+        if s.startswith("mtllib"):
+            yield s.rstrip("\r\n")
 
 
 def _mtl_maps(mtl: Path) -> Iterator[tuple[str, str, Path | None]]:
@@ -130,10 +144,9 @@ def _mtl_maps(mtl: Path) -> Iterator[tuple[str, str, Path | None]]:
 
 
 def _check_obj(path: Path) -> list[str]:
-    text = _obj_text(path)
     has_v = has_f = False
     mtllibs = []
-    for line in text.splitlines():
+    for line in _obj_lines(path):
         s = line.lstrip()
         if s.startswith("v "):
             has_v = True
@@ -168,8 +181,9 @@ def _check_ply(path: Path) -> None:
 def _check_stl(path: Path) -> None:
     size = path.stat().st_size
     with open(path, "rb") as f:
-        head = f.read(84)
-    if head[:5].lower() == b"solid" and b"facet" in path.read_bytes()[:4096]:
+        prefix = f.read(4096)
+    head = prefix[:84]
+    if head[:5].lower() == b"solid" and b"facet" in prefix:
         return  # ASCII STL
     if len(head) < 84:
         raise CorruptAssetError(f"{path.name}: {size} bytes is too short for a binary STL")
@@ -212,11 +226,10 @@ def referenced_files(path: str | os.PathLike) -> list[Path]:
             found = [p.parent / unquote(uri) for _, _, uri in _gltf_uris(doc)]
     elif ext == ".obj":
         try:
-            text = _obj_text(p)
+            lines = list(_mtllib_lines(p))
         except CorruptAssetError:
             return []
-        for line in text.splitlines():
-            s = line.lstrip()
+        for s in lines:
             if s.startswith("mtllib"):
                 mtl = p.parent / s[len("mtllib"):].strip()
                 if mtl.is_file():
