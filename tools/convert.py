@@ -95,8 +95,10 @@ def cmd_to_glb(args: argparse.Namespace) -> None:
     ov = _timed("read", read_ovoxel, args.input)
     info = _timed("O-Voxel -> GLB", ovoxel_to_glb, ov, args.output, texture_size=args.texture_size,
                   simplify_to=args.simplify_to or None, z_up=not args.keep_axes)
-    quality = info.pop("mesh_quality")
+    quality, post = info.pop("mesh_quality"), info.pop("postprocess")
     print("  " + ", ".join(f"{k} {v:.3f}" for k, v in info.pop("timings_s").items()))
+    print(f"  clean-up: {post['faces_in']} -> {post['faces_out']} faces, {post['holes_filled']} holes filled, "
+          f"removed {post['removed']}; " + ", ".join(f"{k} {v:.3f} s" for k, v in post["timings_s"].items()))
     print(f"  {json.dumps(info)} -> {args.output}")
     print(quality_table([{"name": Path(args.output).name, **quality}]))
 

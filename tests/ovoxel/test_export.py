@@ -19,7 +19,7 @@ def test_glb_round_trip(mesh_files, tmp_path):
     quality = info["mesh_quality"]  # of the written geometry: the faces of the file, its UV seams welded
     assert quality["faces"] == info["faces"] and quality["welded_vertices"] < info["vertices"]
     assert quality["components"] >= 1 and quality["degenerate_faces"] >= 0
-    assert set(info["timings_s"]) == {"simplify", "unwrap", "bake", "write", "quality"}
+    assert set(info["timings_s"]) == {"postprocess", "unwrap", "bake", "write", "quality"}
     scene = trimesh.load(path)
     mesh = list(scene.geometry.values())[0]
     mat = mesh.visual.material

@@ -93,3 +93,22 @@ def test_bad_input_is_refused():
     with pytest.raises(ValueError, match="finite"):
         mesh_quality([[0, 0, 0], [1, 0, 0], [np.nan, 1, 0]], [[0, 1, 2]])
     assert mesh_quality(np.zeros((0, 3)), np.zeros((0, 3), np.int64))["faces"] == 0
+
+
+def test_the_clean_up_removes_duplicates_degenerates_and_specks_and_keeps_the_largest_part():
+    from trellis2.ovoxel.postprocess import clean_mesh, postprocess_mesh
+
+    big, speck = _box(size=1.0), _box(center=(3.0, 0, 0), size=1e-3)  # a speck of 6e-6 area
+    v, f = _join(big, speck)
+    f = np.vstack([f, f[:1][:, ::-1], [[0, 0, 1]]])  # a duplicate (other winding) and a degenerate face
+    cv, cf, removed = clean_mesh(v, f)
+    assert removed == {"degenerate_faces": 1, "duplicate_faces": 1, "small_components": 1}
+    q = mesh_quality(cv, cf)
+    assert q["watertight"] and q["components"] == 1 and q["faces"] == 12 and len(cv) == 8
+    only_speck = clean_mesh(speck.vertices, speck.faces)[1]
+    assert len(only_speck) == 12  # the largest part is kept however small
+    sphere = trimesh.creation.icosphere(subdivisions=4)  # 5120 faces
+    pv, pf, report = postprocess_mesh(sphere.vertices, sphere.faces, decimation_target=1000)
+    assert report["faces_in"] == 5120 and len(pf) == report["faces_out"] <= 1000
+    assert list(report["timings_s"]) == ["fill_holes", "simplify", "clean"]
+    assert mesh_quality(pv, pf)["components"] == 1

@@ -9,7 +9,7 @@ from PIL import Image
 
 from trellis2.pipelines import ImageReadError, preprocess_image, read_image
 from trellis2.pipelines.background import BackgroundRemover, NoBackgroundRemoval
-from trellis2.pipelines.mesh import boundary_loops, fill_holes
+from trellis2.ovoxel.postprocess import boundary_loops, fill_holes
 from trellis2.registry import BACKGROUND_REMOVERS
 
 

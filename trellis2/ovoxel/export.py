@@ -15,6 +15,7 @@ from tqdm.auto import tqdm
 from .asset import z_up_to_y_up
 from .material import AttrSampler
 from .mesh import ovoxel_to_mesh
+from .postprocess import postprocess_mesh
 from .quality import mesh_quality
 from .structure import OVoxel
 
@@ -146,11 +147,13 @@ def ovoxel_to_glb(
 ) -> dict:
     """Export an O-Voxel with material attributes as a textured PBR GLB.
 
-    The consistently oriented dual mesh (unreferenced vertices dropped) is simplified to ``simplify_to``
-    faces (``None``: keep all), unwrapped with xatlas, and baked: each covered texel's 3-D position samples
+    The consistently oriented dual mesh (unreferenced vertices dropped) goes through the official clean-up
+    sequence down to ``simplify_to`` faces (:func:`~trellis2.ovoxel.postprocess.postprocess_mesh`; ``None``:
+    holes filled and cleaned, not simplified), is unwrapped with xatlas, and baked: each covered texel's 3-D position samples
     the voxel attributes trilinearly; uncovered texels are inpainted. Returns a summary dict: vertex and face
-    counts, texture size and texel coverage, ``mesh_quality`` (:func:`~trellis2.ovoxel.quality.mesh_quality` of
-    the written mesh) and ``timings_s`` (seconds of each step: simplify, unwrap, bake, write, quality).
+    counts, texture size and texel coverage, ``postprocess`` (what the clean-up filled and removed, its steps'
+    seconds), ``mesh_quality`` (:func:`~trellis2.ovoxel.quality.mesh_quality` of the written mesh) and
+    ``timings_s`` (seconds of each step: postprocess, unwrap, bake, write, quality).
 
     Frame: the O-Voxel is taken to be in the Z-up world frame (the project's convention, and the official
     toolkit's) and is written as glTF Y-up, ``(x, y, z) → (x, z, −y)``, as the official export does, so
@@ -184,14 +187,10 @@ def ovoxel_to_glb(
         timings[step] = round(now - clock[0], 4)
         clock[0] = now
 
-    if simplify_to is not None and f.shape[0] > simplify_to:
-        import fast_simplification
-
-        v, f = fast_simplification.simplify(v.astype(np.float32), f.astype(np.int64),
-                                            target_reduction=1.0 - simplify_to / f.shape[0])
-        v = np.asarray(v, dtype=np.float64)
-        f = np.asarray(f, dtype=np.int64)
-    lap("simplify")
+    v, f, post = postprocess_mesh(v, f, decimation_target=simplify_to)
+    if f.shape[0] == 0:
+        raise ValueError("O-Voxel mesh has no faces left after the clean-up; nothing to export")
+    lap("postprocess")
     vmapping, indices, uvs = xatlas.parametrize(v.astype(np.float32), f.astype(np.uint32))
     v_out = v[vmapping]
     f_out = indices.astype(np.int64)
@@ -220,4 +219,4 @@ def ovoxel_to_glb(
     lap("quality")
     return {"vertices": int(v_out.shape[0]), "faces": int(f_out.shape[0]),
             "texture_size": int(texture_size), "texel_coverage": float(covered.mean()),
-            "mesh_quality": quality, "timings_s": timings}
+            "postprocess": post, "mesh_quality": quality, "timings_s": timings}

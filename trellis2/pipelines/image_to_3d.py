@@ -21,7 +21,7 @@ Stages (the official ``Trellis2ImageTo3DPipeline.run``):
 7. **material** — the texture flow (512 model for ``512``, else 1024) with the *normalised* shape latent as
    ``concat_cond``, denormalised; **material_decode** — the material decoder guided by the shape
    subdivisions, ``·0.5 + 0.5`` → base colour, metallic, roughness, alpha on the O-Voxel.
-8. **mesh** — the oriented dual mesh with small holes filled (:func:`~trellis2.pipelines.mesh.fill_holes`);
+8. **mesh** — the oriented dual mesh with small holes filled (:func:`~trellis2.ovoxel.postprocess.fill_holes`);
    :meth:`ImageTo3DPipeline.export_glb` simplifies to a face budget and bakes PBR textures
    (:func:`trellis2.ovoxel.ovoxel_to_glb`).
 
@@ -59,7 +59,7 @@ from trellis2.models.conditioners import ImageConditioner
 from trellis2.models.scvae.mesh import decoded_ovoxels
 from trellis2.ovoxel import OVoxel, ovoxel_to_glb, ovoxel_to_mesh
 from trellis2.pipelines.background import BackgroundRemover
-from trellis2.pipelines.mesh import DEFAULT_MAX_HOLE_PERIMETER, fill_holes
+from trellis2.ovoxel.postprocess import DEFAULT_MAX_HOLE_PERIMETER, fill_holes
 from trellis2.pipelines.release import (CASCADE_STEP, MAX_NUM_TOKENS, MODEL_KEYS, OFFICIAL_RUN_SEED, PBR_ATTR_LAYOUT,
                                         PIPELINE_TYPES, STAGES)
 from trellis2.pipelines.spec import PipelineSpec, SamplerSpec, load_pipeline_models, read_pipeline_spec
