@@ -395,7 +395,7 @@ def generation_table(result: Mapping[str, Any]) -> str:
     for a in sorted({r["asset"] for r in rows}):
         first = next(r for r in rows if r["asset"] == a)
         vals = [cell[(a, *c)] for c in columns]
-        lines.append(f"| {a} ({first['file']}) | {first['recon_md'] * 1e6:.2f} | "
+        lines.append(f"| {a} ({first['file']}) | {first['recon_md']:.2f} | "
                      + " | ".join(f"{v['md_ratio']:.2f} / {v['base_color_psnr_db']:.1f}" for v in vals) + " |")
     means = []
     for c in columns:
