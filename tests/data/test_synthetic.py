@@ -62,3 +62,24 @@ def test_kinds_cover_open_nested_and_thin_geometry():
             ext = min(m.extents.min() for m in meshes)
             thin_found |= ext < 0.03
     assert open_found and nested_found and thin_found
+
+
+def test_no_masked_material_is_cut_away_whole():
+    """A MASK material whose alpha never reaches its cutoff renders as nothing: the part (or the whole asset)
+    is missing from every view while its geometry stays in the O-Voxel."""
+    masked = 0
+    for seed in range(3):
+        for i in range(24):
+            scene = trimesh.load(trimesh.util.wrap_as_stream(make_asset(seed, i).glb), file_type="glb",
+                                 force="scene")
+            for geom in scene.geometry.values():
+                mat = geom.visual.material
+                if getattr(mat, "alphaMode", None) != "MASK":
+                    continue
+                masked += 1
+                alpha = np.asarray(mat.baseColorFactor, np.float64)[3] / 255.0
+                texture = mat.baseColorTexture
+                if texture is not None and texture.mode == "RGBA":
+                    alpha = alpha * np.asarray(texture)[..., 3].max() / 255.0
+                assert alpha >= mat.alphaCutoff, (seed, i, alpha, mat.alphaCutoff)
+    assert masked >= 10  # the check saw masked materials

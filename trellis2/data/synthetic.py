@@ -196,7 +196,8 @@ def _make_material(rng: np.random.Generator, name: str) -> tuple[PBRMaterial, Ma
     spec.metallic_factor = float(round(rng.choice([0.0, 1.0, rng.uniform()]), 4))
     spec.roughness_factor = float(round(rng.uniform(0.05, 1.0), 4))
     if spec.alpha_mode == "MASK":
-        spec.alpha_cutoff = float(round(rng.uniform(0.3, 0.7), 4))
+        # relative to the factor: a cutoff above it would cut the whole part away (invisible in every view)
+        spec.alpha_cutoff = float(round(rng.uniform(0.3, 0.7) * alpha, 4))
 
     size = spec.texture_size
     base_tex = mr_tex = None
