@@ -16,23 +16,30 @@ import sys
 from pathlib import Path
 
 from trellis2.cli import run_main
-from trellis2.flow.samplers import MULTI_MODES
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path, help="output folder of tools/train_tiny_generator.py")
     parser.add_argument("--views", type=int, nargs="+", default=[1, 2, 4])
-    parser.add_argument("--modes", nargs="+", default=list(MULTI_MODES), choices=list(MULTI_MODES))
+    parser.add_argument("--modes", nargs="+", help="multi-image modes (default: stochastic multidiffusion)")
     parser.add_argument("--assets", type=int, nargs="*", help="asset indices (default: all)")
     parser.add_argument("--seed", type=int, help="generation seed (default: the run's)")
     parser.add_argument("--json", type=Path, help="also write the rows here")
     args = parser.parse_args(argv)
+    # after the arguments: --help answers without loading torch
+    from trellis2.flow.samplers import MULTI_MODES
     from trellis2.recipes.train_tiny import evaluate_generations, generation_table
     from trellis2.sparse.cpu import cpu_model
 
+    modes = args.modes or list(MULTI_MODES)
+    bad = [m for m in modes if m not in MULTI_MODES]
+    if bad:
+        print(f"bench_multi_image: --modes {bad}: not among {list(MULTI_MODES)}", file=sys.stderr)
+        return 2
+
     try:
-        result = evaluate_generations(args.run, assets=args.assets, view_counts=args.views, modes=args.modes,
+        result = evaluate_generations(args.run, assets=args.assets, view_counts=args.views, modes=modes,
                                       seed=args.seed)
     except (FileNotFoundError, ValueError) as exc:
         print(f"bench_multi_image: {exc}", file=sys.stderr)
