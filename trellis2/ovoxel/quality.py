@@ -32,6 +32,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from .errors import AssetLoadError
+
 __all__ = ["mesh_quality", "weld_vertices", "QUALITY_KEYS", "quality_table", "file_quality"]
 
 QUALITY_KEYS = ("faces", "vertices", "components", "boundary_edges", "holes", "non_manifold_edges",
@@ -277,8 +279,6 @@ def file_quality(path: Any, **kwargs: Any) -> dict[str, Any]:
     """:func:`mesh_quality` of a mesh file (every part of a scene placed by its transform, as trimesh loads it;
     any format trimesh reads), with ``file``."""
     import trimesh
-
-    from .errors import AssetLoadError
 
     try:
         mesh = trimesh.load(str(path), force="mesh", process=False)
