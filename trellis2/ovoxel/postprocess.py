@@ -19,6 +19,8 @@ import torch
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from .quality import unique_rows
+
 __all__ = ["DEFAULT_MAX_HOLE_PERIMETER", "DEFAULT_MIN_COMPONENT_AREA", "boundary_loops", "fill_holes",
            "clean_mesh", "postprocess_mesh"]
 
@@ -93,7 +95,7 @@ def clean_mesh(vertices: np.ndarray, faces: np.ndarray, min_component_area: floa
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
     degenerate = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 0] == f[:, 2]) | (area <= 0)
     f, area = f[~degenerate], area[~degenerate]
-    _, first = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
+    first, _, _ = unique_rows(np.sort(f, axis=1))  # np.unique(axis=0) is many times slower on large meshes
     keep = np.zeros(len(f), bool)
     keep[first] = True
     duplicates = int((~keep).sum())

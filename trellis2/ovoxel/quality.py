@@ -34,7 +34,7 @@ from scipy.spatial import cKDTree
 
 from .errors import AssetLoadError
 
-__all__ = ["mesh_quality", "weld_vertices", "QUALITY_KEYS", "quality_table", "file_quality"]
+__all__ = ["mesh_quality", "weld_vertices", "QUALITY_KEYS", "quality_table", "file_quality", "unique_rows"]
 
 QUALITY_KEYS = ("faces", "vertices", "components", "boundary_edges", "holes", "non_manifold_edges",
                 "non_manifold_vertices", "watertight", "self_intersections", "inner_shells", "duplicate_faces",
@@ -46,7 +46,7 @@ _AREA_TOL = 1e-14     # of the squared diagonal: faces with less area are degene
 _CHUNK = 200_000      # face pairs per vectorised intersection test
 
 
-def _unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def unique_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``np.unique(rows, axis=0, return_index, return_inverse, return_counts)`` of an (N, k) integer array
     (first index, inverse, counts), by a lexicographic sort: many times faster than ``axis=0``."""
     order = np.lexsort(rows.T[::-1])
@@ -71,7 +71,7 @@ def weld_vertices(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, 
     v = v[used]
     scale = float(np.linalg.norm(v.max(0) - v.min(0))) or 1.0
     keys = np.round((v - v.min(0)) / (scale * _WELD_TOL)).astype(np.int64)
-    first, weld, _ = _unique_rows(keys)
+    first, weld, _ = unique_rows(keys)
     return v[first], weld[inverse].reshape(-1, 3)
 
 
@@ -89,7 +89,7 @@ def _components(num_vertices: int, faces: np.ndarray) -> tuple[int, np.ndarray]:
 def _edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Half-edges ``(F*3, 2)`` (corner i → i+1), the index of each one's undirected edge, and the edge counts."""
     half = np.stack([faces, np.roll(faces, -1, axis=1)], axis=2).reshape(-1, 2)
-    _, edge_of, counts = _unique_rows(np.sort(half, axis=1))
+    _, edge_of, counts = unique_rows(np.sort(half, axis=1))
     return half, edge_of, counts
 
 
@@ -117,7 +117,7 @@ def _non_manifold_vertices(faces: np.ndarray, half: np.ndarray, edge_of: np.ndar
     cols = np.concatenate([np.where(aligned, b, nxt(b)), np.where(aligned, nxt(b), b)])
     graph = coo_matrix((np.ones(rows.size, np.int8), (rows, cols)), shape=(num_corners, num_corners))
     _, fan = connected_components(graph, directed=False)
-    first, _, _ = _unique_rows(np.stack([faces.reshape(-1), fan], 1))
+    first, _, _ = unique_rows(np.stack([faces.reshape(-1), fan], 1))
     per_vertex = np.bincount(faces.reshape(-1)[first])
     return int((per_vertex > 1).sum())
 
@@ -251,7 +251,7 @@ def mesh_quality(vertices: Any, faces: Any, *, max_pair_checks: int = 2_000_000,
     repeated = (wf[:, 0] == wf[:, 1]) | (wf[:, 1] == wf[:, 2]) | (wf[:, 0] == wf[:, 2])
     degenerate = repeated | (area2 <= _AREA_TOL * diag * diag)
     good = wf[~repeated]
-    duplicate = len(good) - len(_unique_rows(np.sort(good, axis=1))[0])
+    duplicate = len(good) - len(unique_rows(np.sort(good, axis=1))[0])
     count, labels = _components(len(wv), good)
     half, edge_of, counts = _edges(good)
     boundary, non_manifold = int((counts == 1).sum()), int((counts > 2).sum())
